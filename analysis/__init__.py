@@ -1,0 +1,1 @@
+"""Pure computation for delineate: features, models, geometry, planning, maps. No devices, no UI."""

@@ -1,0 +1,41 @@
+"""The simulated clock: as fast as possible headless, real time when someone watches."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+
+class SimClock:
+    """Host-time source for the simulated bench, in seconds.
+
+    Headless (``realtime=False``) time jumps forward as the devices simulate work, so a
+    100-probe raster takes seconds of wall time. In real time, :meth:`advance` sleeps
+    until the wall clock has caught up, so an observer sees the scan at its true pace.
+    """
+
+    def __init__(self, *, realtime: bool = False, start_s: float = 0.0) -> None:
+        self.realtime = realtime
+        self._lock = threading.Lock()
+        self._now = start_s
+        self._wall_origin = time.monotonic() - start_s
+
+    def now(self) -> float:
+        """Current simulated host time, s."""
+        with self._lock:
+            if self.realtime:
+                self._now = max(self._now, time.monotonic() - self._wall_origin)
+            return self._now
+
+    def advance(self, dt_s: float) -> float:
+        """Let ``dt_s`` seconds pass (sleeping in real-time mode); returns the new time."""
+        if dt_s < 0:
+            raise ValueError(f"cannot advance the clock by a negative time ({dt_s} s)")
+        with self._lock:
+            target = self._now + dt_s
+            self._now = target
+        if self.realtime:
+            delay = target - (time.monotonic() - self._wall_origin)
+            if delay > 0:
+                time.sleep(delay)
+        return target

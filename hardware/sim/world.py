@@ -1,0 +1,174 @@
+"""Geometry and ground truth of a scene: surface height, material and local stiffness.
+
+Everything here is in the stage frame, millimetres. This module *is* the ground
+truth; the simulated devices use it to make their measurements, and evaluation code
+may use it to score results, but nothing it returns is ever put into a probe record.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+import shapely
+from shapely.geometry import Polygon
+
+from hardware.sim.materials import Material
+from hardware.sim.scene import Sample, Scene
+
+TABLE = -1
+"""Sample index returned where the tool would touch the bare table."""
+
+_LATTICE_WALL_SIGMA_MM = 0.5
+
+
+class SmoothField:
+    """A zero-mean, unit-SD smooth random field in the plane (sum of random cosines).
+
+    ``wavelength_mm`` is the typical distance between bumps; the same seed gives
+    the same field.
+    """
+
+    def __init__(self, seed: int, wavelength_mm: float, *, n_waves: int = 12) -> None:
+        rng = np.random.default_rng(seed)
+        angles = rng.uniform(0.0, 2 * math.pi, n_waves)
+        magnitudes = 2 * math.pi / wavelength_mm * rng.uniform(0.7, 1.3, n_waves)
+        self._k = np.stack([np.cos(angles), np.sin(angles)], axis=1) * magnitudes[:, None]
+        self._phase = rng.uniform(0.0, 2 * math.pi, n_waves)
+        self._scale = math.sqrt(2.0 / n_waves)
+
+    def __call__(self, xy: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+        """Field values at points ``xy`` (N, 2) mm; shape (N,)."""
+        return self._scale * np.cos(xy @ self._k.T + self._phase).sum(axis=1)
+
+
+class InfillLattice:
+    """Local stiffness of a printed part over a rectilinear ±45° infill lattice.
+
+    The response is stiffer where the tip lands on an infill wall. The pattern is
+    normalised to zero mean and unit SD over one lattice cell.
+    """
+
+    def __init__(self, spacing_mm: float, origin_xy: tuple[float, float]) -> None:
+        self.spacing_mm = spacing_mm
+        self.origin = np.asarray(origin_xy, dtype=np.float64)
+        grid = (np.arange(96) + 0.5) / 96 * spacing_mm
+        u, v = np.meshgrid(grid, grid)
+        raw = self._raw(u.ravel(), v.ravel())
+        self._mean = float(raw.mean())
+        self._sd = float(raw.std())
+
+    def _raw(self, u: npt.NDArray[np.float64], v: npt.NDArray[np.float64]) -> np.ndarray:
+        s = self.spacing_mm
+        du = np.abs(np.mod(u / s + 0.5, 1.0) - 0.5) * s
+        dv = np.abs(np.mod(v / s + 0.5, 1.0) - 0.5) * s
+        two_sigma2 = 2 * _LATTICE_WALL_SIGMA_MM**2
+        return np.maximum(np.exp(-(du**2) / two_sigma2), np.exp(-(dv**2) / two_sigma2))
+
+    def __call__(self, xy: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+        """Normalised wall proximity at ``xy`` (N, 2) mm; shape (N,)."""
+        d = xy - self.origin
+        u = (d[:, 0] + d[:, 1]) / math.sqrt(2)
+        v = (d[:, 1] - d[:, 0]) / math.sqrt(2)
+        return (self._raw(u, v) - self._mean) / self._sd
+
+
+@dataclass(frozen=True)
+class SurfaceQuery:
+    """Result of :meth:`World.surface` for N points."""
+
+    height_mm: npt.NDArray[np.float64]
+    """Top surface height at each point (0 on the bare table), mm, shape (N,)."""
+    sample_index: npt.NDArray[np.int64]
+    """Index into ``scene.samples`` of the topmost sample, or ``TABLE``; shape (N,)."""
+
+
+class World:
+    """Ground-truth queries over a ``Scene``."""
+
+    def __init__(self, scene: Scene) -> None:
+        self.scene = scene
+        self.samples: tuple[Sample, ...] = scene.samples
+        self.materials: list[Material] = [scene.materials[s.material] for s in scene.samples]
+        self._polygons = [Polygon(s.footprint_xy_mm) for s in scene.samples]
+        for polygon in self._polygons:
+            shapely.prepare(polygon)
+        self._relief = [
+            SmoothField(scene.seed * 7919 + s.relief.seed, s.relief.wavelength_mm)
+            if s.relief is not None
+            else None
+            for s in scene.samples
+        ]
+        self._heterogeneity: list[SmoothField | InfillLattice | None] = []
+        for index, (sample, material) in enumerate(zip(scene.samples, self.materials)):
+            if material.stiffness_sd_n_per_mm == 0:
+                self._heterogeneity.append(None)
+            elif material.kind == "printed":
+                self._heterogeneity.append(
+                    InfillLattice(material.infill_spacing_mm, sample.center_xy_mm)
+                )
+            else:
+                seed = scene.seed * 104729 + 31 * index + 1
+                self._heterogeneity.append(
+                    SmoothField(seed, material.heterogeneity_wavelength_mm)
+                )
+
+    def inside(self, index: int, xy: npt.NDArray[np.float64]) -> npt.NDArray[np.bool_]:
+        """Whether points ``xy`` (N, 2) mm lie in sample ``index``'s footprint."""
+        sample = self.samples[index]
+        if sample.radius_mm is not None:
+            d = xy - np.asarray(sample.center_xy_mm)
+            return np.einsum("ij,ij->i", d, d) <= sample.radius_mm**2
+        return shapely.contains_xy(self._polygons[index], xy[:, 0], xy[:, 1])
+
+    def top_height(self, index: int, xy: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+        """Sample ``index``'s top surface at ``xy`` (ignoring its footprint), mm."""
+        sample = self.samples[index]
+        top = np.full(xy.shape[0], sample.top_z_mm)
+        relief = self._relief[index]
+        if relief is not None and sample.relief is not None:
+            top = top + sample.relief.amplitude_mm * relief(xy)
+        return top
+
+    def surface(self, xy: npt.NDArray[np.float64]) -> SurfaceQuery:
+        """Topmost surface and the sample it belongs to at points ``xy`` (N, 2) mm.
+
+        Where two samples' tops are level, the later one in the file wins.
+        """
+        xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+        height = np.zeros(xy.shape[0])
+        which = np.full(xy.shape[0], TABLE, dtype=np.int64)
+        for index in range(len(self.samples)):
+            mask = self.inside(index, xy)
+            if not mask.any():
+                continue
+            top = self.top_height(index, xy[mask])
+            better = top >= height[mask]
+            rows = np.flatnonzero(mask)[better]
+            height[rows] = top[better]
+            which[rows] = index
+        return SurfaceQuery(height_mm=height, sample_index=which)
+
+    def material_at(self, xy: npt.NDArray[np.float64]) -> list[str]:
+        """Name of the material under each point (``table`` where there is none)."""
+        which = self.surface(xy).sample_index
+        return [self.samples[i].material if i != TABLE else "table" for i in which]
+
+    def stiffness_multiplier(
+        self, index: int, x_mm: float, y_mm: float, *, relative_sd: float | None = None
+    ) -> float:
+        """Local stiffness of sample ``index`` relative to its material mean at (x, y).
+
+        ``relative_sd`` is the field's SD as a fraction of the mean (default: the
+        material's table SD / mean).
+        """
+        field = self._heterogeneity[index]
+        if field is None:
+            return 1.0
+        material = self.materials[index]
+        if relative_sd is None:
+            relative_sd = material.stiffness_sd_n_per_mm / material.stiffness_n_per_mm
+        value = float(field(np.array([[x_mm, y_mm]]))[0])
+        return max(0.2, 1.0 + relative_sd * value)
