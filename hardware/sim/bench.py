@@ -320,7 +320,7 @@ class SimBench:
         lo, hi = Z_MIN_MM, min(z_from, patch.top_mm)
         if hi <= lo or patch.static_force(np.array([lo]))[0] < force_n:
             return None
-        for _ in range(50):
+        for _ in range(32):
             mid = 0.5 * (lo + hi)
             if patch.static_force(np.array([mid]))[0] >= force_n:
                 lo = mid

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
+from scipy import fft as sfft
 
 from hardware.sim.materials import Material
 
@@ -103,12 +104,13 @@ def synthesize(
         crackle = sum(w * m.crackle for m, w in sound.mixture)
         excitation += CRACKLE_GAIN * crackle * envelope * rng.standard_normal(n)
 
-    spectrum = np.fft.rfft(excitation)
-    frequencies = np.fft.rfftfreq(n, 1.0 / rate_hz)
+    size = sfft.next_fast_len(n + int(0.05 * rate_hz), real=True)
+    spectrum = sfft.rfft(excitation, size)
+    frequencies = sfft.rfftfreq(size, 1.0 / rate_hz)
     shaped = spectrum * modal_response(frequencies, sound.mixture)
     for channel, distance in enumerate(sound.distances_mm):
         loss = np.exp(-frequencies * distance / FREQUENCY_DISTANCE_HZ_MM)
-        signal = np.fft.irfft(shaped * loss, n) * propagation_gain(distance)
+        signal = sfft.irfft(shaped * loss, size)[:n] * propagation_gain(distance)
         out[:, channel] = signal.astype(np.float32)
     return out
 

@@ -1,0 +1,133 @@
+"""Configuration as frozen dataclasses, loadable from a TOML bench file.
+
+A bench file looks like::
+
+    [bench]
+    kind = "sim"          # or "serial"
+    scene = "concentric"
+    seed = 0
+
+    [probe]
+    force_threshold_n = 1.0
+    feed_mm_s = 1.0
+
+    [console]
+    host = "127.0.0.1"
+    port = 8080
+
+Unknown keys are errors, so a typo never passes silently.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, Union
+
+from hardware.errors import SceneError
+from hardware.interfaces import ProbeSettings
+from hardware.sim.fields import load_toml
+
+
+class ConfigError(ValueError):
+    """A bench file is malformed; the message names the field."""
+
+
+@dataclass(frozen=True)
+class SimBenchConfig:
+    """The simulated bench (the default)."""
+
+    kind: Literal["sim"] = "sim"
+    scene: str = "materials"
+    """Bundled scene name or path to a scene .toml file."""
+    seed: int = 0
+    """Seed of every random process in the simulator; same seed, same bytes."""
+    realtime: bool = False
+    """Run at wall-clock pace (for watching) instead of as fast as possible."""
+
+
+@dataclass(frozen=True)
+class SerialBenchConfig:
+    """The real bench: the Arduino Mega over USB serial, RealSense, USB audio."""
+
+    kind: Literal["serial"] = "serial"
+    port: str = "/dev/ttyACM0"
+    baud: int = 250_000
+    camera_serial: str | None = None
+    audio_device: str | None = None
+
+
+BenchConfig = Union[SimBenchConfig, SerialBenchConfig]
+
+
+@dataclass(frozen=True)
+class ConsoleConfig:
+    """Where the browser console listens."""
+
+    host: str = "127.0.0.1"
+    port: int = 8080
+
+
+@dataclass(frozen=True)
+class Config:
+    """Everything a bench file can set."""
+
+    bench: BenchConfig = field(default_factory=SimBenchConfig)
+    probe: ProbeSettings = field(default_factory=ProbeSettings)
+    console: ConsoleConfig = field(default_factory=ConsoleConfig)
+
+
+def _build(cls: type, table: Any, where: str) -> Any:
+    if not isinstance(table, dict):
+        raise ConfigError(f"{where}: expected a table")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    for key in table:
+        if key not in fields:
+            raise ConfigError(
+                f"{where}.{key}: unknown field; known fields: {', '.join(sorted(fields))}"
+            )
+    values: dict[str, Any] = {}
+    for key, value in table.items():
+        default = getattr(cls(), key)
+        expected = type(default) if default is not None else None
+        if expected is float and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        if expected is not None and not isinstance(value, expected):
+            raise ConfigError(
+                f"{where}.{key}: expected {expected.__name__}, got {value!r}"
+            )
+        values[key] = value
+    return cls(**values)
+
+
+def parse_config(table: dict[str, Any], *, source: str = "bench file") -> Config:
+    """Build a ``Config`` from a parsed TOML table; errors name the field."""
+    known = {"bench", "probe", "console"}
+    for key in table:
+        if key not in known:
+            raise ConfigError(f"{source}: {key}: unknown table; known: {', '.join(sorted(known))}")
+    bench_table = dict(table.get("bench", {}))
+    kind = bench_table.get("kind", "sim")
+    if kind == "sim":
+        bench: BenchConfig = _build(SimBenchConfig, bench_table, f"{source}: bench")
+    elif kind == "serial":
+        bench = _build(SerialBenchConfig, bench_table, f"{source}: bench")
+    else:
+        raise ConfigError(f"{source}: bench.kind: must be 'sim' or 'serial' (got {kind!r})")
+    probe = _build(ProbeSettings, table.get("probe", {}), f"{source}: probe")
+    try:
+        probe.validate(force_limit_n=4.5)
+    except ValueError as error:
+        raise ConfigError(f"{source}: {error}") from None
+    console = _build(ConsoleConfig, table.get("console", {}), f"{source}: console")
+    return Config(bench=bench, probe=probe, console=console)
+
+
+def load_config(path: Path) -> Config:
+    """Read a TOML bench file."""
+    try:
+        table = load_toml(path)
+    except SceneError as error:
+        raise ConfigError(str(error)) from None
+    return parse_config(table, source=path.name)

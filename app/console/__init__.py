@@ -1,0 +1,1 @@
+"""The browser console (viser): scene, panels, roles. It never touches a device."""

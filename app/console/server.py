@@ -1,0 +1,117 @@
+"""The viser server: the scene in the stage frame (this first version: samples,
+stage axes and workspace).
+
+Display units: viser's viewer is metric, so stage-frame millimetres are shown as
+metres (``MM``); the ``/stage`` frame is the stage frame (origin at the homed corner).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+import viser
+
+from app.console.meshes import sample_meshes, workspace_edges
+from hardware.sim.scene import Scene
+
+log = logging.getLogger(__name__)
+MM = 0.001
+"""Metres per millimetre, for viser's viewer."""
+LOOPBACK = {"127.0.0.1", "localhost", "::1"}
+
+
+class ExposedBindWarning(UserWarning):
+    """The console is listening on an interface other people can reach."""
+
+
+@dataclass
+class Console:
+    """A running console and the handles of what it shows."""
+
+    server: viser.ViserServer
+    scene: Scene
+    nodes: dict[str, object] = field(default_factory=dict)
+
+    @property
+    def url(self) -> str:
+        """Address to open in a browser."""
+        host = self.server.get_host()
+        shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
+        return f"http://{shown}:{self.server.get_port()}"
+
+    def stop(self) -> None:
+        """Shut the server down."""
+        self.server.stop()
+
+
+def _refuse_share_url(*_args: object, **_kwargs: object) -> None:
+    log.warning("refused a request for a public share URL (the share tunnel is disabled)")
+
+
+def start_console(scene: Scene, *, host: str = "127.0.0.1", port: int = 8080) -> Console:
+    """Start viser on ``host:port`` and draw the scene. ``port=0`` picks a free one."""
+    if host not in LOOPBACK:
+        import warnings
+
+        warnings.warn(
+            f"the console listens on {host}: anyone who can reach this address can "
+            "connect. Put it behind an authenticating proxy.",
+            ExposedBindWarning,
+            stacklevel=2,
+        )
+    server = viser.ViserServer(host=host, port=port, label="delineate", verbose=False)
+    # viser opens a public tunnel on any client's request; switch that off.
+    server.request_share_url = _refuse_share_url  # type: ignore[method-assign]
+    console = Console(server=server, scene=scene)
+    _draw_scene(console)
+    return console
+
+
+def _draw_scene(console: Console) -> None:
+    server, scene = console.server, console.scene
+    server.scene.set_up_direction("+z")
+    nodes = console.nodes
+    nodes["/stage"] = server.scene.add_frame(
+        "/stage", show_axes=True, axes_length=40.0 * MM, axes_radius=0.8 * MM
+    )
+    root_scale = MM
+    edges = workspace_edges(scene.stage.travel_mm) * root_scale
+    nodes["/stage/workspace"] = server.scene.add_line_segments(
+        "/stage/workspace", points=edges, colors=(120, 160, 220), thickness=1.5, thickness_units="screen"
+    )
+    for sample in sample_meshes(scene):
+        mesh = sample.mesh.copy()
+        mesh.apply_scale(root_scale)
+        name = f"/stage/samples/{sample.name}"
+        nodes[name] = server.scene.add_mesh_simple(
+            name,
+            vertices=np.asarray(mesh.vertices, dtype=np.float32),
+            faces=np.asarray(mesh.faces, dtype=np.uint32),
+            color=sample.color_rgb,
+            flat_shading=False,
+        )
+    for mic in scene.microphones:
+        name = f"/stage/microphones/{mic.name}"
+        nodes[name] = server.scene.add_icosphere(
+            name, radius=3.0 * MM, color=(230, 180, 40),
+            position=tuple(float(v) * root_scale for v in mic.position_mm),
+        )
+        nodes[f"{name}/label"] = server.scene.add_label(f"{name}/label", text=f"mic {mic.name}")
+    cx = scene.stage.travel_mm[0] / 2 * MM
+    cy = scene.stage.travel_mm[1] / 2 * MM
+
+    @server.on_client_connect
+    def _(client: viser.ClientHandle) -> None:
+        client.camera.look_at = (cx, cy, 0.0)
+        client.camera.position = (cx, cy - 0.32, 0.26)
+        client.camera.up_direction = (0.0, 0.0, 1.0)
+
+    with server.gui.add_folder("Scene"):
+        nodes["gui/scene"] = server.gui.add_markdown(
+            f"**{scene.name}**: {scene.description}\n\n"
+            + "\n".join(
+                f"- `{s.name}`: {scene.materials[s.material].label}" for s in scene.samples
+            )
+        )
