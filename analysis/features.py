@@ -48,11 +48,11 @@ class ProbeRecord(Protocol):
     @property
     def y_mm(self) -> float: ...
     @property
-    def time_s(self) -> npt.NDArray[np.float64]: ...
+    def time_s(self) -> npt.NDArray[np.floating]: ...
     @property
-    def tool_z_mm(self) -> npt.NDArray[np.float64]: ...
+    def tool_z_mm(self) -> npt.NDArray[np.floating]: ...
     @property
-    def force_n(self) -> npt.NDArray[np.float64]: ...
+    def force_n(self) -> npt.NDArray[np.floating]: ...
     @property
     def contact_index(self) -> int | None: ...
     @property
@@ -105,9 +105,10 @@ class ForceFeatures:
 def loading_segment(trace: ProbeRecord) -> tuple[np.ndarray, np.ndarray]:
     """Displacement below contact (mm) and force (N) from contact to stop, both (K,)."""
     if trace.contact_index is None:
+        reason = getattr(trace.stop_reason, "value", trace.stop_reason)
         raise FeatureError(
             f"probe at ({trace.x_mm:.2f}, {trace.y_mm:.2f}) mm never made contact "
-            f"(stop reason {getattr(trace.stop_reason, 'value', trace.stop_reason)}); it has no force features"
+            f"(stop reason {reason}); it has no force features"
         )
     start, stop = trace.contact_index, trace.stop_index
     if stop - start < 3:
@@ -121,8 +122,8 @@ def loading_segment(trace: ProbeRecord) -> tuple[np.ndarray, np.ndarray]:
 
 
 def banded_slope(
-    displacement_mm: npt.NDArray[np.float64],
-    force_n: npt.NDArray[np.float64],
+    displacement_mm: npt.NDArray[np.floating],
+    force_n: npt.NDArray[np.floating],
     band: tuple[float, float] = STIFFNESS_BAND,
 ) -> float:
     """Least-squares slope of force on displacement within a force band, N/mm."""
@@ -176,7 +177,7 @@ def mfcc_names(channel: str) -> list[str]:
 
 def mfcc_means(
     signal: npt.NDArray[np.float32], rate_hz: float, *, n_mfcc: int = N_MFCC
-) -> npt.NDArray[np.float64]:
+) -> npt.NDArray[np.floating]:
     """MFCCs averaged over frames, shape (n_mfcc,)."""
     import librosa
 
@@ -194,7 +195,9 @@ def mfcc_means(
     return mfcc.mean(axis=1).astype(np.float64)
 
 
-def audio_features(clip: AudioRecord, window: tuple[float, float] | None = None) -> dict[str, float]:
+def audio_features(
+    clip: AudioRecord, window: tuple[float, float] | None = None
+) -> dict[str, float]:
     """12 MFCCs per microphone over ``window`` (host times, s; default: the whole clip)."""
     samples = clip.samples
     if window is not None:

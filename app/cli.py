@@ -93,8 +93,10 @@ def probe(
     if json_output:
         print(json.dumps(summary))
         return
-    print(f"probe at ({summary['x_mm']:.2f}, {summary['y_mm']:.2f}) mm on {summary['scene']}"
-          + (f" / {sample_name}" if sample_name else ""))
+    print(
+        f"probe at ({summary['x_mm']:.2f}, {summary['y_mm']:.2f}) mm on {summary['scene']}"
+        + (f" / {sample_name}" if sample_name else "")
+    )
     print(f"  stop reason   {summary['stop_reason']}")
     if summary.get("stiffness_n_per_mm") is not None:
         print(f"  stiffness     {summary['stiffness_n_per_mm']:.4f} N/mm")

@@ -23,7 +23,7 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, Union
+from typing import Any, Literal
 
 from hardware.errors import SceneError
 from hardware.interfaces import ProbeSettings
@@ -58,7 +58,7 @@ class SerialBenchConfig:
     audio_device: str | None = None
 
 
-BenchConfig = Union[SimBenchConfig, SerialBenchConfig]
+BenchConfig = SimBenchConfig | SerialBenchConfig
 
 
 @dataclass(frozen=True)
@@ -94,9 +94,7 @@ def _build(cls: type, table: Any, where: str) -> Any:
         if expected is float and isinstance(value, int) and not isinstance(value, bool):
             value = float(value)
         if expected is not None and not isinstance(value, expected):
-            raise ConfigError(
-                f"{where}.{key}: expected {expected.__name__}, got {value!r}"
-            )
+            raise ConfigError(f"{where}.{key}: expected {expected.__name__}, got {value!r}")
         values[key] = value
     return cls(**values)
 

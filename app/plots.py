@@ -38,8 +38,13 @@ def plot_probe(result: ProbeResult, path: Path) -> Path:
             d0 = d[band].mean()
             f0 = f[band].mean()
             line = np.array([d[band].min(), d[band].max()])
-            ax.plot(line, f0 + features.stiffness_n_per_mm * (line - d0), "C3-", lw=2,
-                    label=f"k = {features.stiffness_n_per_mm:.3f} N/mm")
+            ax.plot(
+                line,
+                f0 + features.stiffness_n_per_mm * (line - d0),
+                "C3-",
+                lw=2,
+                label=f"k = {features.stiffness_n_per_mm:.3f} N/mm",
+            )
         title += f", indentation {features.indentation_mm:.3f} mm"
     ax.set_xlabel("displacement below contact (mm)")
     ax.set_ylabel("force (N)")
@@ -52,8 +57,15 @@ def plot_probe(result: ProbeResult, path: Path) -> Path:
     for column, name in enumerate(clip.channel_names):
         ax = axes[1 + column]
         signal = clip.samples[:, column].astype(np.float64)
-        ax.specgram(signal, NFFT=1024, Fs=clip.rate_hz, noverlap=512, cmap="magma",
-                    vmin=-160, xextent=(clip.start_s, clip.start_s + clip.duration_s))
+        ax.specgram(
+            signal,
+            NFFT=1024,
+            Fs=clip.rate_hz,
+            noverlap=512,
+            cmap="magma",
+            vmin=-160,
+            xextent=(clip.start_s, clip.start_s + clip.duration_s),
+        )
         ax.axvline(t0, color="w", lw=0.8, ls="--")
         ax.axvline(t1, color="w", lw=0.8, ls="--")
         ax.set_ylim(0, 12000)

@@ -33,10 +33,11 @@ def sample_meshes(scene: Scene, *, relief_edge_mm: float = 1.5) -> list[SampleMe
         mesh = trimesh.creation.extrude_polygon(polygon, height=sample.height_mm)
         mesh.apply_translation([0.0, 0.0, sample.base_z_mm])
         if sample.relief is not None:
-            vertices, faces = trimesh.remesh.subdivide_to_size(
+            refined = trimesh.remesh.subdivide_to_size(
                 mesh.vertices, mesh.faces, max_edge=relief_edge_mm
             )
-            vertices = np.asarray(vertices, dtype=np.float64).copy()
+            vertices = np.asarray(refined[0], dtype=np.float64).copy()
+            faces = np.asarray(refined[1])
             top = np.isclose(vertices[:, 2], sample.top_z_mm)
             vertices[top, 2] = world.top_height(index, vertices[top, :2])
             mesh = trimesh.Trimesh(vertices=vertices, faces=faces, process=False)
@@ -52,6 +53,18 @@ def workspace_edges(travel_mm: tuple[float, float, float]) -> np.ndarray:
         [[0, 0, 0], [x, 0, 0], [x, y, 0], [0, y, 0], [0, 0, z], [x, 0, z], [x, y, z], [0, y, z]],
         dtype=np.float64,
     )
-    pairs = [(0, 1), (1, 2), (2, 3), (3, 0), (4, 5), (5, 6), (6, 7), (7, 4),
-             (0, 4), (1, 5), (2, 6), (3, 7)]
+    pairs = [
+        (0, 1),
+        (1, 2),
+        (2, 3),
+        (3, 0),
+        (4, 5),
+        (5, 6),
+        (6, 7),
+        (7, 4),
+        (0, 4),
+        (1, 5),
+        (2, 6),
+        (3, 7),
+    ]
     return np.stack([corners[[a, b]] for a, b in pairs])

@@ -79,7 +79,11 @@ def _draw_scene(console: Console) -> None:
     root_scale = MM
     edges = workspace_edges(scene.stage.travel_mm) * root_scale
     nodes["/stage/workspace"] = server.scene.add_line_segments(
-        "/stage/workspace", points=edges, colors=(120, 160, 220), thickness=1.5, thickness_units="screen"
+        "/stage/workspace",
+        points=edges,
+        colors=(120, 160, 220),
+        thickness=1.5,
+        thickness_units="screen",
     )
     for sample in sample_meshes(scene):
         mesh = sample.mesh.copy()
@@ -95,8 +99,10 @@ def _draw_scene(console: Console) -> None:
     for mic in scene.microphones:
         name = f"/stage/microphones/{mic.name}"
         nodes[name] = server.scene.add_icosphere(
-            name, radius=3.0 * MM, color=(230, 180, 40),
-            position=tuple(float(v) * root_scale for v in mic.position_mm),
+            name,
+            radius=3.0 * MM,
+            color=(230, 180, 40),
+            position=np.asarray(mic.position_mm, dtype=np.float64) * root_scale,
         )
         nodes[f"{name}/label"] = server.scene.add_label(f"{name}/label", text=f"mic {mic.name}")
     cx = scene.stage.travel_mm[0] / 2 * MM
@@ -111,7 +117,5 @@ def _draw_scene(console: Console) -> None:
     with server.gui.add_folder("Scene"):
         nodes["gui/scene"] = server.gui.add_markdown(
             f"**{scene.name}**: {scene.description}\n\n"
-            + "\n".join(
-                f"- `{s.name}`: {scene.materials[s.material].label}" for s in scene.samples
-            )
+            + "\n".join(f"- `{s.name}`: {scene.materials[s.material].label}" for s in scene.samples)
         )

@@ -65,7 +65,9 @@ class SimBench:
         self.scene = scene if isinstance(scene, Scene) else load_scene(scene)
         self.truth = World(self.scene)
         self.clock = clock or SimClock(realtime=realtime)
-        self.params = StageParams.from_travel(self.scene.stage.travel_mm, self.scene.stage.safe_z_mm)
+        self.params = StageParams.from_travel(
+            self.scene.stage.travel_mm, self.scene.stage.safe_z_mm
+        )
         self.force_chain = force_chain or ForceChainParams()
         self.force_limit_n = FORCE_LIMIT_N
         self.faults = FaultPlan()
@@ -132,7 +134,9 @@ class SimBench:
             start = self._position.copy()
             target = np.array([0.0, 0.0, self.params.safe_z_mm])
             duration = move_time(start, np.array([0.0, 0.0, self.params.z.travel_mm]), self.params)
-            duration += 2.0 * move_time(np.zeros(3), np.full(3, 2.0), self.params)  # back-off + slow re-approach
+            duration += 2.0 * move_time(
+                np.zeros(3), np.full(3, 2.0), self.params
+            )  # back-off + slow re-approach
             self._pass_time(duration + move_time(np.zeros(3), target, self.params))
             self._position = quantize(target, self.params)
             self._homed = True
@@ -247,7 +251,7 @@ class SimBench:
             relaxation=relaxation,
         )
 
-    def _material_lookup(self, xy: npt.NDArray[np.float64]) -> list[Material | None]:
+    def _material_lookup(self, xy: npt.NDArray[np.floating]) -> list[Material | None]:
         which = self.truth.surface(xy).sample_index
         return [self.truth.materials[i] if i != TABLE else None for i in which]
 
@@ -269,7 +273,9 @@ class SimBench:
             settings.validate(force_limit_n=self.force_limit_n)
             self._abort.clear()
             if settings.start_height_mm is not None:
-                self.move_to(float(self._position[0]), float(self._position[1]), settings.start_height_mm)
+                self.move_to(
+                    float(self._position[0]), float(self._position[1]), settings.start_height_mm
+                )
             trace = self._probe(settings)
             self._probes_done += 1
             return trace
@@ -294,7 +300,9 @@ class SimBench:
         v_seek = settings.seek_feed_mm_s
         lag_s = 1.0 / (2 * math.pi * self.force_chain.cutoff_hz) + 1.0 / SAMPLE_RATE_HZ
         overshoot = v_seek * lag_s + v_seek**2 / (2 * z_axis.accel_mm_s2)
-        z_contact = self._find_height(patch, settings.contact_threshold_n, z0) if sensor_ok else None
+        z_contact = (
+            self._find_height(patch, settings.contact_threshold_n, z0) if sensor_ok else None
+        )
         t_seek_start = self.clock.now()
         if z_contact is None:
             z_bottom = max(Z_MIN_MM, z0 - 1e6)
@@ -336,7 +344,10 @@ class SimBench:
         now = self.clock.now()
         if duration > 0:
             self.audio.add_motion(
-                now, now + duration, v * axis.steps_per_mm, self._motor_distances(np.array([x, y, z_to]))
+                now,
+                now + duration,
+                v * axis.steps_per_mm,
+                self._motor_distances(np.array([x, y, z_to])),
             )
         self._position = quantize(np.array([x, y, z_to]), self.params)
         self._pass_time(duration)
@@ -381,7 +392,12 @@ class SimBench:
         patch._relax_state = relax.copy()
 
     def _measure(
-        self, patch: ContactPatch, motor_z: np.ndarray, sensor_ok: bool, spike_at: int | None, first: int
+        self,
+        patch: ContactPatch,
+        motor_z: np.ndarray,
+        sensor_ok: bool,
+        spike_at: int | None,
+        first: int,
     ) -> tuple[np.ndarray, np.ndarray]:
         true_force = patch.force(motor_z, 1.0 / SAMPLE_RATE_HZ)
         sensed = true_force if sensor_ok else np.zeros_like(true_force)
@@ -444,10 +460,14 @@ class SimBench:
             if over_threshold.size:
                 candidates.append((int(over_threshold[0]), StopReason.THRESHOLD))
             if at_floor.size:
-                floor_reason = StopReason.SOFT_LIMIT if floor_is_soft_limit else StopReason.DEPTH_LIMIT
+                floor_reason = (
+                    StopReason.SOFT_LIMIT if floor_is_soft_limit else StopReason.DEPTH_LIMIT
+                )
                 candidates.append((int(at_floor[0]), floor_reason))
             if candidates:
-                local, reason = min(candidates, key=lambda c: (c[0], c[1] != StopReason.FORCE_LIMIT))
+                local, reason = min(
+                    candidates, key=lambda c: (c[0], c[1] != StopReason.FORCE_LIMIT)
+                )
                 stop_index = first + local
                 self._restore(patch, snapshot)
                 break
@@ -469,7 +489,9 @@ class SimBench:
         motor_decel = z_stop - (v * decel - 0.5 * a * decel**2)
         if reason == StopReason.FORCE_LIMIT:
             motor_decel = motor_decel[:0]
-        dwell_samples = int(settings.dwell_s * SAMPLE_RATE_HZ) if reason != StopReason.FORCE_LIMIT else 20
+        dwell_samples = (
+            int(settings.dwell_s * SAMPLE_RATE_HZ) if reason != StopReason.FORCE_LIMIT else 20
+        )
         z_final = float(motor_decel[-1]) if motor_decel.size else z_stop
         motor_tail = np.concatenate([motor_head, motor_decel, np.full(dwell_samples, z_final)])
         motor_tail = np.round(motor_tail * steps) / steps
@@ -490,11 +512,15 @@ class SimBench:
         if reason == StopReason.DEPTH_LIMIT and contact_index is None:
             reason = StopReason.NO_CONTACT
         if reason == StopReason.FORCE_LIMIT:
-            self._latch("force_limit", f"force limit {self.force_limit_n} N exceeded during a probe")
+            self._latch(
+                "force_limit", f"force limit {self.force_limit_n} N exceeded during a probe"
+            )
 
         duration = n * dt
         motion_end = (stop_index + motor_decel.size) * dt
-        self.audio.add_motion(t0, t0 + motion_end, v * steps, self._motor_distances(np.array([x, y, z_final])))
+        self.audio.add_motion(
+            t0, t0 + motion_end, v * steps, self._motor_distances(np.array([x, y, z_final]))
+        )
         touched = np.flatnonzero(true_force > 1e-4)
         if touched.size:
             mixture = mixture_at((x, y), self._material_lookup)
@@ -524,7 +550,9 @@ class SimBench:
         self.last_outcome = ProbeOutcome(
             true_contact_z_mm=z_contact,
             true_peak_force_n=float(true_force.max()) if true_force.size else 0.0,
-            materials_under_tip=tuple(sorted({m.name for m, _ in mixture_at((x, y), self._material_lookup)})),
+            materials_under_tip=tuple(
+                sorted({m.name for m, _ in mixture_at((x, y), self._material_lookup)})
+            ),
         )
         return ProbeTrace(
             x_mm=x,

@@ -42,7 +42,7 @@ CALIBRATION_BAND = (0.2, 0.8)
 """Fraction of the peak loading force between which stiffness is fitted (features.py)."""
 
 
-def tip_offsets(radius_mm: float = TIP_RADIUS_MM) -> npt.NDArray[np.float64]:
+def tip_offsets(radius_mm: float = TIP_RADIUS_MM) -> npt.NDArray[np.floating]:
     """XY offsets (19, 2) of the tip's sample points: centre plus two hexagonal rings, mm."""
     points = [(0.0, 0.0)]
     for ring, count in ((0.5, 6), (1.0, 12)):
@@ -56,18 +56,18 @@ def tip_offsets(radius_mm: float = TIP_RADIUS_MM) -> npt.NDArray[np.float64]:
 class ContactPatch:
     """What lies under the tip at one (x, y): per point height, law and relaxation group."""
 
-    heights_mm: npt.NDArray[np.float64]
+    heights_mm: npt.NDArray[np.floating]
     """Surface height under each tip point, mm, shape (P,)."""
-    coefficients: npt.NDArray[np.float64]
+    coefficients: npt.NDArray[np.floating]
     """Weighted law coefficient ``w·c`` of each point, N/mm^n, shape (P,)."""
-    exponents: npt.NDArray[np.float64]
+    exponents: npt.NDArray[np.floating]
     groups: npt.NDArray[np.int64]
     """Relaxation group (material) of each point, shape (P,)."""
     relaxation: list[tuple[float, float]]
     """Per group: (g1, tau_s)."""
     bench_stiffness_n_per_mm: float = BENCH_STIFFNESS_N_PER_MM
-    _last_elastic: npt.NDArray[np.float64] = field(init=False, repr=False)
-    _relax_state: npt.NDArray[np.float64] = field(init=False, repr=False)
+    _last_elastic: npt.NDArray[np.floating] = field(init=False, repr=False)
+    _relax_state: npt.NDArray[np.floating] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         self._last_elastic = np.zeros(len(self.relaxation))
@@ -78,19 +78,21 @@ class ContactPatch:
         """Highest surface point under the tip, mm."""
         return float(self.heights_mm.max())
 
-    def _elastic_parts(self, tip_z: npt.NDArray[np.float64]) -> tuple[np.ndarray, np.ndarray]:
+    def _elastic_parts(self, tip_z: npt.NDArray[np.floating]) -> tuple[np.ndarray, np.ndarray]:
         depth = np.maximum(self.heights_mm[None, :] - tip_z[:, None], 0.0)
-        power = np.power(depth, self.exponents[None, :] - 1.0, where=depth > 0, out=np.zeros_like(depth))
+        power = np.power(
+            depth, self.exponents[None, :] - 1.0, where=depth > 0, out=np.zeros_like(depth)
+        )
         per_point = self.coefficients[None, :] * power * depth
         slope = self.coefficients[None, :] * self.exponents[None, :] * power
         return per_point, slope
 
-    def static_force(self, motor_z: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    def static_force(self, motor_z: npt.NDArray[np.floating]) -> npt.NDArray[np.floating]:
         """Instantaneous (unrelaxed) force, N, for motor heights (T,) mm."""
         per_point, _ = self._elastic_parts(self.tip_height(motor_z))
         return per_point.sum(axis=1)
 
-    def tip_height(self, motor_z: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    def tip_height(self, motor_z: npt.NDArray[np.floating]) -> npt.NDArray[np.floating]:
         """True tip height given the motor's, solving the series bench spring, mm."""
         k = self.bench_stiffness_n_per_mm
         tip = motor_z.astype(np.float64).copy()
@@ -106,7 +108,7 @@ class ContactPatch:
         tip[active] = zt
         return tip
 
-    def force(self, motor_z: npt.NDArray[np.float64], dt_s: float) -> npt.NDArray[np.float64]:
+    def force(self, motor_z: npt.NDArray[np.floating], dt_s: float) -> npt.NDArray[np.floating]:
         """True contact force (T,) N along a motor trajectory sampled every ``dt_s``.
 
         Relaxation state carries over between calls, so a trajectory may be fed in chunks.
@@ -240,6 +242,4 @@ def calibrate(
         # Measured stiffness grows roughly like c^(1/n) for a power law.
         coefficient *= ratio**material.contact_exponent
         measured = _phase_measurements(coefficient, material, bench_k, z_steps_per_mm)
-    return Calibration(
-        coefficient, float(measured.std()), material.stiffness_sd_n_per_mm / target
-    )
+    return Calibration(coefficient, float(measured.std()), material.stiffness_sd_n_per_mm / target)

@@ -51,7 +51,7 @@ def propagation_gain(distance_mm: float) -> float:
 
 
 def modal_response(
-    frequencies_hz: npt.NDArray[np.float64], mixture: Sequence[tuple[Material, float]]
+    frequencies_hz: npt.NDArray[np.floating], mixture: Sequence[tuple[Material, float]]
 ) -> npt.NDArray[np.complex128]:
     """Mixed modal transfer function at ``frequencies_hz``."""
     response = np.zeros(frequencies_hz.shape, dtype=np.complex128)
@@ -70,8 +70,8 @@ def synthesize(
     duration_s: float,
     contact_at_s: float | None,
     contact_speed_mm_s: float,
-    force_time_s: npt.NDArray[np.float64],
-    force_n: npt.NDArray[np.float64],
+    force_time_s: npt.NDArray[np.floating],
+    force_n: npt.NDArray[np.floating],
     sound: ContactSound,
     rng: np.random.Generator,
 ) -> npt.NDArray[np.float32]:
@@ -105,12 +105,12 @@ def synthesize(
         excitation += CRACKLE_GAIN * crackle * envelope * rng.standard_normal(n)
 
     size = sfft.next_fast_len(n + int(0.05 * rate_hz), real=True)
-    spectrum = sfft.rfft(excitation, size)
-    frequencies = sfft.rfftfreq(size, 1.0 / rate_hz)
+    spectrum = np.asarray(sfft.rfft(excitation, size))
+    frequencies = np.asarray(sfft.rfftfreq(size, 1.0 / rate_hz))
     shaped = spectrum * modal_response(frequencies, sound.mixture)
     for channel, distance in enumerate(sound.distances_mm):
         loss = np.exp(-frequencies * distance / FREQUENCY_DISTANCE_HZ_MM)
-        signal = sfft.irfft(shaped * loss, size)[:n] * propagation_gain(distance)
+        signal = np.asarray(sfft.irfft(shaped * loss, size))[:n] * propagation_gain(distance)
         out[:, channel] = signal.astype(np.float32)
     return out
 
@@ -130,7 +130,9 @@ def mixture_at(
         for k in range(count):
             a = 2 * math.pi * k / count
             # ring area per point × decay with distance
-            points.append((r * math.cos(a), r * math.sin(a), r / count * math.exp(-r / NEIGHBOUR_DECAY_MM)))
+            points.append(
+                (r * math.cos(a), r * math.sin(a), r / count * math.exp(-r / NEIGHBOUR_DECAY_MM))
+            )
     offsets = np.asarray(points)
     xy = offsets[:, :2] + np.asarray(xy_mm)
     weights = offsets[:, 2].copy()

@@ -16,7 +16,7 @@ from hardware.errors import SceneError
 if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover - exercised only on Python 3.10
-    import tomli as tomllib
+    import tomli as tomllib  # pyright: ignore[reportMissingImports]
 
 
 def load_toml(path: Path) -> dict[str, Any]:
@@ -157,9 +157,7 @@ class Fields:
             if (
                 not isinstance(item, list)
                 or len(item) != dims
-                or not all(
-                    isinstance(v, (int, float)) and not isinstance(v, bool) for v in item
-                )
+                or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in item)
             ):
                 raise self.error(f"{key}[{index}]", f"expected {dims} numbers, got {item!r}")
             out.append(tuple(float(v) for v in item))

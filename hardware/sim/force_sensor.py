@@ -74,7 +74,7 @@ class ForceSensorChain:
         self._b = np.array([k / (1 + k), k / (1 + k)])
         self._a = np.array([1.0, (k - 1) / (1 + k)])
         rest = params.reference_v + params.amplifier_gain * params.null_offset_v
-        self._zi: npt.NDArray[np.float64] | None = None
+        self._zi: npt.NDArray[np.floating] | None = None
         self._drift_v = 0.0
         self._rest_v = rest
 
@@ -82,7 +82,7 @@ class ForceSensorChain:
         """Forget the filter state (the next chunk starts settled at rest)."""
         self._zi = None
 
-    def measure(self, force_n: npt.NDArray[np.float64]) -> npt.NDArray[np.int32]:
+    def measure(self, force_n: npt.NDArray[np.floating]) -> npt.NDArray[np.int32]:
         """ADC counts (N,) for true compressive forces ``force_n`` (N,) sampled at ``rate_hz``."""
         p = self.params
         n = force_n.shape[0]

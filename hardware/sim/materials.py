@@ -72,9 +72,7 @@ def parse_material(name: str, fields: Fields) -> Material:
             "infill_fraction", None if printed else 1.0, minimum=0.01, maximum=1.0
         ),
         line_width_mm=fields.float("line_width_mm", None if printed else 0.45, positive=True),
-        heterogeneity_wavelength_mm=fields.float(
-            "heterogeneity_wavelength_mm", 5.0, positive=True
-        ),
+        heterogeneity_wavelength_mm=fields.float("heterogeneity_wavelength_mm", 5.0, positive=True),
         modes_hz=modes,
         mode_loss_factors=losses,
         mode_gains=gains,

@@ -103,7 +103,9 @@ class SimMicrophones:
             lo = max(first, event.start_index)
             hi = min(last, event.end_index)
             if lo < hi:
-                out[lo - first : hi - first] += event.samples[lo - event.start_index : hi - event.start_index]
+                out[lo - first : hi - first] += event.samples[
+                    lo - event.start_index : hi - event.start_index
+                ]
         times = (first + np.arange(n)) / self._rate
         for segment in motion:
             mask = (times >= segment.start_s) & (times < segment.end_s)

@@ -220,9 +220,7 @@ def _parse_samples(
             cx, cy = fields.floats("center_xy_mm", length=2)
             radius = fields.float("radius_mm", positive=True)
             angles = np.linspace(0.0, 2 * math.pi, 96, endpoint=False)
-            outline = tuple(
-                (cx + radius * math.cos(a), cy + radius * math.sin(a)) for a in angles
-            )
+            outline = tuple((cx + radius * math.cos(a), cy + radius * math.sin(a)) for a in angles)
         elif shape == "box":
             cx, cy = fields.floats("center_xy_mm", length=2)
             sx, sy = fields.floats("size_xy_mm", length=2, positive=True)
@@ -260,12 +258,20 @@ def _parse_samples(
                 )
         xs = [p[0] for p in outline]
         ys = [p[1] for p in outline]
-        if min(xs) < 0 or min(ys) < 0 or max(xs) > stage.travel_mm[0] or max(ys) > stage.travel_mm[1]:
+        if (
+            min(xs) < 0
+            or min(ys) < 0
+            or max(xs) > stage.travel_mm[0]
+            or max(ys) > stage.travel_mm[1]
+        ):
             raise fields.error(
-                "shape", f"sample {name!r} extends outside the stage's XY travel {stage.travel_mm[:2]}"
+                "shape",
+                f"sample {name!r} extends outside the stage's XY travel {stage.travel_mm[:2]}",
             )
         if base + height >= stage.safe_z_mm:
-            raise fields.error("height_mm", f"sample top must stay below the safe height ({stage.safe_z_mm:g} mm)")
+            raise fields.error(
+                "height_mm", f"sample top must stay below the safe height ({stage.safe_z_mm:g} mm)"
+            )
         sample = Sample(
             name=name,
             material=material,

@@ -66,9 +66,7 @@ def move_time(start: np.ndarray, end: np.ndarray, params: StageParams) -> float:
     Axes move together and the slowest one sets the time (a conservative model of
     a coordinated move).
     """
-    return max(
-        axis_move_time(float(e - s), axis) for s, e, axis in zip(start, end, params.axes())
-    )
+    return max(axis_move_time(float(e - s), axis) for s, e, axis in zip(start, end, params.axes()))
 
 
 def quantize(position_mm: np.ndarray, params: StageParams) -> np.ndarray:

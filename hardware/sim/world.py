@@ -39,7 +39,7 @@ class SmoothField:
         self._phase = rng.uniform(0.0, 2 * math.pi, n_waves)
         self._scale = math.sqrt(2.0 / n_waves)
 
-    def __call__(self, xy: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    def __call__(self, xy: npt.NDArray[np.floating]) -> npt.NDArray[np.floating]:
         """Field values at points ``xy`` (N, 2) mm; shape (N,)."""
         return self._scale * np.cos(xy @ self._k.T + self._phase).sum(axis=1)
 
@@ -60,14 +60,14 @@ class InfillLattice:
         self._mean = float(raw.mean())
         self._sd = float(raw.std())
 
-    def _raw(self, u: npt.NDArray[np.float64], v: npt.NDArray[np.float64]) -> np.ndarray:
+    def _raw(self, u: npt.NDArray[np.floating], v: npt.NDArray[np.floating]) -> np.ndarray:
         s = self.spacing_mm
         du = np.abs(np.mod(u / s + 0.5, 1.0) - 0.5) * s
         dv = np.abs(np.mod(v / s + 0.5, 1.0) - 0.5) * s
         two_sigma2 = 2 * _LATTICE_WALL_SIGMA_MM**2
         return np.maximum(np.exp(-(du**2) / two_sigma2), np.exp(-(dv**2) / two_sigma2))
 
-    def __call__(self, xy: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    def __call__(self, xy: npt.NDArray[np.floating]) -> npt.NDArray[np.floating]:
         """Normalised wall proximity at ``xy`` (N, 2) mm; shape (N,)."""
         d = xy - self.origin
         u = (d[:, 0] + d[:, 1]) / math.sqrt(2)
@@ -79,7 +79,7 @@ class InfillLattice:
 class SurfaceQuery:
     """Result of :meth:`World.surface` for N points."""
 
-    height_mm: npt.NDArray[np.float64]
+    height_mm: npt.NDArray[np.floating]
     """Top surface height at each point (0 on the bare table), mm, shape (N,)."""
     sample_index: npt.NDArray[np.int64]
     """Index into ``scene.samples`` of the topmost sample, or ``TABLE``; shape (N,)."""
@@ -111,11 +111,9 @@ class World:
                 )
             else:
                 seed = scene.seed * 104729 + 31 * index + 1
-                self._heterogeneity.append(
-                    SmoothField(seed, material.heterogeneity_wavelength_mm)
-                )
+                self._heterogeneity.append(SmoothField(seed, material.heterogeneity_wavelength_mm))
 
-    def inside(self, index: int, xy: npt.NDArray[np.float64]) -> npt.NDArray[np.bool_]:
+    def inside(self, index: int, xy: npt.NDArray[np.floating]) -> npt.NDArray[np.bool_]:
         """Whether points ``xy`` (N, 2) mm lie in sample ``index``'s footprint."""
         sample = self.samples[index]
         if sample.radius_mm is not None:
@@ -123,7 +121,7 @@ class World:
             return np.einsum("ij,ij->i", d, d) <= sample.radius_mm**2
         return shapely.contains_xy(self._polygons[index], xy[:, 0], xy[:, 1])
 
-    def top_height(self, index: int, xy: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    def top_height(self, index: int, xy: npt.NDArray[np.floating]) -> npt.NDArray[np.floating]:
         """Sample ``index``'s top surface at ``xy`` (ignoring its footprint), mm."""
         sample = self.samples[index]
         top = np.full(xy.shape[0], sample.top_z_mm)
@@ -132,7 +130,7 @@ class World:
             top = top + sample.relief.amplitude_mm * relief(xy)
         return top
 
-    def surface(self, xy: npt.NDArray[np.float64]) -> SurfaceQuery:
+    def surface(self, xy: npt.NDArray[np.floating]) -> SurfaceQuery:
         """Topmost surface and the sample it belongs to at points ``xy`` (N, 2) mm.
 
         Where two samples' tops are level, the later one in the file wins.
@@ -151,7 +149,7 @@ class World:
             which[rows] = index
         return SurfaceQuery(height_mm=height, sample_index=which)
 
-    def material_at(self, xy: npt.NDArray[np.float64]) -> list[str]:
+    def material_at(self, xy: npt.NDArray[np.floating]) -> list[str]:
         """Name of the material under each point (``table`` where there is none)."""
         which = self.surface(xy).sample_index
         return [self.samples[i].material if i != TABLE else "table" for i in which]
