@@ -427,7 +427,8 @@ class SimBench:
         t0 = self.clock.now()
         self._sensor.reset_filter()
         ramp = v / a
-        spike_index = int((z_start - z_contact) / v * SAMPLE_RATE_HZ) + 40 if spike else None
+        # An electrical spike while approaching, before contact.
+        spike_index = 2 * _TARE_SAMPLES if spike else None
 
         def planned(index: np.ndarray) -> np.ndarray:
             t = index * dt
@@ -507,6 +508,15 @@ class SimBench:
         n = tool_z.size
         time_s = t0 + np.arange(n) * dt
 
+        tripped = np.flatnonzero(force >= self.force_limit_n)
+        if tripped.size and reason != StopReason.FORCE_LIMIT:
+            # The limit is checked on every sample, also while decelerating and dwelling.
+            reason = StopReason.FORCE_LIMIT
+            keep = int(tripped[0]) + 20
+            tool_z, true_force, adc, force = (a[:keep] for a in (tool_z, true_force, adc, force))
+            n = tool_z.size
+            time_s = time_s[:n]
+            stop_index = min(stop_index, int(tripped[0]))
         contact = np.flatnonzero(force[: stop_index + 1] >= settings.contact_threshold_n)
         contact_index = int(contact[0]) if contact.size else None
         if reason == StopReason.DEPTH_LIMIT and contact_index is None:

@@ -21,7 +21,8 @@ from hardware.sim.contact_audio import propagation_gain
 BLOCK = 4096
 NOISE_FLOOR_RMS = 3.0e-4
 """About -70 dBFS: a preamp at moderate gain with the bench powered."""
-MOTOR_TONE_RMS = 6.0e-4
+MOTOR_TONE_RMS = 2.5e-3
+"""Stepper whine picked up through the frame, at the reference distance."""
 
 
 @dataclass(frozen=True)

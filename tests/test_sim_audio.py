@@ -1,0 +1,105 @@
+"""The simulated contact microphones: distances, contact speed, junctions, ring buffer."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from analysis.features import audio_features, audio_window, mfcc_names
+from hardware.interfaces import ProbeSettings
+from hardware.sim.bench import SimBench
+from hardware.sim.contact_audio import propagation_gain
+from hardware.sim.microphones import NOISE_FLOOR_RMS
+from tests.conftest import probe_at
+
+
+def _contact_energy(bench: SimBench, trace) -> np.ndarray:
+    """Energy per channel in the contact window above the noise floor."""
+    t0, t1 = audio_window(trace)
+    clip = bench.audio.clip(t0, t1)
+    power = np.mean(clip.samples.astype(np.float64) ** 2, axis=0)
+    return power - NOISE_FLOOR_RMS**2
+
+
+def test_the_two_microphones_differ_as_their_distances_say(materials_bench):
+    bench = materials_bench
+    mics = [np.array(m.position_mm) for m in bench.scene.microphones]
+    for name in ("pla15", "pla5"):
+        x, y = bench.scene.sample(name).center_xy_mm
+        trace = probe_at(bench, x, y)
+        top = bench.truth.surface(np.array([[x, y]])).height_mm[0]
+        distances = [float(np.linalg.norm(np.array([x, y, top]) - m)) for m in mics]
+        energy = _contact_energy(bench, trace)
+        closer = int(np.argmin(distances))
+        assert energy[closer] > energy[1 - closer]
+        expected = propagation_gain(distances[0]) / propagation_gain(distances[1])
+        measured = np.sqrt(energy[0] / energy[1])
+        # level follows 1/(1 + d/d0); high frequencies fade a little more with distance
+        assert measured == pytest.approx(expected, rel=0.2)
+
+
+def test_slow_contact_is_weaker_than_fast_contact(materials_bench):
+    bench = materials_bench
+    x, y = bench.scene.sample("pla5").center_xy_mm
+    slow = _contact_energy(bench, probe_at(bench, x, y, ProbeSettings(feed_mm_s=0.5)))
+    fast = _contact_energy(bench, probe_at(bench, x + 1, y, ProbeSettings(feed_mm_s=4.0)))
+    assert fast.sum() > 3 * slow.sum()
+
+
+def _mfcc(bench: SimBench, x: float, y: float) -> np.ndarray:
+    trace = probe_at(bench, x, y)
+    window = audio_window(trace)
+    clip = bench.audio.clip(window[0] - 0.05, window[1] + 0.05)
+    features = audio_features(clip, window)
+    names = mfcc_names("left") + mfcc_names("right")
+    return np.array([features[n] for n in names])
+
+
+def test_a_probe_near_a_tpu_pla_junction_sounds_between_the_two(concentric_bench):
+    bench = concentric_bench
+    cx, cy = bench.scene.sample("top").center_xy_mm
+    r_tpu = bench.scene.sample("top").radius_mm
+    assert r_tpu is not None
+    tpu = np.mean([_mfcc(bench, cx + dx, cy + dy) for dx, dy in ((0, 0), (-3, 2), (2, -3))], axis=0)
+    pla = np.mean(
+        [_mfcc(bench, cx + r_tpu + 7, cy), _mfcc(bench, cx, cy - r_tpu - 7), _mfcc(bench, cx - r_tpu - 7, cy)],
+        axis=0,
+    )
+    near = _mfcc(bench, cx + r_tpu - 1.0, cy)  # 1 mm inside the TPU edge
+    axis = pla - tpu
+    t = float(np.dot(near - tpu, axis) / np.dot(axis, axis))
+    assert 0.1 < t < 0.9, t
+    assert np.linalg.norm(near - tpu) < np.linalg.norm(pla - tpu)
+    assert np.linalg.norm(near - pla) < np.linalg.norm(pla - tpu)
+
+
+def test_audio_features_have_12_mfccs_per_microphone(materials_bench):
+    bench = materials_bench
+    x, y = bench.scene.sample("tpu").center_xy_mm
+    trace = probe_at(bench, x, y)
+    window = audio_window(trace)
+    features = audio_features(bench.audio.clip(*window), window)
+    assert sorted(features) == sorted(mfcc_names("left") + mfcc_names("right"))
+    assert all(np.isfinite(v) for v in features.values())
+
+
+def test_motor_noise_is_heard_while_moving_and_not_at_rest(materials_bench):
+    bench = materials_bench
+    t0 = bench.clock.now()
+    bench.move_to(150.0, 150.0, 40.0)
+    t1 = bench.clock.now()
+    bench.clock.advance(1.0)
+    moving = bench.audio.clip(t0, t1).samples.std()
+    resting = bench.audio.clip(t1 + 0.1, t1 + 0.9).samples.std()
+    assert moving > 1.5 * resting
+    assert resting == pytest.approx(NOISE_FLOOR_RMS, rel=0.1)
+
+
+def test_audio_older_than_the_ring_buffer_is_refused(materials_bench):
+    bench = materials_bench
+    bench.audio.buffer_s = 5.0
+    bench.move_to(150.0, 150.0, 40.0)
+    bench.clock.advance(10.0)
+    bench.move_to(140.0, 150.0, 40.0)
+    with pytest.raises(ValueError, match="ring buffer"):
+        bench.audio.clip(0.0, 1.0)
