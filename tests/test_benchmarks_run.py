@@ -1,0 +1,23 @@
+"""The benchmark scripts run and print one JSON line with their figures."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+BENCHMARKS = Path(__file__).resolve().parent / "benchmarks"
+
+
+def test_bench_sim_prints_one_json_line():
+    out = subprocess.run(
+        [sys.executable, str(BENCHMARKS / "bench_sim.py"), "--quick"],
+        capture_output=True, text=True, check=True, timeout=300,
+        cwd=BENCHMARKS.parents[1],
+    ).stdout.strip().splitlines()
+    assert len(out) == 1
+    figures = json.loads(out[0])
+    assert figures["probes"] == 100
+    assert figures["probes_per_s"] > 0 and figures["realtime_factor"] > 0
+    assert set(figures["probes_per_s_by_material"]) == {"pla15", "pla5", "tpu", "porcine"}

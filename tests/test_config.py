@@ -1,0 +1,60 @@
+"""Bench files: frozen dataclasses from TOML, with errors that name the field."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+
+from app.config import Config, ConfigError, SerialBenchConfig, SimBenchConfig, load_config
+
+
+def write(tmp_path, text: str):
+    path = tmp_path / "bench.toml"
+    path.write_text(text)
+    return path
+
+
+def test_defaults_are_the_simulated_bench_on_loopback():
+    config = Config()
+    assert isinstance(config.bench, SimBenchConfig)
+    assert config.console.host == "127.0.0.1"
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        config.console.port = 1  # type: ignore[misc]
+
+
+def test_a_full_file_loads(tmp_path):
+    config = load_config(write(tmp_path, """
+[bench]
+kind = "serial"
+port = "/dev/ttyACM1"
+baud = 250000
+
+[probe]
+force_threshold_n = 2
+feed_mm_s = 0.5
+
+[console]
+port = 9000
+"""))
+    assert config.bench == SerialBenchConfig(port="/dev/ttyACM1")
+    assert config.probe.force_threshold_n == 2.0 and config.probe.feed_mm_s == 0.5
+    assert config.console.port == 9000
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("[bench]\nkind = \"usb\"\n", "bench.kind: must be 'sim' or 'serial'"),
+        ("[bench]\nscene = 3\n", "bench.scene: expected str"),
+        ("[bench]\nsede = 3\n", "bench.sede: unknown field"),
+        ("[probe]\nfeed_mm_s = \"fast\"\n", "probe.feed_mm_s: expected float"),
+        ("[probe]\nforce_threshold_n = 7.0\n", "force_threshold_n must be below the force limit"),
+        ("[cameras]\n", "cameras: unknown table"),
+        ("[bench\n", "not valid TOML"),
+    ],
+)
+def test_errors_name_the_field(tmp_path, text, message):
+    with pytest.raises(ConfigError, match="bench.toml") as info:
+        load_config(write(tmp_path, text))
+    assert message in str(info.value)
