@@ -18,7 +18,9 @@ def raster_points(center_xy: tuple[float, float], n: int = 10, step_mm: float = 
     return np.stack([gx.ravel(), gy.ravel()], axis=1) + np.asarray(center_xy)
 
 
-def probe_at(bench: SimBench, x: float, y: float, settings: ProbeSettings | None = None) -> ProbeTrace:
+def probe_at(
+    bench: SimBench, x: float, y: float, settings: ProbeSettings | None = None
+) -> ProbeTrace:
     """Probe at (x, y) from a little above the local surface, then retract."""
     top = float(bench.truth.surface(np.array([[x, y]])).height_mm[0])
     bench.move_to(x, y, min(top + 3.0, bench.params.safe_z_mm))

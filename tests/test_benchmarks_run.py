@@ -11,11 +11,18 @@ BENCHMARKS = Path(__file__).resolve().parent / "benchmarks"
 
 
 def test_bench_sim_prints_one_json_line():
-    out = subprocess.run(
-        [sys.executable, str(BENCHMARKS / "bench_sim.py"), "--quick"],
-        capture_output=True, text=True, check=True, timeout=300,
-        cwd=BENCHMARKS.parents[1],
-    ).stdout.strip().splitlines()
+    out = (
+        subprocess.run(
+            [sys.executable, str(BENCHMARKS / "bench_sim.py"), "--quick"],
+            capture_output=True,
+            text=True,
+            check=True,
+            timeout=300,
+            cwd=BENCHMARKS.parents[1],
+        )
+        .stdout.strip()
+        .splitlines()
+    )
     assert len(out) == 1
     figures = json.loads(out[0])
     assert figures["probes"] == 100

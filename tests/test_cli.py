@@ -47,7 +47,9 @@ def test_probe_json_gives_the_figures_and_a_plot(tmp_path):
 
 
 def test_probe_at_coordinates():
-    result = json.loads(run("probe", "--scene", "materials", "--x", "145", "--y", "145", "--json").stdout)
+    result = json.loads(
+        run("probe", "--scene", "materials", "--x", "145", "--y", "145", "--json").stdout
+    )
     assert result["sample"] is None
     assert result["x_mm"] == 145.0 and abs(result["stiffness_n_per_mm"] / 0.3286 - 1) < 0.25
 
@@ -71,7 +73,9 @@ def test_bad_input_gets_a_clear_error(args, message):
 
 def test_bench_file_sets_scene_and_probe_settings(tmp_path):
     bench = tmp_path / "bench.toml"
-    bench.write_text('[bench]\nkind = "sim"\nscene = "concentric"\n\n[probe]\nforce_threshold_n = 0.5\n')
+    bench.write_text(
+        '[bench]\nkind = "sim"\nscene = "concentric"\n\n[probe]\nforce_threshold_n = 0.5\n'
+    )
     result = json.loads(run("probe", "--bench-file", str(bench), "--json").stdout)
     assert result["scene"] == "concentric"
     assert result["peak_force_n"] < 0.8

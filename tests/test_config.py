@@ -24,7 +24,10 @@ def test_defaults_are_the_simulated_bench_on_loopback():
 
 
 def test_a_full_file_loads(tmp_path):
-    config = load_config(write(tmp_path, """
+    config = load_config(
+        write(
+            tmp_path,
+            """
 [bench]
 kind = "serial"
 port = "/dev/ttyACM1"
@@ -36,7 +39,9 @@ feed_mm_s = 0.5
 
 [console]
 port = 9000
-"""))
+""",
+        )
+    )
     assert config.bench == SerialBenchConfig(port="/dev/ttyACM1")
     assert config.probe.force_threshold_n == 2.0 and config.probe.feed_mm_s == 0.5
     assert config.console.port == 9000
@@ -45,16 +50,16 @@ port = 9000
 @pytest.mark.parametrize(
     ("text", "message"),
     [
-        ("[bench]\nkind = \"usb\"\n", "bench.kind: must be 'sim' or 'serial'"),
+        ('[bench]\nkind = "usb"\n', "bench.kind: must be 'sim' or 'serial'"),
         ("[bench]\nscene = 3\n", "bench.scene: expected str"),
         ("[bench]\nsede = 3\n", "bench.sede: unknown field"),
-        ("[probe]\nfeed_mm_s = \"fast\"\n", "probe.feed_mm_s: expected float"),
+        ('[probe]\nfeed_mm_s = "fast"\n', "probe.feed_mm_s: expected float"),
         ("[probe]\nforce_threshold_n = 7.0\n", "force_threshold_n must be below the force limit"),
         ("[cameras]\n", "cameras: unknown table"),
         ("[bench\n", "not valid TOML"),
     ],
 )
 def test_errors_name_the_field(tmp_path, text, message):
-    with pytest.raises(ConfigError, match="bench.toml") as info:
+    with pytest.raises(ConfigError, match=r"bench\.toml") as info:
         load_config(write(tmp_path, text))
     assert message in str(info.value)

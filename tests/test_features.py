@@ -27,9 +27,16 @@ def synthetic_trace(stiffness: float, *, noise: float = 0.0, contact_at: int = 2
     contact = int(np.argmax(force >= 0.05))
     stop = int(np.argmax(force >= 1.0)) if force.max() >= 1.0 else n - 1
     return ProbeTrace(
-        x_mm=1.0, y_mm=2.0, time_s=t, tool_z_mm=z, force_n=force,
-        adc_counts=np.zeros(n, dtype=np.int32), contact_index=contact if contact_at else None,
-        stop_index=stop, stop_reason=StopReason.THRESHOLD, settings=ProbeSettings(),
+        x_mm=1.0,
+        y_mm=2.0,
+        time_s=t,
+        tool_z_mm=z,
+        force_n=force,
+        adc_counts=np.zeros(n, dtype=np.int32),
+        contact_index=contact if contact_at else None,
+        stop_index=stop,
+        stop_reason=StopReason.THRESHOLD,
+        settings=ProbeSettings(),
     )
 
 

@@ -40,7 +40,9 @@ def test_materials_scene_has_the_four_paper_samples_large_enough_for_a_raster():
         assert sample.material == name
         # the tip (1 mm radius) of every raster point lands fully on the sample
         points = raster_points(sample.center_xy_mm)
-        pad = np.concatenate([points + d for d in ([0, 0], [1.5, 0], [-1.5, 0], [0, 1.5], [0, -1.5])])
+        pad = np.concatenate(
+            [points + d for d in ([0, 0], [1.5, 0], [-1.5, 0], [0, 1.5], [0, -1.5])]
+        )
         materials = set(world.material_at(pad))
         assert materials == {name}
 
@@ -97,7 +99,11 @@ CASES = [
     (["samples", 2, "on"], "nowhere", "samples[2].on: no earlier sample named 'nowhere'"),
     (["samples", 0, "shape"], "sphere", "samples[0].shape: must be one of"),
     (["samples", 0, "center_xy_mm"], [1.0], "samples[0].center_xy_mm: expected 2 numbers"),
-    (["samples", 0, "center_xy_mm"], [190.0, 100.0], "samples[0].shape: sample 'base' extends outside"),
+    (
+        ["samples", 0, "center_xy_mm"],
+        [190.0, 100.0],
+        "samples[0].shape: sample 'base' extends outside",
+    ),
     (["samples", 0, "height_mm"], "tall", "samples[0].height_mm: expected a number"),
     (["microphones", 1, "position_mm"], [1, 2], "microphones[1].position_mm: expected 3 numbers"),
     (["camera", "look_at_mm"], [100.0, 20.0, 340.0], "camera.look_at_mm: must differ"),
@@ -118,7 +124,9 @@ def test_schema_error_names_the_field(path, value, message):
 def test_self_intersecting_polygon_is_refused():
     table = load_toml(SCENES_DIR / "porcine.toml")
     table["samples"][2]["vertices_xy_mm"] = [[60, 60], [120, 120], [120, 60], [60, 120]]
-    with pytest.raises(SceneError, match=r"samples\[2\]\.vertices_xy_mm: polygon is self-intersecting"):
+    with pytest.raises(
+        SceneError, match=r"samples\[2\]\.vertices_xy_mm: polygon is self-intersecting"
+    ):
         parse_scene(table)
 
 
@@ -139,7 +147,7 @@ def test_one_microphone_is_refused():
 def test_invalid_toml_names_the_file(tmp_path):
     bad = tmp_path / "broken.toml"
     bad.write_text("name = \n")
-    with pytest.raises(SceneError, match="broken.toml: not valid TOML"):
+    with pytest.raises(SceneError, match=r"broken\.toml: not valid TOML"):
         load_scene(bad)
 
 
@@ -185,5 +193,7 @@ mode_gains = [1.0, 0.5]
 """
     path = tmp_path / "gel.toml"
     path.write_text(text)
-    with pytest.raises(SceneError, match=r"gel\.toml: materials\.gel\.mode_loss_factors: expected 2 numbers"):
+    with pytest.raises(
+        SceneError, match=r"gel\.toml: materials\.gel\.mode_loss_factors: expected 2 numbers"
+    ):
         load_scene(path)

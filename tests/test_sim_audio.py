@@ -62,7 +62,11 @@ def test_a_probe_near_a_tpu_pla_junction_sounds_between_the_two(concentric_bench
     assert r_tpu is not None
     tpu = np.mean([_mfcc(bench, cx + dx, cy + dy) for dx, dy in ((0, 0), (-3, 2), (2, -3))], axis=0)
     pla = np.mean(
-        [_mfcc(bench, cx + r_tpu + 7, cy), _mfcc(bench, cx, cy - r_tpu - 7), _mfcc(bench, cx - r_tpu - 7, cy)],
+        [
+            _mfcc(bench, cx + r_tpu + 7, cy),
+            _mfcc(bench, cx, cy - r_tpu - 7),
+            _mfcc(bench, cx - r_tpu - 7, cy),
+        ],
         axis=0,
     )
     near = _mfcc(bench, cx + r_tpu - 1.0, cy)  # 1 mm inside the TPU edge

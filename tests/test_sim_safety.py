@@ -31,8 +31,12 @@ def test_moves_before_homing_are_refused():
 
 @pytest.mark.parametrize(
     ("target", "axis"),
-    [((-1.0, 10.0, 30.0), "X"), ((10.0, 250.0, 30.0), "Y"), ((10.0, 10.0, 90.0), "Z"),
-     ((float("nan"), 10.0, 30.0), "X")],
+    [
+        ((-1.0, 10.0, 30.0), "X"),
+        ((10.0, 250.0, 30.0), "Y"),
+        ((10.0, 10.0, 90.0), "Z"),
+        ((float("nan"), 10.0, 30.0), "X"),
+    ],
 )
 def test_out_of_workspace_targets_are_refused_and_nothing_moves(materials_bench, target, axis):
     bench = materials_bench
@@ -138,12 +142,27 @@ def test_ground_truth_never_leaks_into_a_probe_record(materials_bench):
     material_names = set(bench.scene.materials) | {s.name for s in bench.scene.samples}
     fields = {f.name for f in dataclasses.fields(ProbeTrace)}
     assert fields == {
-        "x_mm", "y_mm", "time_s", "tool_z_mm", "force_n", "adc_counts",
-        "contact_index", "stop_index", "stop_reason", "settings", "meta",
+        "x_mm",
+        "y_mm",
+        "time_s",
+        "tool_z_mm",
+        "force_n",
+        "adc_counts",
+        "contact_index",
+        "stop_index",
+        "stop_reason",
+        "settings",
+        "meta",
     }
     for value in trace.meta.values():
         assert str(value) not in material_names
-    assert set(trace.meta) <= {"newtons_per_count", "tare_counts", "sample_rate_hz", "z_steps_per_mm", "bench"}
+    assert set(trace.meta) <= {
+        "newtons_per_count",
+        "tare_counts",
+        "sample_rate_hz",
+        "z_steps_per_mm",
+        "bench",
+    }
 
 
 def test_stop_during_a_realtime_probe_ends_it_as_aborted():
