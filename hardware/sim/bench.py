@@ -513,7 +513,8 @@ class SimBench:
             # The limit is checked on every sample, also while decelerating and dwelling.
             reason = StopReason.FORCE_LIMIT
             keep = int(tripped[0]) + 20
-            tool_z, true_force, adc, force = (a[:keep] for a in (tool_z, true_force, adc, force))
+            tool_z, true_force = tool_z[:keep], true_force[:keep]
+            adc, force = adc[:keep], force[:keep]
             n = tool_z.size
             time_s = time_s[:n]
             stop_index = min(stop_index, int(tripped[0]))
