@@ -72,6 +72,7 @@ def start_console(scene: Scene, *, host: str = "127.0.0.1", port: int = 8080) ->
 def _draw_scene(console: Console) -> None:
     server, scene = console.server, console.scene
     server.scene.set_up_direction("+z")
+    server.gui.configure_theme(show_share_button=False)
     nodes = console.nodes
     nodes["/stage"] = server.scene.add_frame(
         "/stage", show_axes=True, axes_length=40.0 * MM, axes_radius=0.8 * MM
@@ -107,12 +108,18 @@ def _draw_scene(console: Console) -> None:
         nodes[f"{name}/label"] = server.scene.add_label(f"{name}/label", text=f"mic {mic.name}")
     cx = scene.stage.travel_mm[0] / 2 * MM
     cy = scene.stage.travel_mm[1] / 2 * MM
-
-    @server.on_client_connect
-    def _(client: viser.ClientHandle) -> None:
-        client.camera.look_at = (cx, cy, 0.0)
-        client.camera.position = (cx, cy - 0.32, 0.26)
-        client.camera.up_direction = (0.0, 0.0, 1.0)
+    server.initial_camera.look_at = (cx, cy, 0.0)
+    server.initial_camera.position = (cx, cy - 0.30, 0.25)
+    server.initial_camera.up = (0.0, 0.0, 1.0)
+    server.initial_camera.near = 0.005
+    nodes["/stage/table"] = server.scene.add_grid(
+        "/stage/table",
+        width=scene.stage.travel_mm[0] * MM,
+        height=scene.stage.travel_mm[1] * MM,
+        cell_size=10.0 * MM,
+        section_size=50.0 * MM,
+        position=(cx, cy, 0.0),
+    )
 
     with server.gui.add_folder("Scene"):
         nodes["gui/scene"] = server.gui.add_markdown(

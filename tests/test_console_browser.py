@@ -1,0 +1,67 @@
+"""The console as a person sees it: headless Chromium renders the scene."""
+
+from __future__ import annotations
+
+import io
+import shutil
+import time
+
+import numpy as np
+import pytest
+
+from app.console.server import start_console
+from hardware.sim.scene import load_scene
+
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--enable-unsafe-swiftshader",
+    "--use-angle=swiftshader",
+]
+
+
+@pytest.fixture
+def page():
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        page = browser.new_page(viewport={"width": 1000, "height": 700})
+        yield page
+        browser.close()
+
+
+def _screenshot(page) -> np.ndarray:
+    import matplotlib.image
+
+    return matplotlib.image.imread(io.BytesIO(page.screenshot()), format="png")[..., :3]
+
+
+def test_the_browser_shows_the_samples_in_their_colours(page):
+    console = start_console(load_scene("concentric"), port=0)
+    try:
+        page.goto(console.url)
+        page.wait_for_selector("text=concentric", timeout=30_000)
+        image = None
+        for _ in range(30):
+            time.sleep(0.5)
+            image = _screenshot(page)
+            h, w, _ = image.shape
+            centre = image[h // 3 : 2 * h // 3, w // 3 : 2 * w // 3]
+            green = (centre[..., 1] > 0.45) & (centre[..., 0] < 0.45) & (centre[..., 2] < 0.5)
+            dark = centre.max(axis=-1) < 0.2
+            if green.sum() > 200 and dark.sum() > 200:
+                break
+        assert image is not None
+        # the green PLA 5 % ring and the black TPU top are on screen
+        assert green.sum() > 200, "no green PLA 5 % sample visible"
+        assert dark.sum() > 200, "no black TPU sample visible"
+        assert page.locator("text=TPU 5 % infill").count() >= 1
+    finally:
+        console.stop()
