@@ -1,0 +1,149 @@
+#include "protocol.h"
+
+#include <string.h>
+
+namespace proto {
+
+const char* error_text(uint8_t code) {
+  switch (code) {
+    case E_CHECKSUM: return "checksum";
+    case E_SYNTAX: return "syntax";
+    case E_BAD_VALUE: return "bad_value";
+    case E_SOFT_LIMIT: return "soft_limit";
+    case E_ALARM: return "alarm";
+    case E_BUSY: return "busy";
+    case E_NOT_HOMED: return "not_homed";
+    case E_OVERFLOW: return "overflow";
+    case E_UNKNOWN_SETTING: return "unknown_setting";
+    case E_ESTOP_ACTIVE: return "estop_active";
+    case E_HOMING_FAILED: return "homing_failed";
+    default: return "error";
+  }
+}
+
+uint8_t checksum(const char* s, size_t n) {
+  uint8_t x = 0;
+  for (size_t i = 0; i < n; ++i) x ^= (uint8_t)s[i];
+  return x;
+}
+
+bool is_realtime(uint8_t byte) {
+  return byte == RT_STATUS || byte == RT_HOLD || byte == RT_RESUME || byte == RT_ESTOP;
+}
+
+LineReader::Event LineReader::feed(uint8_t byte) {
+  if (is_realtime(byte)) {
+    realtime_ = byte;
+    return REALTIME;
+  }
+  if (byte == '\r') return NONE;
+  if (byte == '\n') {
+    buf_[len_] = 0;
+    bool was_overflowed = overflowed_;
+    len_ = 0;
+    overflowed_ = false;
+    return was_overflowed ? OVERFLOW : LINE;
+  }
+  if (len_ >= LINE_MAX) {
+    overflowed_ = true;
+    return NONE;
+  }
+  buf_[len_++] = (char)byte;
+  return NONE;
+}
+
+static int hex_value(char c) {
+  if (c >= '0' && c <= '9') return c - '0';
+  if (c >= 'A' && c <= 'F') return c - 'A' + 10;
+  return -1;
+}
+
+static bool parse_seq(const char* s, const char* end, int32_t* seq) {
+  if (s >= end || *s != 'N') return false;
+  ++s;
+  if (s >= end) return false;
+  int32_t v = 0;
+  const char* start = s;
+  while (s < end && *s >= '0' && *s <= '9') {
+    v = v * 10 + (*s - '0');
+    if (v > 65535) return false;
+    ++s;
+  }
+  if (s == start || s >= end || *s != ' ') return false;
+  *seq = v;
+  return true;
+}
+
+uint8_t parse_line(const char* line, Command* cmd) {
+  memset(cmd, 0, sizeof(*cmd));
+  cmd->seq = -1;
+  size_t n = strlen(line);
+  const char* star = strrchr(line, '*');
+  // The sequence number is echoed even when the checksum is bad, if it parses.
+  int32_t seq = -1;
+  if (parse_seq(line, line + (star ? (size_t)(star - line) : n), &seq)) cmd->seq = seq;
+  if (star == nullptr || (size_t)(star - line) + 3 != n) return E_CHECKSUM;
+  int hi = hex_value(star[1]), lo = hex_value(star[2]);
+  if (hi < 0 || lo < 0) return E_CHECKSUM;
+  if (checksum(line, (size_t)(star - line)) != (uint8_t)(hi * 16 + lo)) return E_CHECKSUM;
+  if (cmd->seq < 0) return E_SYNTAX;
+
+  const char* p = strchr(line, ' ') + 1;  // after "N<seq> "
+  const char* end = star;
+  // command name
+  uint8_t k = 0;
+  while (p < end && *p != ' ') {
+    if ((size_t)k + 1 >= sizeof(cmd->name)) return E_SYNTAX;
+    char c = *p++;
+    if (!((c >= 'A' && c <= 'Z') || c == '_')) return E_SYNTAX;
+    cmd->name[k++] = c;
+  }
+  if (k == 0) return E_SYNTAX;
+  while (p < end) {
+    if (*p != ' ') return E_SYNTAX;
+    ++p;
+    if (p >= end || *p == ' ') return E_SYNTAX;
+    if (cmd->argc >= MAX_ARGS) return E_SYNTAX;
+    uint8_t m = 0;
+    while (p < end && *p != ' ') {
+      if ((size_t)m + 1 >= sizeof(cmd->args[0])) return E_SYNTAX;
+      char c = *p++;
+      if (c < 0x21 || c > 0x7e) return E_SYNTAX;
+      cmd->args[cmd->argc][m++] = c;
+    }
+    cmd->argc++;
+  }
+  return E_NONE;
+}
+
+bool parse_number(const char* text, float* out) {
+  const char* s = text;
+  bool negative = false;
+  if (*s == '-') {
+    negative = true;
+    ++s;
+  }
+  if (*s == 0) return false;
+  float value = 0.0f;
+  bool digits = false;
+  while (*s >= '0' && *s <= '9') {
+    value = value * 10.0f + (float)(*s - '0');
+    digits = true;
+    ++s;
+  }
+  if (*s == '.') {
+    ++s;
+    float scale = 0.1f;
+    while (*s >= '0' && *s <= '9') {
+      value += scale * (float)(*s - '0');
+      scale *= 0.1f;
+      digits = true;
+      ++s;
+    }
+  }
+  if (*s != 0 || !digits) return false;
+  *out = negative ? -value : value;
+  return true;
+}
+
+}  // namespace proto

@@ -1,0 +1,71 @@
+// Line protocol: checksum, framing, tokenising and number parsing (pure; host-testable).
+#pragma once
+#include <stddef.h>
+#include <stdint.h>
+
+#include "config.h"
+
+namespace proto {
+
+enum Realtime : uint8_t {
+  RT_STATUS = '?',
+  RT_HOLD = '!',
+  RT_RESUME = '~',
+  RT_ESTOP = 0x18,
+};
+
+enum Error : uint8_t {
+  E_NONE = 0,
+  E_CHECKSUM = 1,
+  E_SYNTAX = 2,
+  E_BAD_VALUE = 3,
+  E_SOFT_LIMIT = 4,
+  E_ALARM = 5,
+  E_BUSY = 6,
+  E_NOT_HOMED = 7,
+  E_OVERFLOW = 8,
+  E_UNKNOWN_SETTING = 9,
+  E_ESTOP_ACTIVE = 10,
+  E_HOMING_FAILED = 11,
+};
+
+const char* error_text(uint8_t code);
+
+// XOR of all bytes of s[0..n).
+uint8_t checksum(const char* s, size_t n);
+
+bool is_realtime(uint8_t byte);
+
+// Assembles lines from received bytes; realtime bytes are reported separately.
+class LineReader {
+ public:
+  enum Event : uint8_t { NONE, LINE, REALTIME, OVERFLOW };
+  // Feed one byte. LINE: line() holds the NUL-terminated line (without CR/LF).
+  Event feed(uint8_t byte);
+  const char* line() const { return buf_; }
+  uint8_t realtime() const { return realtime_; }
+
+ private:
+  char buf_[LINE_MAX + 1] = {0};
+  uint8_t len_ = 0;
+  bool overflowed_ = false;
+  uint8_t realtime_ = 0;
+};
+
+#define MAX_ARGS 6
+
+struct Command {
+  int32_t seq;          // -1 when it could not be parsed
+  char name[12];
+  uint8_t argc;
+  char args[MAX_ARGS][16];
+};
+
+// Parse "N<seq> NAME args...*HH". Returns E_NONE or the error to report;
+// cmd->seq is set whenever the sequence number parsed.
+uint8_t parse_line(const char* line, Command* cmd);
+
+// Strict decimal number ("-12.5", "3", "1e-3" not allowed). Returns false if malformed.
+bool parse_number(const char* text, float* out);
+
+}  // namespace proto

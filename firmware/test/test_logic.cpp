@@ -1,0 +1,205 @@
+// Host unit tests of the firmware logic (parser, planner, safety, settings).
+// Built with g++ by `make host-test`; prints "N passed, N failed".
+#include <math.h>
+#include <stdio.h>
+#include <string.h>
+
+#include "planner.h"
+#include "protocol.h"
+#include "safety.h"
+#include "settings.h"
+
+static int passed = 0, failed = 0;
+#define CHECK(cond)                                                      \
+  do {                                                                   \
+    if (cond) {                                                          \
+      ++passed;                                                          \
+    } else {                                                             \
+      ++failed;                                                          \
+      printf("FAIL %s:%d: %s\n", __FILE__, __LINE__, #cond);             \
+    }                                                                    \
+  } while (0)
+
+static void framed(const char* body, char* out) {
+  sprintf(out, "%s*%02X", body, proto::checksum(body, strlen(body)));
+}
+
+static void test_checksum_and_parse() {
+  char line[128];
+  framed("N1 VER", line);
+  CHECK(strcmp(line, "N1 VER*1E") == 0);  // the PROTOCOL.md transcript
+  proto::Command c;
+  CHECK(proto::parse_line(line, &c) == proto::E_NONE);
+  CHECK(c.seq == 1 && strcmp(c.name, "VER") == 0 && c.argc == 0);
+
+  framed("N42 MOVE 10 20.5 -3", line);
+  CHECK(proto::parse_line(line, &c) == proto::E_NONE);
+  CHECK(c.seq == 42 && c.argc == 3 && strcmp(c.args[1], "20.5") == 0);
+
+  CHECK(proto::parse_line("N2 MOVE 10 10 50*00", &c) == proto::E_CHECKSUM);
+  CHECK(c.seq == 2);  // echoed even though the checksum is wrong
+  CHECK(proto::parse_line("N2 MOVE 10 10 50", &c) == proto::E_CHECKSUM);
+  CHECK(proto::parse_line("garbage", &c) == proto::E_CHECKSUM && c.seq == -1);
+  // a corrupted byte flips the checksum
+  framed("N5 MOVE 20 30 60", line);
+  line[8] = '9';
+  CHECK(proto::parse_line(line, &c) == proto::E_CHECKSUM);
+  framed("N8 jump", line);
+  CHECK(proto::parse_line(line, &c) == proto::E_SYNTAX);
+  framed("N8  HOME", line);
+  CHECK(proto::parse_line(line, &c) == proto::E_SYNTAX);
+  framed("N70000 HOME", line);
+  CHECK(proto::parse_line(line, &c) == proto::E_SYNTAX);
+  framed("N3 MOVE 1 2 3 4 5 6 7", line);
+  CHECK(proto::parse_line(line, &c) == proto::E_SYNTAX);
+}
+
+static void test_numbers() {
+  float v;
+  CHECK(proto::parse_number("12.5", &v) && fabsf(v - 12.5f) < 1e-6f);
+  CHECK(proto::parse_number("-0.25", &v) && fabsf(v + 0.25f) < 1e-6f);
+  CHECK(proto::parse_number("7", &v) && v == 7.0f);
+  CHECK(!proto::parse_number("1e3", &v));
+  CHECK(!proto::parse_number("", &v));
+  CHECK(!proto::parse_number("-", &v));
+  CHECK(!proto::parse_number("1.2.3", &v));
+  CHECK(!proto::parse_number("nan", &v));
+}
+
+static void test_line_reader() {
+  proto::LineReader r;
+  const char* text = "N1 V?ER*1E\r\n";
+  int lines = 0, realtime = 0;
+  for (const char* p = text; *p; ++p) {
+    proto::LineReader::Event e = r.feed((uint8_t)*p);
+    if (e == proto::LineReader::LINE) {
+      ++lines;
+      CHECK(strcmp(r.line(), "N1 VER*1E") == 0);  // '?' taken out, CR dropped
+    }
+    if (e == proto::LineReader::REALTIME) {
+      ++realtime;
+      CHECK(r.realtime() == '?');
+    }
+  }
+  CHECK(lines == 1 && realtime == 1);
+  CHECK(r.feed(0x18) == proto::LineReader::REALTIME);
+  for (int i = 0; i < LINE_MAX + 10; ++i) r.feed('A');
+  CHECK(r.feed('\n') == proto::LineReader::OVERFLOW);
+  r.feed('B');
+  CHECK(r.feed('\n') == proto::LineReader::LINE && strcmp(r.line(), "B") == 0);
+}
+
+// Run a profile to completion, counting steps like the step ISR does.
+static uint32_t simulate(planner::Profile* p, uint32_t tick_hz, uint32_t step_hz, uint32_t* ticks,
+                         uint32_t* peak) {
+  uint32_t done = 0, acc = 0;
+  uint32_t rate = planner::rate_q16(p->v, step_hz);
+  *ticks = 0;
+  *peak = 0;
+  while (done < p->total && *ticks < 10000000) {
+    for (uint32_t k = 0; k < step_hz / tick_hz && done < p->total; ++k) {
+      acc += rate;
+      if (acc >= 65536) {
+        acc -= 65536;
+        ++done;
+      }
+    }
+    uint32_t v = planner::update(p, done, tick_hz);
+    if (v > *peak) *peak = v;
+    rate = planner::rate_q16(v, step_hz);
+    ++*ticks;
+  }
+  return done;
+}
+
+static void test_planner() {
+  planner::Profile p;
+  uint32_t ticks, peak;
+  // 100 mm on X at 25 mm/s, 200 mm/s^2, 320 steps/mm.
+  planner::start(&p, 32000, 8000, 64000, 1000);
+  CHECK(simulate(&p, 1000, 20000, &ticks, &peak) == 32000);
+  CHECK(peak == 8000);
+  // trapezoid time: d/v + v/a = 4 s + 0.125 s
+  CHECK(ticks > 4000 && ticks < 4300);
+  CHECK(p.v <= 2 * p.v_start);  // decelerated to about the start/stop rate at the end
+
+  // A short move never reaches cruise (triangle).
+  planner::start(&p, 800, 8000, 64000, 1000);
+  CHECK(simulate(&p, 1000, 20000, &ticks, &peak) == 800);
+  CHECK(peak < 8000);
+
+  // Feed hold decelerates to zero and waits.
+  planner::start(&p, 1000000, 8000, 64000, 1000);
+  for (int i = 0; i < 200; ++i) planner::update(&p, 100, 1000);
+  CHECK(p.v == 8000);
+  p.hold = true;
+  int n = 0;
+  while (planner::update(&p, 200, 1000) > 0 && n < 1000) ++n;
+  CHECK(p.v == 0 && n < 200);
+  p.hold = false;
+  CHECK(planner::update(&p, 200, 1000) > 0);
+
+  CHECK(planner::rate_q16(20000, 20000) == 65536);
+  CHECK(planner::rate_q16(10000, 20000) == 32768);
+  uint32_t delta[3] = {3200, 100, 0}, limit[3] = {8000, 8000, 4000};
+  CHECK(planner::limit_dominant(delta, limit, 3, 3200) == 8000);
+  uint32_t delta2[3] = {3200, 3200, 3200};
+  CHECK(planner::limit_dominant(delta2, limit, 3, 3200) == 4000);  // Z is the slowest
+}
+
+static void test_safety() {
+  safety::State s;
+  CHECK(safety::motion_error(&s, true) == proto::E_NOT_HOMED);
+  safety::homed_ok(&s);
+  CHECK(safety::motion_error(&s, true) == proto::E_NONE);
+  CHECK(safety::latch(&s, safety::A_FORCE_LIMIT));
+  CHECK(s.homed);  // force limit keeps the position
+  CHECK(safety::motion_error(&s, true) == proto::E_ALARM);
+  CHECK(!safety::latch(&s, safety::A_HEARTBEAT));  // the first alarm stays reported
+  CHECK(s.alarm == safety::A_FORCE_LIMIT);
+  CHECK(safety::unlock(&s, false) == proto::E_NONE && s.alarm == safety::A_NONE);
+  CHECK(safety::latch(&s, safety::A_ESTOP_PIN) && !s.homed);
+  CHECK(safety::unlock(&s, true) == proto::E_ESTOP_ACTIVE && s.alarm == safety::A_ESTOP_PIN);
+  CHECK(safety::unlock(&s, false) == proto::E_NONE);
+  CHECK(safety::motion_error(&s, true) == proto::E_NOT_HOMED);
+  CHECK(safety::heartbeat_expired(1000, 400, 500));
+  CHECK(!safety::heartbeat_expired(1000, 600, 500));
+  CHECK(!safety::heartbeat_expired(5, 0xFFFFFFF0u, 500));  // wraps
+  CHECK(strcmp(safety::alarm_text(safety::A_WATCHDOG), "watchdog") == 0);
+}
+
+static void test_settings() {
+  settings::Settings s;
+  settings::defaults(&s);
+  CHECK(s.v[settings::STEPS_X] == 320.0f && s.v[settings::STEPS_Z] == 400.0f);
+  CHECK(settings::find("force_limit") == settings::FORCE_LIMIT);
+  CHECK(settings::find("nope") == -1);
+  CHECK(!settings::set(&s, settings::FORCE_LIMIT, 50.0f));
+  CHECK(settings::set(&s, settings::FORCE_LIMIT, 3.0f) && s.v[settings::FORCE_LIMIT] == 3.0f);
+  settings::Stored stored;
+  settings::encode(&s, &stored);
+  settings::Settings back;
+  settings::defaults(&back);
+  CHECK(settings::decode(&stored, &back) && back.v[settings::FORCE_LIMIT] == 3.0f);
+  ((uint8_t*)&stored.s)[5] ^= 0x40;  // one flipped bit in EEPROM
+  CHECK(!settings::decode(&stored, &back));
+  memset(&stored, 0xFF, sizeof(stored));  // blank EEPROM
+  CHECK(!settings::decode(&stored, &back));
+  for (uint8_t i = 0; i < settings::COUNT; ++i) {
+    const settings::Info& info = settings::info(i);
+    CHECK(info.fallback >= info.min && info.fallback <= info.max);
+  }
+  // newtons per count matches the sensor chain: 5 V / 1024 / (0.036 V/N * 20)
+  CHECK(fabsf(s.v[settings::FORCE_N_PER_COUNT] - 5.0f / 1024.0f / 0.72f) < 1e-5f);
+}
+
+int main() {
+  test_checksum_and_parse();
+  test_numbers();
+  test_line_reader();
+  test_planner();
+  test_safety();
+  test_settings();
+  printf("%d passed, %d failed\n", passed, failed);
+  return failed ? 1 : 0;
+}

@@ -1,0 +1,1 @@
+"""The real bench: the Arduino Mega 2560 firmware's protocol and the pyserial driver."""

@@ -1,0 +1,548 @@
+"""The real bench over USB serial: the Arduino Mega 2560 running ``firmware/``.
+
+``SerialBench`` implements ``hardware.interfaces.Motion`` like the simulated bench, so
+the worker cannot tell them apart. One reader thread parses every line the firmware
+sends; commands go out one at a time with a sequence number and checksum and are
+resent when the firmware reports a checksum error; a heartbeat (``?``) runs while a
+motion command is in flight; ``estop()`` writes the realtime byte at once, without
+waiting behind a command.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from hardware.arduino import protocol as wire
+from hardware.errors import (
+    AlarmError,
+    BenchError,
+    DeviceDisconnectedError,
+    DeviceMissingError,
+    NotHomedError,
+    OutOfWorkspaceError,
+    ProtocolError,
+)
+from hardware.interfaces import AlarmState, ProbeSettings, ProbeTrace, StagePosition, StopReason
+
+log = logging.getLogger(__name__)
+
+HEARTBEAT_PERIOD_S = 0.1
+SOFT_MARGIN_MM = 0.5
+_REASONS = {
+    "threshold": StopReason.THRESHOLD,
+    "depth_limit": StopReason.DEPTH_LIMIT,
+    "soft_limit": StopReason.SOFT_LIMIT,
+    "force_limit": StopReason.FORCE_LIMIT,
+    "aborted": StopReason.ABORTED,
+}
+
+
+@dataclass
+class _Pending:
+    seq: int
+    done: threading.Event = field(default_factory=threading.Event)
+    reply: wire.Ok | wire.Error | None = None
+    collected: list[wire.Message] = field(default_factory=list)
+    samples: list[tuple[float, wire.Sample]] = field(default_factory=list)
+    disconnected: bool = False
+
+
+@dataclass(frozen=True)
+class _ProbeRun:
+    samples: list[tuple[float, wire.Sample]]
+    end: wire.ProbeEnd
+
+
+def list_serial_ports() -> list[dict[str, str]]:
+    """Serial ports on this machine: ``device``, ``description``, ``hwid``."""
+    from serial.tools import list_ports
+
+    return [
+        {"device": p.device, "description": p.description or "", "hwid": p.hwid or ""}
+        for p in sorted(list_ports.comports(), key=lambda p: p.device)
+    ]
+
+
+class SerialBench:
+    """The bench firmware behind a serial port (implements ``Motion``)."""
+
+    def __init__(
+        self,
+        port: str,
+        *,
+        baud: int = wire.BAUD,
+        connect_timeout_s: float = 8.0,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.port = port
+        self.baud = baud
+        self.connect_timeout_s = connect_timeout_s
+        self.clock = clock
+        self.malformed_lines = 0
+        self.firmware_version = ""
+        self.settings: dict[str, float] = {}
+        self._serial = None
+        self._reader: threading.Thread | None = None
+        self._write_lock = threading.Lock()
+        self._command_lock = threading.Lock()
+        self._pending: _Pending | None = None
+        self._seq = 0
+        self._status: wire.Status | None = None
+        self._status_event = threading.Event()
+        self._alarm: AlarmState | None = None
+        self._connected = False
+        self._closing = False
+        self._heartbeat_stop = threading.Event()
+        self._connect()
+
+    # -- connection ----------------------------------------------------------------------
+
+    def _connect(self) -> None:
+        import serial
+
+        try:
+            self._serial = serial.Serial(self.port, self.baud, timeout=0.05, write_timeout=2.0)
+        except (serial.SerialException, OSError) as error:
+            raise DeviceMissingError(
+                f"cannot open the bench on {self.port}: {error}. Check the USB cable; "
+                "`delineate devices` lists the serial ports"
+            ) from None
+        self._connected = True
+        self._closing = False
+        self._reader = threading.Thread(target=self._read_loop, name="bench-serial", daemon=True)
+        self._reader.start()
+        self._handshake()
+        self._load_settings()
+        self._refresh_status()
+
+    def _handshake(self) -> None:
+        # The Mega resets when the port opens and its banner may be lost: ask until it answers.
+        deadline = time.monotonic() + self.connect_timeout_s
+        last: Exception | None = None
+        while time.monotonic() < deadline:
+            try:
+                messages = self._command("VER", timeout_s=0.6, retries=1)
+            except (TimeoutError, ProtocolError) as error:
+                last = error
+                continue
+            versions = [m for m in messages if isinstance(m, wire.Version)]
+            if not versions:
+                raise ProtocolError("the bench answered VER without a version line")
+            if versions[0].protocol != wire.PROTOCOL_VERSION:
+                raise ProtocolError(
+                    f"bench firmware speaks protocol {versions[0].protocol}, this host "
+                    f"speaks {wire.PROTOCOL_VERSION}: flash the firmware of this version "
+                    "(make -C firmware upload PORT=...)"
+                )
+            self.firmware_version = versions[0].firmware
+            return
+        self.close()
+        raise DeviceMissingError(
+            f"no bench firmware answered on {self.port} within {self.connect_timeout_s:g} s "
+            f"({last}); is it flashed (make -C firmware upload) and is the baud {self.baud}?"
+        )
+
+    def _load_settings(self) -> None:
+        messages = self._command("SETTINGS", timeout_s=2.0)
+        self.settings = {m.name: m.value for m in messages if isinstance(m, wire.Setting)}
+        missing = {"steps_z", "force_n_per_count", "travel_z", "home_pulloff"} - set(self.settings)
+        if missing:
+            raise ProtocolError(f"bench settings lack {', '.join(sorted(missing))}")
+
+    def reconnect(self) -> None:
+        """Close and reopen the port (after it went away); the bench keeps its alarm state."""
+        self.close()
+        self._connect()
+
+    def close(self) -> None:
+        """Stop the reader thread and close the port."""
+        self._closing = True
+        self._heartbeat_stop.set()
+        serial_port = self._serial
+        if serial_port is not None:
+            try:
+                serial_port.close()
+            except OSError:
+                pass
+        if self._reader is not None and self._reader is not threading.current_thread():
+            self._reader.join(timeout=1.0)
+        self._connected = False
+
+    def __enter__(self) -> SerialBench:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- reading ---------------------------------------------------------------------------
+
+    def _read_loop(self) -> None:
+        import serial
+
+        buffer = b""
+        port = self._serial
+        assert port is not None
+        while not self._closing:
+            try:
+                chunk = port.read(port.in_waiting or 1)
+            except (serial.SerialException, OSError, TypeError, AttributeError):
+                if not self._closing:
+                    log.error("bench serial port %s went away", self.port)
+                self._lost()
+                return
+            if not chunk:
+                continue
+            buffer += chunk
+            while b"\n" in buffer:
+                raw, buffer = buffer.split(b"\n", 1)
+                self._dispatch(raw.decode("ascii", errors="replace"), self.clock())
+
+    def _lost(self) -> None:
+        self._connected = False
+        pending = self._pending
+        if pending is not None:
+            pending.disconnected = True
+            pending.done.set()
+        self._status_event.set()
+
+    def _dispatch(self, line: str, received_s: float) -> None:
+        if not line.strip():
+            return
+        try:
+            message = wire.parse_line(line)
+        except ProtocolError as error:
+            self.malformed_lines += 1
+            log.warning("%s", error)
+            return
+        pending = self._pending
+        if isinstance(message, wire.Sample):
+            if pending is not None:
+                pending.samples.append((received_s, message))
+            return
+        if isinstance(message, wire.Status):
+            self._status = message
+            if message.alarm == 0:
+                self._alarm = None
+            elif self._alarm is None:
+                name = wire.ALARMS.get(message.alarm, str(message.alarm))
+                self._alarm = AlarmState(name, f"bench alarm {name}", received_s)
+            self._status_event.set()
+            return
+        if isinstance(message, wire.Alarm):
+            name = wire.ALARMS.get(message.code, message.text)
+            self._alarm = AlarmState(name, f"bench alarm {name}", received_s)
+            log.warning("bench alarm %s", name)
+            return
+        if isinstance(message, wire.Info):
+            log.info("bench: %s", message.text)
+            return
+        if isinstance(message, (wire.Ok, wire.Error)):
+            if pending is None:
+                log.warning("reply %r with no command waiting", line)
+                return
+            if message.seq is not None and message.seq != pending.seq:
+                log.warning("reply %r to another command (waiting for N%d)", line, pending.seq)
+                return
+            pending.reply = message
+            pending.done.set()
+            return
+        if pending is not None:
+            pending.collected.append(message)
+
+    # -- writing ---------------------------------------------------------------------------
+
+    def _write(self, data: bytes) -> None:
+        import serial
+
+        if not self._connected or self._serial is None:
+            raise DeviceDisconnectedError(
+                f"the bench on {self.port} is disconnected; reconnect() after checking the cable"
+            )
+        with self._write_lock:
+            try:
+                self._serial.write(data)
+                self._serial.flush()
+            except (serial.SerialException, OSError) as error:
+                self._lost()
+                raise DeviceDisconnectedError(f"writing to {self.port} failed: {error}") from None
+
+    def _heartbeat(self) -> None:
+        while not self._heartbeat_stop.wait(HEARTBEAT_PERIOD_S):
+            try:
+                self._write(wire.STATUS)
+            except DeviceDisconnectedError:
+                return
+
+    def _command(
+        self,
+        name: str,
+        *args: float | str,
+        timeout_s: float,
+        motion: bool = False,
+        retries: int = 3,
+        samples: list[tuple[float, wire.Sample]] | None = None,
+        sink: list[wire.Message] | None = None,
+    ) -> list[wire.Message]:
+        """Send one command and wait for its ``ok``; returns the lines it produced."""
+        with self._command_lock:
+            heartbeat: threading.Thread | None = None
+            try:
+                for attempt in range(retries):
+                    self._seq = (self._seq + 1) % 65536
+                    pending = _Pending(self._seq)
+                    self._pending = pending
+                    if motion and heartbeat is None:
+                        self._heartbeat_stop.clear()
+                        heartbeat = threading.Thread(target=self._heartbeat, daemon=True)
+                        heartbeat.start()
+                    self._write(wire.frame(pending.seq, name, *args))
+                    if not pending.done.wait(timeout_s):
+                        raise TimeoutError(
+                            f"the bench did not answer {name} within {timeout_s:.1f} s"
+                        )
+                    if pending.disconnected:
+                        raise DeviceDisconnectedError(
+                            f"the bench on {self.port} went away during {name}; recorded "
+                            "data is kept. Reconnect, unlock and home before going on"
+                        )
+                    if samples is not None:
+                        samples.extend(pending.samples)
+                    if sink is not None:
+                        sink.extend(pending.collected)
+                    reply = pending.reply
+                    if isinstance(reply, wire.Error) and reply.code == 1 and attempt + 1 < retries:
+                        log.warning("checksum error on %s, resending", name)
+                        continue
+                    if isinstance(reply, wire.Error):
+                        raise self._error(name, reply, pending.collected)
+                    return pending.collected
+                raise ProtocolError(f"{name} was refused {retries} times")
+            finally:
+                self._pending = None
+                if heartbeat is not None:
+                    self._heartbeat_stop.set()
+                    heartbeat.join(timeout=1.0)
+
+    def _error(self, name: str, reply: wire.Error, collected: list[wire.Message]) -> Exception:
+        text = wire.ERRORS.get(reply.code, reply.text)
+        if reply.code == 4:
+            return OutOfWorkspaceError(
+                f"{name}: target outside the bench's soft limits; nothing was moved"
+            )
+        if reply.code in (5, 10):
+            self._refresh_status()
+            code = self._alarm.code if self._alarm else text
+            hint = (
+                "release the E-stop, then unlock()" if reply.code == 10 else "unlock() and home()"
+            )
+            return AlarmError(f"{name}: the bench is in alarm '{code}'; {hint}", code=code)
+        if reply.code == 7:
+            return NotHomedError(f"{name}: the stage is not homed: run home() first")
+        if reply.code == 11:
+            return BenchError("homing failed: a limit switch was not found within the travel")
+        if reply.code == 6:
+            return BenchError(f"{name}: the bench is busy with another motion command")
+        return ProtocolError(f"{name} refused by the bench: error {reply.code} ({text})")
+
+    # -- state -----------------------------------------------------------------------------
+
+    def _refresh_status(self, timeout_s: float = 1.5) -> wire.Status:
+        self._status_event.clear()
+        self._write(wire.STATUS)
+        if not self._status_event.wait(timeout_s) or self._status is None:
+            if not self._connected:
+                raise DeviceDisconnectedError(f"the bench on {self.port} is disconnected")
+            raise TimeoutError(f"no status report from the bench within {timeout_s} s")
+        return self._status
+
+    def position(self) -> StagePosition:
+        """Current tool position, stage frame, mm (from a fresh status report)."""
+        x, y, z = self._refresh_status().position_mm
+        return StagePosition(x, y, z)
+
+    def alarm(self) -> AlarmState | None:
+        """The latched alarm, or ``None``."""
+        self._refresh_status()
+        return self._alarm
+
+    @property
+    def homed(self) -> bool:
+        """Whether the firmware reports the stage homed."""
+        return self._refresh_status().homed
+
+    @property
+    def safe_z_mm(self) -> float:
+        """Travel height: the top of Z less the homing pull-off, mm."""
+        return self.settings["travel_z"] - self.settings["home_pulloff"]
+
+    @property
+    def connected(self) -> bool:
+        """Whether the port is open and the reader alive."""
+        return self._connected
+
+    # -- motion ----------------------------------------------------------------------------
+
+    def home(self) -> None:
+        """Home Z, X, Y on their switches (clears an alarm on success)."""
+        self._command("HOME", timeout_s=240.0, motion=True)
+        self._alarm = None
+
+    def _move_timeout(self, target: tuple[float, float, float], feed: float | None = None) -> float:
+        here = self._status.position_mm if self._status else (0.0, 0.0, 0.0)
+        worst = 0.0
+        for axis, (a, b) in enumerate(zip(here, target)):
+            rate = self.settings.get(f"rate_{'xyz'[axis]}", 5.0)
+            if feed:
+                rate = min(rate, feed)
+            worst = max(worst, abs(b - a) / rate)
+        return worst * 1.5 + 3.0
+
+    def move_to(self, x_mm: float, y_mm: float, z_mm: float | None = None) -> StagePosition:
+        """Absolute move, mm; ``OutOfWorkspaceError`` (nothing moved) outside the soft limits."""
+        for name, value in (("X", x_mm), ("Y", y_mm), ("Z", z_mm)):
+            if value is not None and not math.isfinite(value):
+                raise OutOfWorkspaceError(f"target {name}={value} mm is not a finite number")
+        here = self.position()
+        z = here.z_mm if z_mm is None else z_mm
+        self._command(
+            "MOVE", x_mm, y_mm, z, timeout_s=self._move_timeout((x_mm, y_mm, z)), motion=True
+        )
+        return self.position()
+
+    def retract(self, z_mm: float | None = None) -> StagePosition:
+        """Lift the tool to ``z_mm`` (default: the safe height)."""
+        here = self.position()
+        target = self.safe_z_mm if z_mm is None else z_mm
+        timeout = self._move_timeout((here.x_mm, here.y_mm, target))
+        self._command("RETRACT", target, timeout_s=timeout, motion=True)
+        return self.position()
+
+    def stop(self) -> None:
+        """Feed hold: a probe ends ``aborted``; a move decelerates and holds (``resume()``)."""
+        self._write(wire.FEED_HOLD)
+
+    def resume(self) -> None:
+        """Continue a held move."""
+        self._write(wire.RESUME)
+
+    def estop(self) -> None:
+        """Stop stepping at once and latch ``host_estop``; bypasses any command in flight."""
+        self._write(wire.ESTOP)
+
+    def unlock(self) -> None:
+        """Clear the latched alarm (refused while the E-stop input is active)."""
+        self._command("UNLOCK", timeout_s=2.0)
+        self._alarm = None
+
+    # -- probing ---------------------------------------------------------------------------
+
+    def _run_probe(self, feed: float, threshold: float, depth: float, dwell: float) -> _ProbeRun:
+        samples: list[tuple[float, wire.Sample]] = []
+        messages: list[wire.Message] = []
+        timeout = depth / feed + dwell + 5.0
+        try:
+            self._command(
+                "PROBE",
+                feed,
+                threshold,
+                depth,
+                dwell,
+                timeout_s=timeout,
+                motion=True,
+                samples=samples,
+                sink=messages,
+            )
+        except AlarmError:
+            # A probe that tripped the force limit (or was aborted) still reports its samples.
+            if not any(isinstance(m, wire.ProbeEnd) for m in messages):
+                raise
+        ends = [m for m in messages if isinstance(m, wire.ProbeEnd)]
+        if not ends:
+            raise ProtocolError("the bench ended PROBE without a [PRB ...] line")
+        return _ProbeRun(samples, ends[0])
+
+    def probe(self, settings: ProbeSettings | None = None) -> ProbeTrace:
+        """Guarded probe at the current (x, y): seek, back off, recorded descent (as the sim)."""
+        settings = settings or ProbeSettings()
+        force_limit = self.settings.get("force_limit", 4.5)
+        settings.validate(force_limit_n=force_limit)
+        here = self.position()
+        if settings.start_height_mm is not None:
+            here = self.move_to(here.x_mm, here.y_mm, settings.start_height_mm)
+        seek = self._run_probe(
+            settings.seek_feed_mm_s, settings.contact_threshold_n, max(here.z_mm, 0.01), 0.0
+        )
+        if seek.end.reason != "threshold":
+            reason = _REASONS[seek.end.reason]
+            if reason in (StopReason.DEPTH_LIMIT, StopReason.SOFT_LIMIT):
+                reason = StopReason.NO_CONTACT
+            return self._trace(seek, settings, here, reason_override=reason)
+        z_contact = seek.end.z_mm
+        top = self.settings["travel_z"] - SOFT_MARGIN_MM
+        start = min(z_contact + settings.backoff_mm, top)
+        self._command("RETRACT", start, timeout_s=10.0, motion=True)
+        run = self._run_probe(
+            settings.feed_mm_s,
+            settings.force_threshold_n,
+            (start - z_contact) + settings.depth_limit_mm,
+            settings.dwell_s,
+        )
+        return self._trace(run, settings, here)
+
+    def _trace(
+        self,
+        run: _ProbeRun,
+        settings: ProbeSettings,
+        at: StagePosition,
+        reason_override: StopReason | None = None,
+    ) -> ProbeTrace:
+        npc = self.settings["force_n_per_count"]
+        steps = self.settings["steps_z"]
+        if not run.samples:
+            raise ProtocolError("the bench streamed no samples for the probe")
+        seqs = np.array([s.seq for _, s in run.samples], dtype=np.int64)
+        expected = (seqs[0] + np.arange(seqs.size)) % 65536
+        dropped = int(np.count_nonzero(seqs != expected))
+        t_us = np.unwrap(
+            np.array([s.t_us for _, s in run.samples], dtype=np.float64), period=2.0**32
+        )
+        first_host = run.samples[0][0]
+        time_s = first_host + (t_us - t_us[0]) / 1e6
+        tool_z = np.array([s.z_steps for _, s in run.samples], dtype=np.float64) / steps
+        adc = np.array([s.adc for _, s in run.samples], dtype=np.int32)
+        force = (adc - run.end.tare).astype(np.float64) * npc
+        where = np.flatnonzero(seqs == run.end.stop_seq)
+        stop_index = int(where[0]) if where.size else int(seqs.size - 1)
+        contact = np.flatnonzero(force[: stop_index + 1] >= settings.contact_threshold_n)
+        contact_index = int(contact[0]) if contact.size else None
+        reason = reason_override or _REASONS[run.end.reason]
+        if reason == StopReason.DEPTH_LIMIT and contact_index is None:
+            reason = StopReason.NO_CONTACT
+        return ProbeTrace(
+            x_mm=at.x_mm,
+            y_mm=at.y_mm,
+            time_s=time_s,
+            tool_z_mm=tool_z,
+            force_n=force,
+            adc_counts=adc,
+            contact_index=contact_index,
+            stop_index=stop_index,
+            stop_reason=reason,
+            settings=settings,
+            meta={
+                "newtons_per_count": npc,
+                "tare_counts": float(run.end.tare),
+                "sample_rate_hz": 1000.0,
+                "z_steps_per_mm": steps,
+                "dropped_samples": float(dropped),
+                "bench": "serial",
+                "firmware": self.firmware_version,
+            },
+        )

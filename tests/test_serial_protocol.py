@@ -1,0 +1,253 @@
+"""The host side of the wire protocol against PROTOCOL.md's transcripts, no device."""
+
+from __future__ import annotations
+
+import os
+import re
+import threading
+from pathlib import Path
+
+import pytest
+
+from hardware.arduino import protocol as wire
+from hardware.arduino.driver import SerialBench
+from hardware.errors import DeviceMissingError, NotHomedError, OutOfWorkspaceError, ProtocolError
+from hardware.interfaces import StopReason
+
+PROTOCOL_MD = Path(__file__).resolve().parents[1] / "firmware" / "PROTOCOL.md"
+
+
+def transcripts() -> dict[str, list[tuple[str, str]]]:
+    """``{title: [(direction, line), ...]}`` of every ``transcript:`` block."""
+    out: dict[str, list[tuple[str, str]]] = {}
+    text = PROTOCOL_MD.read_text()
+    for match in re.finditer(r"### transcript: (.+?)\n\n```\n(.*?)```", text, re.S):
+        lines = []
+        for line in match.group(2).splitlines():
+            if line.startswith(("> ", "< ")):
+                lines.append((line[0], line[2:]))
+        out[match.group(1)] = lines
+    return out
+
+
+def test_protocol_md_has_the_transcripts():
+    assert {"version", "bad checksum is refused", "probe", "home, move, refused target"} <= set(
+        transcripts()
+    )
+
+
+@pytest.mark.parametrize("title", sorted(transcripts()))
+def test_frames_match_the_transcripts_bytes(title):
+    for direction, line in transcripts()[title]:
+        if direction != ">":
+            continue
+        body, _, check = line.partition("*")
+        seq_text, command, *args = body.split(" ")
+        framed = wire.frame(int(seq_text[1:]), command, *(float(a) for a in args))
+        if check == f"{wire.checksum(body):02X}":
+            assert framed == (line + "\n").encode()
+        else:  # the transcript shows a corrupted checksum on purpose
+            assert framed != (line + "\n").encode()
+
+
+@pytest.mark.parametrize("title", sorted(transcripts()))
+def test_every_firmware_line_in_the_transcripts_parses(title):
+    for direction, line in transcripts()[title]:
+        if direction == "<":
+            wire.parse_line(line)
+
+
+def test_parsed_messages_carry_their_values():
+    assert wire.parse_line("ok N7") == wire.Ok(7)
+    assert wire.parse_line("error:4 N6 soft_limit") == wire.Error(4, 6, "soft_limit")
+    assert wire.parse_line("error:1 N? checksum") == wire.Error(1, None, "checksum")
+    assert wire.parse_line("S 3 4000 -12 511") == wire.Sample(3, 4000, -12, 511)
+    status = wire.parse_line("<Idle|MPos:1.000,2.500,78.000|F:118|H:1|A:0>")
+    assert isinstance(status, wire.Status) and status.position_mm == (1.0, 2.5, 78.0)
+    end = wire.parse_line("[PRB z=57.500 reason=threshold n=2 tare=118 stop=1]")
+    assert end == wire.ProbeEnd(57.5, "threshold", 2, 118, 1)
+    assert wire.parse_line("ALARM:2 force_limit") == wire.Alarm(2, "force_limit")
+
+
+@pytest.mark.parametrize(
+    "line",
+    [
+        "garbage",
+        "S 1 2",
+        "ok N",
+        "ok N1 extra",
+        "<Idle|MPos:1,2>",
+        "S 70000 1 1 1",
+        "S 1 1 1 5000",
+        "[PRB z=1.0 reason=melted n=1 tare=1 stop=0]",
+        "\x00\x17ok N1",
+    ],
+)
+def test_malformed_lines_are_refused_with_the_line_in_the_message(line):
+    with pytest.raises(ProtocolError, match="line|sample|reason"):
+        wire.parse_line(line)
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        ((70000, "VER"), "sequence number"),
+        ((1, "ver"), "upper-case"),
+        ((1, "MOVE", float("nan"), 1, 1), "finite"),
+        ((1, "SET", "bad name!", 1), "plain name"),
+    ],
+)
+def test_frame_refuses_what_it_cannot_encode(args, message):
+    with pytest.raises(ValueError, match=message):
+        wire.frame(*args)
+
+
+class ScriptedFirmware:
+    """A peer on the other end of a pty that answers like the firmware's transcripts."""
+
+    def __init__(self, *, corrupt_first: bool = False, lose_banner: bool = True) -> None:
+        self.master, slave = os.openpty()
+        self.path = os.ttyname(slave)
+        self._slave = slave
+        self.received: list[str] = []
+        self.corrupt_first = corrupt_first
+        self.homed = False
+        self.z = 78.0
+        self._stop = False
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def send(self, text: str) -> None:
+        os.write(self.master, (text + "\n").encode())
+
+    def _run(self) -> None:
+        buffer = b""
+        while not self._stop:
+            try:
+                chunk = os.read(self.master, 256)
+            except OSError:
+                return
+            for byte in chunk:
+                if byte == ord("?"):
+                    self.send(
+                        f"<Idle|MPos:10.000,20.000,{self.z:.3f}|F:118|H:{int(self.homed)}|A:0>"
+                    )
+                elif byte == ord("\n"):
+                    self._line(buffer.decode())
+                    buffer = b""
+                else:
+                    buffer += bytes([byte])
+
+    def _line(self, line: str) -> None:
+        self.received.append(line)
+        body, _, _ = line.partition("*")
+        seq, command, *args = body.split(" ")
+        n = seq[1:]
+        if self.corrupt_first:
+            self.corrupt_first = False
+            self.send("S 1 garbage")  # a malformed line must not break the reader
+            self.send(f"error:1 N{n} checksum")
+            return
+        if command == "VER":
+            self.send("[VER bench 1.0.0 proto 1]")
+        elif command == "SETTINGS":
+            for name, value in (
+                ("steps_z", 400),
+                ("force_n_per_count", 0.006782),
+                ("travel_z", 80),
+                ("home_pulloff", 2),
+                ("force_limit", 4.5),
+                ("rate_x", 25),
+                ("rate_y", 25),
+                ("rate_z", 10),
+            ):
+                self.send(f"[SET {name}={value:.6f}]")
+        elif command == "HOME":
+            self.homed = True
+        elif command == "MOVE":
+            if not self.homed:
+                return self.send(f"error:7 N{n} not_homed")
+            if float(args[0]) > 200:
+                return self.send(f"error:4 N{n} soft_limit")
+        elif command == "RETRACT":
+            self.z = float(args[0])
+        elif command == "PROBE":
+            threshold = float(args[1])
+            for i in range(400):
+                z_steps = round((self.z - 0.0025 * i) * 400)
+                adc = 118 + max(0, i - 10) * 5
+                self.send(f"S {i} {1000 * i} {z_steps} {adc}")
+                if (adc - 118) * 0.006782 >= threshold:
+                    break
+            self.z = z_steps / 400
+            self.send(f"[PRB z={self.z:.3f} reason=threshold n={i + 1} tare=118 stop={i}]")
+        self.send(f"ok N{n}")
+
+    def close(self) -> None:
+        self._stop = True
+        os.close(self.master)
+        os.close(self._slave)
+
+
+@pytest.fixture
+def firmware():
+    peer = ScriptedFirmware()
+    yield peer
+    peer.close()
+
+
+def test_driver_connects_asks_the_version_and_reads_settings(firmware):
+    with SerialBench(firmware.path, connect_timeout_s=3.0) as bench:
+        assert bench.firmware_version == "1.0.0"
+        assert bench.settings["steps_z"] == 400.0
+        assert firmware.received[0] == "N1 VER*1E"  # byte for byte as PROTOCOL.md
+        assert bench.position().z_mm == 78.0
+
+
+def test_driver_maps_refusals_to_named_errors(firmware):
+    with SerialBench(firmware.path, connect_timeout_s=3.0) as bench:
+        with pytest.raises(NotHomedError, match="home"):
+            bench.move_to(10, 10, 50)
+        bench.home()
+        with pytest.raises(OutOfWorkspaceError, match="nothing was moved"):
+            bench.move_to(250, 30, 60)
+        with pytest.raises(OutOfWorkspaceError, match="finite"):
+            bench.move_to(float("nan"), 30, 60)
+
+
+def test_driver_resends_after_a_checksum_error_and_survives_garbage():
+    peer = ScriptedFirmware(corrupt_first=True)
+    try:
+        with SerialBench(peer.path, connect_timeout_s=3.0) as bench:
+            assert bench.firmware_version == "1.0.0"
+            assert bench.malformed_lines == 1
+            assert peer.received[0].split("*")[0].split(" ")[1] == "VER"
+            assert peer.received[1].split(" ")[1].startswith("VER")
+    finally:
+        peer.close()
+
+
+def test_driver_turns_the_sample_stream_into_a_trace(firmware):
+    with SerialBench(firmware.path, connect_timeout_s=3.0) as bench:
+        bench.home()
+        trace = bench.probe()
+        assert trace.stop_reason == StopReason.THRESHOLD
+        assert trace.contact_index is not None and trace.stop_index == trace.time_s.size - 1
+        assert trace.force_n[trace.stop_index] >= 1.0
+        assert trace.meta["dropped_samples"] == 0
+        assert (trace.tool_z_mm[:-1] >= trace.tool_z_mm[1:]).all()  # descending
+
+
+def test_no_answer_gives_a_clear_error():
+    master, slave = os.openpty()
+    try:
+        with pytest.raises(DeviceMissingError, match="no bench firmware answered"):
+            SerialBench(os.ttyname(slave), connect_timeout_s=1.0)
+    finally:
+        os.close(master)
+        os.close(slave)
+
+
+def test_a_missing_port_gives_a_clear_error():
+    with pytest.raises(DeviceMissingError, match="cannot open the bench on /dev/nonexistent"):
+        SerialBench("/dev/nonexistent")
