@@ -2,21 +2,42 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 from app.config import BenchConfig, SerialBenchConfig, SimBenchConfig
-from hardware.errors import DeviceMissingError
+from hardware.interfaces import AudioInput, Motion
 from hardware.sim.bench import SimBench
 
 
-def build_bench(config: BenchConfig) -> SimBench:
-    """The bench for ``config``.
+@dataclass
+class Bench:
+    """The devices of one bench: motion always; microphones when there are any."""
 
-    The serial bench needs the firmware driver (``hardware.arduino``); until it is
-    installed this raises ``DeviceMissingError`` saying so, rather than pretending.
-    """
+    motion: Motion
+    audio: AudioInput | None
+    kind: str
+    scene: str | None = None
+
+    @property
+    def safe_z_mm(self) -> float:
+        """Travel height between probes, mm."""
+        return float(self.motion.safe_z_mm)
+
+    def close(self) -> None:
+        """Release the devices (closes the serial port)."""
+        close = getattr(self.motion, "close", None)
+        if close is not None:
+            close()
+
+
+def build_bench(config: BenchConfig) -> Bench:
+    """The bench for ``config``: the simulated twin or the firmware over serial."""
     if isinstance(config, SimBenchConfig):
-        return SimBench(config.scene, seed=config.seed, realtime=config.realtime)
+        sim = SimBench(config.scene, seed=config.seed, realtime=config.realtime)
+        return Bench(motion=sim, audio=sim.audio, kind="sim", scene=sim.scene.name)
     assert isinstance(config, SerialBenchConfig)
-    raise DeviceMissingError(
-        f"the serial bench on {config.port} needs the Arduino driver, which this version "
-        "of delineate does not include yet; use the simulated bench (--bench sim)"
-    )
+    from hardware.arduino.driver import SerialBench
+
+    serial = SerialBench(config.port, baud=config.baud)
+    # The microphones of the real bench arrive with the audio driver.
+    return Bench(motion=serial, audio=None, kind="serial")

@@ -7,12 +7,12 @@ import sys
 import time
 from dataclasses import replace
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import tyro
 
 from app.benches import build_bench
-from app.config import Config, ConfigError, SimBenchConfig, load_config
+from app.config import Config, ConfigError, SerialBenchConfig, SimBenchConfig, load_config
 from hardware.errors import BenchError, SceneError
 from hardware.sim.scene import bundled_scene_names, load_scene
 
@@ -42,6 +42,8 @@ def scenes(json_output: Annotated[bool, tyro.conf.arg(name="json")] = False) -> 
 
 
 def probe(
+    bench: Literal["sim", "serial"] | None = None,
+    port: str | None = None,
     scene: str = "materials",
     sample: str | None = None,
     x: float | None = None,
@@ -56,6 +58,8 @@ def probe(
     """Palpate one point (a sample's centre, or --x/--y in mm) and print its features.
 
     Args:
+        bench: Which bench: the simulated twin (default) or the real one over serial.
+        port: Serial port of the real bench (default from the bench file, else /dev/ttyACM0).
         scene: Bundled scene name or path to a scene file (simulated bench).
         sample: Sample whose centre to probe (default: the scene's first sample).
         x: Stage X of the probe point, mm.
@@ -71,6 +75,14 @@ def probe(
 
     config = _config(bench_file)
     bench_config = config.bench
+    if bench == "serial" and not isinstance(bench_config, SerialBenchConfig):
+        bench_config = SerialBenchConfig()
+    elif bench == "sim" and not isinstance(bench_config, SimBenchConfig):
+        bench_config = SimBenchConfig()
+    if isinstance(bench_config, SerialBenchConfig) and port is not None:
+        bench_config = replace(bench_config, port=port)
+    elif port is not None:
+        raise ValueError("--port is for the serial bench: add --bench serial")
     if isinstance(bench_config, SimBenchConfig):
         bench_config = replace(
             bench_config,
@@ -82,10 +94,13 @@ def probe(
         settings = replace(settings, force_threshold_n=force_threshold_n)
     if feed_mm_s is not None:
         settings = replace(settings, feed_mm_s=feed_mm_s)
-    bench = build_bench(bench_config)
-    tx, ty, sample_name = resolve_target(bench, sample, x, y)
-    result = probe_once(bench, tx, ty, settings, sample=sample_name)
-    summary = result_summary(result, bench.scene.name)
+    device = build_bench(bench_config)
+    try:
+        tx, ty, sample_name = resolve_target(device, sample, x, y)
+        result = probe_once(device, tx, ty, settings, sample=sample_name)
+    finally:
+        device.close()
+    summary = result_summary(result, device.scene or device.kind)
     if plot is not None:
         from app.plots import plot_probe
 
@@ -137,7 +152,23 @@ def serve(
         console.stop()
 
 
-COMMANDS = {"scenes": scenes, "probe": probe, "serve": serve}
+def devices(json_output: Annotated[bool, tyro.conf.arg(name="json")] = False) -> None:
+    """List the devices a real bench could use (serial ports for now)."""
+    from hardware.arduino.driver import list_serial_ports
+
+    ports = list_serial_ports()
+    if json_output:
+        print(json.dumps({"serial": ports}, indent=2))
+        return
+    if not ports:
+        print(
+            "serial ports: none found (is the Mega plugged in? on Linux it shows as /dev/ttyACM*)"
+        )
+    for p in ports:
+        print(f"serial  {p['device']:<16} {p['description']}  {p['hwid']}")
+
+
+COMMANDS = {"scenes": scenes, "probe": probe, "serve": serve, "devices": devices}
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -18,7 +18,11 @@ def plot_probe(result: ProbeResult, path: Path) -> Path:
     import matplotlib.pyplot as plt
 
     trace = result.trace
-    fig, axes = plt.subplots(1, 3, figsize=(15, 4.2), constrained_layout=True)
+    panels = 1 if result.clip is None else 3
+    fig, axes = plt.subplots(
+        1, panels, figsize=(5 * panels, 4.2), constrained_layout=True, squeeze=False
+    )
+    axes = axes[0]
     ax = axes[0]
     start = trace.contact_index if trace.contact_index is not None else 0
     displacement = trace.tool_z_mm[start] - trace.tool_z_mm
@@ -54,7 +58,8 @@ def plot_probe(result: ProbeResult, path: Path) -> Path:
 
     t0, t1 = audio_window(trace)
     clip = result.clip
-    for column, name in enumerate(clip.channel_names):
+    for column, name in enumerate(clip.channel_names if clip is not None else ()):
+        assert clip is not None
         ax = axes[1 + column]
         signal = clip.samples[:, column].astype(np.float64)
         ax.specgram(

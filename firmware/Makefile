@@ -21,7 +21,7 @@ AVRSIZE := avr-size
 
 COMMON := -mmcu=$(MCU) -DF_CPU=$(F_CPU) -DARDUINO=10819 -DARDUINO_AVR_MEGA2560 -DARDUINO_ARCH_AVR \
           -Os -ffunction-sections -fdata-sections -flto -Wall -I$(CORE) -I$(VARIANT) -Isrc \
-          -DDECIMAL_DIG=__DECIMAL_DIG__
+          -DDECIMAL_DIG=__DECIMAL_DIG__ -DSERIAL_RX_BUFFER_SIZE=256 -DSERIAL_TX_BUFFER_SIZE=256
 CFLAGS := $(COMMON) -std=gnu11
 CXXFLAGS := $(COMMON) -std=gnu++11 -fno-exceptions -fno-threadsafe-statics
 LDFLAGS := -mmcu=$(MCU) -Os -flto -Wl,--gc-sections

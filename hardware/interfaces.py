@@ -251,6 +251,16 @@ class Motion(Protocol):
         """The latched alarm, or ``None``."""
         ...
 
+    @property
+    def homed(self) -> bool:
+        """Whether the stage has been homed (and has not lost its position since)."""
+        ...
+
+    @property
+    def safe_z_mm(self) -> float:
+        """Height the tool travels at between probes, mm."""
+        ...
+
     def unlock(self) -> None:
         """Clear a latched alarm (the stage must be re-homed if it lost position)."""
         ...

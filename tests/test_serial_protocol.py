@@ -61,7 +61,8 @@ def test_parsed_messages_carry_their_values():
     assert wire.parse_line("ok N7") == wire.Ok(7)
     assert wire.parse_line("error:4 N6 soft_limit") == wire.Error(4, 6, "soft_limit")
     assert wire.parse_line("error:1 N? checksum") == wire.Error(1, None, "checksum")
-    assert wire.parse_line("S 3 4000 -12 511") == wire.Sample(3, 4000, -12, 511)
+    assert wire.parse_line("S 0003 00000FA0 FFFFF4 1FF") == wire.Sample(3, 4000, -12, 511)
+    assert wire.parse_line("S FFFF FFFFFFFF 007D00 000") == wire.Sample(65535, 2**32 - 1, 32000, 0)
     status = wire.parse_line("<Idle|MPos:1.000,2.500,78.000|F:118|H:1|A:0>")
     assert isinstance(status, wire.Status) and status.position_mm == (1.0, 2.5, 78.0)
     end = wire.parse_line("[PRB z=57.500 reason=threshold n=2 tare=118 stop=1]")
@@ -84,7 +85,7 @@ def test_parsed_messages_carry_their_values():
     ],
 )
 def test_malformed_lines_are_refused_with_the_line_in_the_message(line):
-    with pytest.raises(ProtocolError, match="line|sample|reason"):
+    with pytest.raises(ProtocolError, match=r"line|sample|reason"):
         wire.parse_line(line)
 
 
@@ -176,7 +177,7 @@ class ScriptedFirmware:
             for i in range(400):
                 z_steps = round((self.z - 0.0025 * i) * 400)
                 adc = 118 + max(0, i - 10) * 5
-                self.send(f"S {i} {1000 * i} {z_steps} {adc}")
+                self.send(f"S {i:04X} {1000 * i:08X} {z_steps & 0xFFFFFF:06X} {adc:03X}")
                 if (adc - 118) * 0.006782 >= threshold:
                     break
             self.z = z_steps / 400

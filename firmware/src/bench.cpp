@@ -103,7 +103,10 @@ static inline void raise_alarm(uint8_t code) {
   halt_now();
   if (code == safety::A_ESTOP_PIN || code == safety::A_HOST_ESTOP) drivers_enable(false);
   if (probe_phase == P_DESCENT || probe_phase == P_TARE || probe_phase == P_DWELL) {
-    if (probe_reason == R_NONE) probe_reason = code == safety::A_FORCE_LIMIT ? R_FORCE : R_ABORTED;
+    if (code == safety::A_FORCE_LIMIT)
+      probe_reason = R_FORCE;  // overrides a threshold stop in the same sample
+    else if (probe_reason == R_NONE)
+      probe_reason = R_ABORTED;
     if (probe_phase == P_DESCENT) probe_stop_seq = sample_seq - 1;
     probe_phase = P_DONE;
   }
@@ -138,6 +141,7 @@ static void push_sample(uint16_t adc) {
   uint8_t next = (ring_head + 1) & (SAMPLE_RING - 1);
   if (next == ring_tail) {
     ++samples_dropped;
+    ++sample_seq;  // the host sees the gap in the sequence
     return;
   }
   volatile Sample& s = ring[ring_head];
@@ -155,14 +159,7 @@ ISR(TIMER3_COMPA_vect) {
   ++now_ms;
   sei();  // let the step ISR in; this one is not re-entered (1 ms period)
 
-  if (estop_pin_active()) raise_alarm(safety::A_ESTOP_PIN);
-  if (!homing && (LIMIT_PIN & LIMIT_MASK)) raise_alarm(safety::A_HARD_LIMIT);
-  uint16_t reference = tared ? tare : (uint16_t)cfg.v[settings::FORCE_OFFSET];
-  if (busy && adc > reference && (uint16_t)(adc - reference) >= force_limit_counts)
-    raise_alarm(safety::A_FORCE_LIMIT);
-  if (busy && safety::heartbeat_expired(now_ms, last_rx_ms, (uint32_t)cfg.v[settings::HEARTBEAT_MS]))
-    raise_alarm(safety::A_HEARTBEAT);
-
+  // The sample is recorded first, so the one that trips a limit is in the stream.
   switch (probe_phase) {
     case P_TARE:
       tare_sum += adc;
@@ -191,6 +188,14 @@ ISR(TIMER3_COMPA_vect) {
     default:
       break;
   }
+
+  if (estop_pin_active()) raise_alarm(safety::A_ESTOP_PIN);
+  if (!homing && (LIMIT_PIN & LIMIT_MASK)) raise_alarm(safety::A_HARD_LIMIT);
+  uint16_t reference = tared ? tare : (uint16_t)cfg.v[settings::FORCE_OFFSET];
+  if (busy && adc > reference && (uint16_t)(adc - reference) >= force_limit_counts)
+    raise_alarm(safety::A_FORCE_LIMIT);
+  if (busy && safety::heartbeat_expired(now_ms, last_rx_ms, (uint32_t)cfg.v[settings::HEARTBEAT_MS]))
+    raise_alarm(safety::A_HEARTBEAT);
 
   if (mv.active) {
     uint32_t v = planner::update(&prof, mv.done, SAMPLE_TICK_HZ);
@@ -576,8 +581,15 @@ static void handle_line(const char* line) {
   run_command(c);
 }
 
+static char* put_hex(char* p, uint32_t value, uint8_t digits) {
+  static const char HEX_DIGITS[] = "0123456789ABCDEF";
+  for (int8_t shift = (int8_t)(4 * (digits - 1)); shift >= 0; shift -= 4)
+    *p++ = HEX_DIGITS[(value >> shift) & 0xF];
+  return p;
+}
+
 static void drain_samples() {
-  // A few lines per loop pass keep the parser responsive.
+  // Fixed-width hex keeps formatting cheap (32-bit decimal division is slow on AVR).
   for (uint8_t k = 0; k < 4 && ring_tail != ring_head; ++k) {
     Sample s;
     ATOMIC_BLOCK(ATOMIC_RESTORESTATE) {
@@ -588,14 +600,19 @@ static void drain_samples() {
       s.adc = r.adc;
       ring_tail = (ring_tail + 1) & (SAMPLE_RING - 1);
     }
-    Serial.print(F("S "));
-    Serial.print(s.seq);
-    Serial.print(' ');
-    Serial.print(s.t_us);
-    Serial.print(' ');
-    Serial.print(s.z);
-    Serial.print(' ');
-    Serial.println(s.adc);
+    char line[32];
+    char* p = line;
+    *p++ = 'S';
+    *p++ = ' ';
+    p = put_hex(p, s.seq, 4);
+    *p++ = ' ';
+    p = put_hex(p, s.t_us, 8);
+    *p++ = ' ';
+    p = put_hex(p, (uint32_t)s.z & 0xFFFFFFUL, 6);
+    *p++ = ' ';
+    p = put_hex(p, s.adc, 3);
+    *p++ = '\n';
+    Serial.write((const uint8_t*)line, (size_t)(p - line));
     ++samples_sent;
   }
 }

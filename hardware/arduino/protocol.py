@@ -104,6 +104,8 @@ class Status:
 
 @dataclass(frozen=True)
 class Sample:
+    """One force sample: counter, firmware µs, Z steps, raw ADC count."""
+
     seq: int
     t_us: int
     z_steps: int
@@ -150,7 +152,7 @@ _STATUS = re.compile(
     r"<(Idle|Run|Hold|Home|Probe|Alarm)\|MPos:(-?\d+\.\d+),(-?\d+\.\d+),(-?\d+\.\d+)"
     r"\|F:(\d+)\|H:([01])\|A:(\d+)>"
 )
-_SAMPLE = re.compile(r"S (\d+) (\d+) (-?\d+) (\d+)")
+_SAMPLE = re.compile(r"S ([0-9A-F]{4}) ([0-9A-F]{8}) ([0-9A-F]{6}) ([0-9A-F]{3})")
 _PROBE = re.compile(r"\[PRB z=(-?\d+\.\d+) reason=(\w+) n=(\d+) tare=(\d+) stop=(\d+)\]")
 _ALARM = re.compile(r"ALARM:(\d+) (\w+)")
 _MSG = re.compile(r"\[MSG:(.*)\]")
@@ -162,9 +164,11 @@ def parse_line(line: str) -> Message:
     """Decode one line (without its newline); ``ProtocolError`` if it is malformed."""
     text = line.rstrip("\r")
     if (m := _SAMPLE.fullmatch(text)) is not None:
-        seq, t_us, z, adc = (int(v) for v in m.groups())
-        if seq > 65535 or adc > 1023:
+        seq, t_us, z, adc = (int(v, 16) for v in m.groups())
+        if adc > 1023:
             raise ProtocolError(f"sample out of range: {text!r}")
+        if z >= 1 << 23:  # 24-bit two's complement
+            z -= 1 << 24
         return Sample(seq, t_us, z, adc)
     if (m := _OK.fullmatch(text)) is not None:
         return Ok(int(m.group(1)))

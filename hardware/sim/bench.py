@@ -100,6 +100,11 @@ class SimBench:
         return self._alarm
 
     @property
+    def safe_z_mm(self) -> float:
+        """Travel height between probes, mm."""
+        return self.params.safe_z_mm
+
+    @property
     def homed(self) -> bool:
         """Whether the stage has been homed since power-up or the last E-stop."""
         return self._homed

@@ -1,0 +1,419 @@
+/*
+ * bench_sim.c - runs the bench firmware (ATmega2560, 16 MHz) under simavr
+ * and models the physical bench around it: three TB6600 stepper axes, the
+ * limit switches, the E-stop input and a spring surface under the force
+ * sensor. UART0 is bridged to a pseudo-terminal; its path is the first line
+ * on stdout ("PORT /dev/pts/N"). See README.md in this directory.
+ */
+#ifndef _GNU_SOURCE
+#define _GNU_SOURCE
+#endif
+#include <errno.h>
+#include <getopt.h>
+#include <libgen.h>
+#include <limits.h>
+#include <math.h>
+#include <pthread.h>
+#include <signal.h>
+#include <stdarg.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <time.h>
+#include <unistd.h>
+
+#include "sim_avr.h"
+#include "sim_elf.h"
+#include "sim_time.h"
+#include "avr_adc.h"
+#include "avr_ioport.h"
+#include "avr_uart.h"
+#include "uart_pty.h"
+
+#define F_CPU_HZ    16000000u
+#define POLL_CYCLES 1000            /* stdin queue / limits / pacing period */
+#define PINC_ADDR   0x26            /* ATmega2560 data-space address of PINC */
+#define PINE_ADDR   0x2C            /* ... and of PINE */
+#define DIR_SETUP_CYCLES  80        /* 5 us: TB6600 DIR set-up before a step */
+#define PULSE_MIN_CYCLES  35        /* 2.2 us: TB6600 minimum step pulse */
+
+static avr_t *avr;
+static uart_pty_t pty;
+
+/* ---- physical model ---------------------------------------------------- */
+static double steps_per_mm[3] = { 320, 320, 400 };
+static double start_mm[3] = { 100, 100, 40 };
+static double travel_z = 80, stiffness = 1.0, surface_mm = 20.0;
+static long steps[3];                    /* physical position, steps */
+static int limit_mode[3] = { -1, -1, -1 };   /* -1 follow position, 0/1 forced */
+static int estop;                        /* 1 = pressed (PE5 HIGH) */
+static double spike_n;
+static avr_cycle_count_t spike_end;
+static avr_cycle_count_t rise_cycle[3], dir_cycle[3];
+static int dir_seen[3], warned_dir[3], warned_pulse[3];
+
+/* inputs driven by the bench: X_MIN PC7, Y_MIN PC6, Z_MAX PC5, E-stop PE5 */
+static struct inpin { char port; int bit; int level; avr_irq_t *irq; } inp[4] = {
+	{ 'C', 7, -1, NULL }, { 'C', 6, -1, NULL }, { 'C', 5, -1, NULL }, { 'E', 5, -1, NULL },
+};
+
+static double pos_mm(int a) { return steps[a] / steps_per_mm[a]; }
+
+static uint8_t porta_level(void)     /* PORTA as seen by the drivers */
+{
+	avr_ioport_state_t st = { 0 };
+	avr_ioctl(avr, AVR_IOCTL_IOPORT_GETSTATE('A'), &st);
+	return st.port & st.ddr;    /* an input pin floats: the opto is off, LOW */
+}
+
+static void set_external(char port)
+{
+	avr_ioport_external_t e = { .name = port, .mask = 0, .value = 0 };
+	for (int i = 0; i < 4; i++)
+		if (inp[i].port == port && inp[i].level >= 0) {
+			e.mask |= 1 << inp[i].bit;
+			e.value |= inp[i].level << inp[i].bit;
+		}
+	avr_ioctl(avr, AVR_IOCTL_IOPORT_SET_EXTERNAL(port), &e);
+}
+
+/* Recompute the switch levels from the position and the overrides and drive
+ * any pin whose level changed. The "external" pull values make simavr keep
+ * our level when the firmware writes PORTx (INPUT_PULLUP would otherwise
+ * pull the pin HIGH, i.e. "triggered"). */
+static void update_inputs(void)
+{
+	int want[4];
+	want[0] = pos_mm(0) <= 0.0;
+	want[1] = pos_mm(1) <= 0.0;
+	want[2] = pos_mm(2) >= travel_z;
+	for (int a = 0; a < 3; a++)
+		if (limit_mode[a] >= 0)
+			want[a] = limit_mode[a];
+	want[3] = estop;
+	for (int i = 0; i < 4; i++) {
+		if (want[i] == inp[i].level)
+			continue;
+		inp[i].level = want[i];
+		set_external(inp[i].port);
+		avr_raise_irq(inp[i].irq, want[i]);
+	}
+}
+
+/* avr_reset() (power-on, watchdog) clears the PIN registers but not the pin
+ * levels: put our levels back, without an edge. */
+static void sync_pin_registers(void)
+{
+	for (int i = 0; i < 4; i++) {
+		uint8_t *r = &avr->data[inp[i].port == 'C' ? PINC_ADDR : PINE_ADDR];
+		uint8_t m = 1 << inp[i].bit;
+		if (!!(*r & m) != inp[i].level)
+			*r = inp[i].level ? (*r | m) : (*r & ~m);
+	}
+}
+
+static void step_hook(avr_irq_t *irq, uint32_t value, void *param)
+{
+	int a = (int)(intptr_t)param;
+	if (value && !irq->value) {                  /* rising edge */
+		uint8_t pa = porta_level();
+		int dir = (pa >> (3 + a)) & 1;       /* same PORTA write: DIR pending */
+		avr_cycle_count_t lead = dir != dir_seen[a] ? 0 : avr->cycle - dir_cycle[a];
+		rise_cycle[a] = avr->cycle;
+		if (lead < DIR_SETUP_CYCLES && !warned_dir[a]++)
+			fprintf(stderr, "bench-sim: warning: axis %c step %u cycles after a DIR change"
+				" (TB6600 needs >= 5 us); counted with the new direction\n",
+				"XYZ"[a], (unsigned)lead);
+		if (pa & (1 << 6))                       /* EN HIGH: drivers off */
+			return;
+		steps[a] += dir ? 1 : -1;
+		update_inputs();
+	} else if (!value && irq->value) {           /* falling edge */
+		if (avr->cycle - rise_cycle[a] < PULSE_MIN_CYCLES && !warned_pulse[a]++)
+			fprintf(stderr, "bench-sim: warning: axis %c step pulse %u cycles"
+				" (TB6600 needs >= 2.2 us); counted anyway\n",
+				"XYZ"[a], (unsigned)(avr->cycle - rise_cycle[a]));
+	}
+}
+
+static void dir_hook(avr_irq_t *irq, uint32_t value, void *param)
+{
+	int a = (int)(intptr_t)param;
+	if (value != irq->value) {
+		dir_cycle[a] = avr->cycle;
+		dir_seen[a] = !!value;
+	}
+}
+
+static double force_n(void)          /* spring surface plus any spike, N */
+{
+	double z = pos_mm(2), f = z < surface_mm ? stiffness * (surface_mm - z) : 0;
+	return f + (avr->cycle < spike_end ? spike_n : 0);
+}
+
+static uint32_t force_mv(void)
+{
+	double v = 0.5 + 20.0 * (0.004 + 0.036 * force_n());   /* volts */
+	return (uint32_t)(fmin(4.1, fmax(0.3, v)) * 1000.0 + 0.5);
+}
+
+static void adc_hook(avr_irq_t *irq, uint32_t value, void *param)
+{
+	union { avr_adc_mux_t mux; uint32_t v; } e = { .v = value };
+	(void)irq; (void)param;
+	if (e.mux.kind != ADC_MUX_SINGLE || e.mux.src > 15)
+		return;
+	avr_raise_irq(avr_io_getirq(avr, AVR_IOCTL_ADC_GETIRQ, e.mux.src),
+		e.mux.src == 0 ? force_mv() : 0);
+}
+
+/* ---- stdin commands (read by a thread, applied in the sim thread) ------ */
+#define QLEN 64
+static char queue[QLEN][128];
+static int q_head, q_count;
+static pthread_mutex_t q_lock = PTHREAD_MUTEX_INITIALIZER;
+
+static void enqueue(const char *line)
+{
+	for (;;) {
+		pthread_mutex_lock(&q_lock);
+		if (q_count < QLEN) {
+			snprintf(queue[(q_head + q_count++) % QLEN], sizeof(queue[0]), "%s", line);
+			pthread_mutex_unlock(&q_lock);
+			return;
+		}
+		pthread_mutex_unlock(&q_lock);
+		usleep(1000);
+	}
+}
+
+static void *stdin_thread(void *arg)
+{
+	char *line = NULL;
+	size_t cap = 0;
+	(void)arg;
+	while (getline(&line, &cap, stdin) >= 0) {
+		line[strcspn(line, "\r\n")] = 0;
+		enqueue(line);
+	}
+	enqueue("quit");                 /* EOF: exit after the queued commands */
+	return NULL;
+}
+
+static int parse_num(const char *s, double *out)
+{
+	char *end;
+	errno = 0;
+	*out = strtod(s, &end);
+	return errno == 0 && end != s && *end == 0 && isfinite(*out);
+}
+
+static uint64_t wall_ns(void)
+{
+	struct timespec t;
+	clock_gettime(CLOCK_MONOTONIC, &t);
+	return (uint64_t)t.tv_sec * 1000000000u + t.tv_nsec;
+}
+static uint64_t wall_start;
+
+static void command(char *line)
+{
+	char copy[128], *w[4] = { 0 };
+	int n = 0;
+	double v1, v2;
+	snprintf(copy, sizeof(copy), "%s", line);
+	for (char *t = strtok(line, " \t"); t && n < 4; t = strtok(NULL, " \t"))
+		w[n++] = t;
+	if (n == 0)
+		return;
+	if (!strcmp(w[0], "where") && n == 1) {
+		printf("POS %.4f %.4f %.4f %ld %ld %ld EN=%d\n", pos_mm(0), pos_mm(1), pos_mm(2),
+			steps[0], steps[1], steps[2], (porta_level() >> 6) & 1);
+	} else if (!strcmp(w[0], "time") && n == 1) {
+		printf("TIME %.6f %.6f\n", avr_cycles_to_nsec(avr, avr->cycle) / 1e9,
+			(wall_ns() - wall_start) / 1e9);
+	} else if (!strcmp(w[0], "quit") && n == 1) {
+		fflush(stdout);
+		_exit(0);
+	} else if (!strcmp(w[0], "estop") && n == 2 && (!strcmp(w[1], "0") || !strcmp(w[1], "1"))) {
+		estop = w[1][0] == '1';
+	} else if (!strcmp(w[0], "limit") && n == 3 && strlen(w[1]) == 1 && strchr("xyz", w[1][0])
+			&& (!strcmp(w[2], "0") || !strcmp(w[2], "1") || !strcmp(w[2], "auto"))) {
+		limit_mode[w[1][0] - 'x'] = !strcmp(w[2], "auto") ? -1 : w[2][0] - '0';
+	} else if (!strcmp(w[0], "surface") && n == 2 && parse_num(w[1], &v1)) {
+		surface_mm = v1;
+	} else if (!strcmp(w[0], "stiffness") && n == 2 && parse_num(w[1], &v1) && v1 >= 0) {
+		stiffness = v1;
+	} else if (!strcmp(w[0], "spike") && n == 3 && parse_num(w[1], &v1)
+			&& parse_num(w[2], &v2) && v2 >= 0) {
+		spike_n = v1;
+		spike_end = avr->cycle + (avr_cycle_count_t)(v2 * (F_CPU_HZ / 1000));
+	} else {
+		printf("ERR %s\n", copy);
+	}
+	fflush(stdout);
+	update_inputs();
+}
+
+static int dequeue(char *line)
+{
+	pthread_mutex_lock(&q_lock);
+	int ok = q_count > 0;
+	if (ok) {
+		memcpy(line, queue[q_head], sizeof(queue[0]));
+		q_head = (q_head + 1) % QLEN;
+		q_count--;
+	}
+	pthread_mutex_unlock(&q_lock);
+	return ok;
+}
+
+/* ---- setup ------------------------------------------------------------- */
+static void logger(avr_t *a, const int level, const char *fmt, va_list ap)
+{
+	if (a ? a->log >= level : level <= LOG_WARNING)
+		vfprintf(stderr, fmt, ap);  /* never on stdout: that is ours */
+}
+
+static void on_signal(int sig) { (void)sig; _exit(0); }
+
+static void die(const char *fmt, ...)
+{
+	va_list ap;
+	va_start(ap, fmt);
+	fputs("bench-sim: ", stderr);
+	vfprintf(stderr, fmt, ap);
+	va_end(ap);
+	exit(2);
+}
+
+static void usage(const char *prog)
+{
+	fprintf(stderr,
+		"usage: %s [--elf PATH] [--mcu atmega2560]\n"
+		"  [--steps-x N] [--steps-y N] [--steps-z N]   steps/mm (320 320 400)\n"
+		"  [--start-x MM] [--start-y MM] [--start-z MM] start position (100 100 40)\n"
+		"  [--travel-z MM] (80)  [--surface-mm MM] (20)  [--stiffness N_PER_MM] (1)\n"
+		"stdin: estop 0|1, limit x|y|z 0|1|auto, surface MM, stiffness K,\n"
+		"       spike N MS, where, time, quit\n", prog);
+	exit(2);
+}
+
+int main(int argc, char **argv)
+{
+	static const struct option opts[] = {
+		{ "elf", 1, 0, 'e' }, { "mcu", 1, 0, 'm' },
+		{ "steps-x", 1, 0, 'X' }, { "steps-y", 1, 0, 'Y' }, { "steps-z", 1, 0, 'Z' },
+		{ "start-x", 1, 0, 'x' }, { "start-y", 1, 0, 'y' }, { "start-z", 1, 0, 'z' },
+		{ "travel-z", 1, 0, 't' }, { "surface-mm", 1, 0, 's' }, { "stiffness", 1, 0, 'k' },
+		{ 0, 0, 0, 0 },
+	};
+	char elf[PATH_MAX] = "";
+	int c;
+	double v;
+	while ((c = getopt_long(argc, argv, "", opts, NULL)) != -1) {
+		if (c == 'e') { snprintf(elf, sizeof(elf), "%s", optarg); continue; }
+		if (c == 'm') { if (strcmp(optarg, "atmega2560")) usage(argv[0]); continue; }
+		if (c == '?' || !parse_num(optarg, &v))
+			usage(argv[0]);
+		switch (c) {
+		case 'X': case 'Y': case 'Z':
+			if (v <= 0) usage(argv[0]);
+			steps_per_mm[c - 'X'] = v; break;
+		case 'x': case 'y': case 'z': start_mm[c - 'x'] = v; break;
+		case 't': travel_z = v; break;
+		case 's': surface_mm = v; break;
+		case 'k': if (v < 0) usage(argv[0]); stiffness = v; break;
+		}
+	}
+	if (optind < argc)
+		usage(argv[0]);
+	if (!elf[0]) {                   /* default: bench.elf next to this binary */
+		char self[PATH_MAX];
+		ssize_t n = readlink("/proc/self/exe", self, sizeof(self) - 1);
+		if (n < 0)
+			die("/proc/self/exe: %s\n", strerror(errno));
+		self[n] = 0;
+		snprintf(elf, sizeof(elf), "%s/bench.elf", dirname(self));
+	}
+	FILE *fp = fopen(elf, "rb");
+	if (!fp)
+		die("cannot read firmware %s: %s\n", elf, strerror(errno));
+	fclose(fp);
+
+	avr_global_logger_set(logger);
+	elf_firmware_t fw;
+	if (elf_read_firmware(elf, &fw) != 0 || fw.flashsize == 0)
+		die("%s is not a usable AVR ELF file\n", elf);
+	avr = avr_make_mcu_by_name("atmega2560");
+	if (!avr || avr_init(avr) != 0)
+		die("simavr has no atmega2560 core\n");
+	avr->log = LOG_WARNING;
+	avr_load_firmware(avr, &fw);
+	avr->frequency = F_CPU_HZ;
+	avr->vcc = avr->avcc = avr->aref = 5000;
+
+	for (int a = 0; a < 3; a++) {
+		steps[a] = (long)(start_mm[a] * steps_per_mm[a] + (start_mm[a] < 0 ? -0.5 : 0.5));
+		avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('A'), a),
+			step_hook, (void *)(intptr_t)a);
+		avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ('A'), 3 + a),
+			dir_hook, (void *)(intptr_t)a);
+	}
+	for (int i = 0; i < 4; i++)
+		inp[i].irq = avr_io_getirq(avr, AVR_IOCTL_IOPORT_GETIRQ(inp[i].port), inp[i].bit);
+	update_inputs();
+	avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_ADC_GETIRQ, ADC_IRQ_OUT_TRIGGER),
+		adc_hook, NULL);
+
+	/* the pty part chats on stdout: keep that on stderr */
+	unsetenv("SIMAVR_UART_XTERM");
+	unsetenv("SIMAVR_UART_TAP");
+	fflush(stdout);
+	int saved = dup(1);
+	dup2(2, 1);
+	uart_pty_init(avr, &pty);
+	uart_pty_connect(&pty, '0');
+	fflush(stdout);
+	dup2(saved, 1);
+	close(saved);
+	uint32_t f = 0;
+	avr_ioctl(avr, AVR_IOCTL_UART_GET_FLAGS('0'), &f);
+	f &= ~AVR_UART_FLAG_POLL_SLEEP;
+	avr_ioctl(avr, AVR_IOCTL_UART_SET_FLAGS('0'), &f);
+	if (!pty.pty.slavename[0])
+		die("no pseudo-terminal\n");
+	printf("PORT %s\n", pty.pty.slavename);
+	fflush(stdout);
+
+	signal(SIGTERM, on_signal);
+	signal(SIGINT, on_signal);
+	pthread_t th;
+	pthread_create(&th, NULL, stdin_thread, NULL);
+
+	wall_start = wall_ns();
+	avr_cycle_count_t next_poll = 0;
+	for (;;) {
+		int st = avr_run(avr);
+		if (st == cpu_Done || st == cpu_Crashed) {
+			fprintf(stderr, "bench-sim: firmware stopped (%s) at pc 0x%05x, cycle %llu\n"
+				"CRASHED\n", st == cpu_Done ? "done" : "crashed", (unsigned)avr->pc,
+				(unsigned long long)avr->cycle);
+			_exit(3);
+		}
+		if (avr->pc == 0)            /* just reset */
+			sync_pin_registers();
+		if (avr->cycle < next_poll)
+			continue;
+		next_poll = avr->cycle + POLL_CYCLES;
+		char line[sizeof(queue[0])];
+		while (dequeue(line))
+			command(line);
+		update_inputs();
+		sync_pin_registers();
+		/* never run ahead of the wall clock (the firmware's ms are real ms) */
+		uint64_t sim = avr_cycles_to_nsec(avr, avr->cycle), wall = wall_ns() - wall_start;
+		if (sim > wall + 2000000)
+			usleep((sim - wall) / 1000);
+	}
+}

@@ -1,0 +1,273 @@
+"""The serial driver against the real firmware running under simavr.
+
+The harness (``firmware/build/bench-sim``) runs ``bench.elf`` on a simulated
+ATmega2560 at about real time, with a spring surface under the tool, limit switches
+that follow the simulated axes and an E-stop input. Motions are kept short.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+import serial
+
+from analysis.features import force_features
+from hardware.arduino import protocol as wire
+from hardware.arduino.driver import SerialBench
+from hardware.errors import AlarmError, DeviceDisconnectedError, OutOfWorkspaceError
+from hardware.interfaces import ProbeSettings, StopReason
+
+FIRMWARE = Path(__file__).resolve().parents[1] / "firmware"
+HARNESS = FIRMWARE / "build" / "bench-sim"
+
+
+@pytest.fixture(scope="session")
+def built() -> Path:
+    subprocess.run(["make", "-C", str(FIRMWARE), "harness"], check=True, capture_output=True)
+    return HARNESS
+
+
+@dataclass
+class Mega:
+    process: subprocess.Popen[str]
+    port: str
+
+    def send(self, command: str) -> None:
+        assert self.process.stdin is not None
+        self.process.stdin.write(command + "\n")
+        self.process.stdin.flush()
+
+    def where(self) -> tuple[float, float, float]:
+        self.send("where")
+        assert self.process.stdout is not None
+        line = self.process.stdout.readline().split()
+        assert line[0] == "POS", line
+        return float(line[1]), float(line[2]), float(line[3])
+
+
+def start_mega(built: Path, *, stiffness: float = 5.0, surface_mm: float = 70.0) -> Mega:
+    process = subprocess.Popen(
+        [
+            str(built),
+            "--stiffness",
+            str(stiffness),
+            "--surface-mm",
+            str(surface_mm),
+            "--start-x",
+            "3",
+            "--start-y",
+            "3",
+            "--start-z",
+            "76",
+        ],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    assert process.stdout is not None
+    first = process.stdout.readline().split()
+    assert first and first[0] == "PORT", first
+    mega = Mega(process, first[1])
+    mega.send("estop 0")
+    return mega
+
+
+def fast_homing(bench: SerialBench) -> None:
+    bench._command("SET", "home_slow", 5.0, timeout_s=2.0)
+    bench._command("SET", "home_pulloff", 1.0, timeout_s=2.0)
+    bench._load_settings()
+
+
+@pytest.fixture
+def mega(built: Path) -> Iterator[Mega]:
+    m = start_mega(built)
+    yield m
+    m.process.kill()
+    m.process.wait()
+
+
+@pytest.fixture
+def bench(mega: Mega) -> Iterator[SerialBench]:
+    b = SerialBench(mega.port, connect_timeout_s=10.0)
+    fast_homing(b)
+    b.home()
+    yield b
+    b.close()
+
+
+def test_firmware_host_unit_tests_pass():
+    result = subprocess.run(
+        ["make", "-s", "-C", str(FIRMWARE), "host-test"], capture_output=True, text=True
+    )
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert " passed, 0 failed" in result.stdout
+
+
+def test_firmware_builds_for_the_mega(built):
+    elf = FIRMWARE / "build" / "bench.elf"
+    assert (FIRMWARE / "build" / "bench.hex").stat().st_size > 0
+    sizes = subprocess.run(["avr-size", str(elf)], capture_output=True, text=True).stdout
+    text, data, bss = (int(v) for v in sizes.splitlines()[1].split()[:3])
+    assert text + data < 256 * 1024 and data + bss < 8 * 1024 - 1024  # leave stack room
+
+
+def test_home_then_move_arrives_where_asked(mega, bench):
+    assert bench.homed
+    x, y, z = mega.where()
+    assert (x, y, z) == pytest.approx((1.0, 1.0, 79.0), abs=0.01)  # pulled off the switches
+    bench.move_to(6.0, 4.5, 74.0)
+    assert bench.position().x_mm == pytest.approx(6.0, abs=0.01)
+    assert mega.where() == pytest.approx((6.0, 4.5, 74.0), abs=0.005)
+
+
+def test_a_target_outside_the_soft_limits_is_refused_and_nothing_moves(mega, bench):
+    before = mega.where()
+    with pytest.raises(OutOfWorkspaceError, match="nothing was moved"):
+        bench.move_to(250.0, 4.0, 70.0)
+    with pytest.raises(OutOfWorkspaceError):
+        bench.move_to(4.0, 4.0, 95.0)
+    time.sleep(0.2)
+    assert mega.where() == before
+
+
+def test_guarded_probe_measures_the_harness_spring(mega, bench):
+    bench.move_to(5.0, 5.0, 71.5)
+    trace = bench.probe(ProbeSettings(dwell_s=0.1))
+    assert trace.stop_reason == StopReason.THRESHOLD
+    stiffness = force_features(trace).stiffness_n_per_mm
+    assert stiffness == pytest.approx(5.0, rel=0.05)
+    assert trace.meta["dropped_samples"] == 0
+    rate = (trace.time_s.size - 1) / (trace.time_s[-1] - trace.time_s[0])
+    assert rate > 500  # the sample stream: >= 500 Hz (1 kHz nominal)
+    # contact where the harness put the surface (70 mm), stop at 1 N on a 5 N/mm spring
+    assert trace.tool_z_mm[trace.stop_index] == pytest.approx(70.0 - 1.0 / 5.0, abs=0.02)
+    assert trace.stop_index < trace.time_s.size - 50  # the dwell samples follow the stop
+
+
+def test_overforce_latches_an_alarm_that_unlock_clears(mega, bench):
+    bench.move_to(5.0, 5.0, 71.0)
+    timer = threading.Timer(0.4, lambda: mega.send("spike 6 40"))
+    timer.start()
+    trace = bench.probe(ProbeSettings(seek_feed_mm_s=0.5))
+    timer.cancel()
+    assert trace.stop_reason == StopReason.FORCE_LIMIT
+    alarm = bench.alarm()
+    assert alarm is not None and alarm.code == "force_limit"
+    with pytest.raises(AlarmError, match="force_limit"):
+        bench.move_to(5.0, 5.0, 74.0)
+    assert trace.force_n.max() >= 4.5  # the sample that tripped the limit is recorded
+    time.sleep(0.3)  # let the 40 ms spike pass
+    bench.unlock()
+    assert bench.alarm() is None
+    bench.move_to(5.0, 5.0, 74.0)  # the force limit keeps the position: no re-homing
+
+
+def test_losing_the_heartbeat_mid_move_stops_motion(mega, bench):
+    port = bench.port
+    bench.close()
+    raw = serial.Serial(port, wire.BAUD, timeout=0.2)
+    raw.write(wire.frame(100, "MOVE", 60.0, 5.0, 74.0))  # ~2.5 s of motion, no heartbeat
+    time.sleep(1.5)
+    x1 = mega.where()[0]
+    time.sleep(0.5)
+    x2 = mega.where()[0]
+    lines = raw.read(4096).decode()
+    raw.close()
+    assert x1 == x2 and x1 < 40.0  # stopped part-way, ~0.5 s after the last byte
+    assert "ALARM:5 heartbeat" in lines
+    assert "error:5 N100 alarm" in lines
+
+
+def test_estop_pin_mid_move_stops_within_one_sample_period(mega, bench):
+    worker = threading.Thread(
+        target=lambda: pytest.raises(AlarmError, bench.move_to, 60.0, 5.0, 74.0)
+    )
+    worker.start()
+    time.sleep(1.0)
+    mega.send("estop 1")
+    at_press = mega.where()
+    time.sleep(0.3)
+    after = mega.where()
+    worker.join(timeout=5)
+    assert not worker.is_alive()
+    # 25 mm/s on X: one 1 ms sample period is 0.025 mm; allow one period plus a step
+    assert abs(after[0] - at_press[0]) <= 0.025 + 1 / 320
+    alarm = bench.alarm()
+    assert alarm is not None and alarm.code == "estop_pin"
+    with pytest.raises(AlarmError, match="E-stop"):
+        bench.unlock()  # refused while the input is still pressed
+    mega.send("estop 0")
+    bench.unlock()
+    assert not bench.homed  # an E-stop loses the position: home again
+    bench.home()
+    assert bench.homed
+
+
+def test_host_estop_bypasses_the_command_in_flight(mega, bench):
+    errors: list[Exception] = []
+
+    def move() -> None:
+        try:
+            bench.move_to(60.0, 5.0, 74.0)
+        except AlarmError as error:
+            errors.append(error)
+
+    worker = threading.Thread(target=move)
+    worker.start()
+    time.sleep(0.8)
+    bench.estop()  # from another thread, while move_to waits for its reply
+    worker.join(timeout=5)
+    assert errors and "host_estop" in str(errors[0])
+    first = mega.where()
+    time.sleep(0.3)
+    assert mega.where() == first
+
+
+def test_garbage_truncated_and_bad_checksum_lines_give_errors_and_no_motion(mega, bench):
+    port = bench.port
+    bench.close()
+    before = mega.where()
+    raw = serial.Serial(port, wire.BAUD, timeout=0.3)
+    good = wire.frame(7, "MOVE", 30.0, 5.0, 74.0).decode().strip()
+    raw.write(b"\x01\x02garbage\n")
+    raw.write(good[: len(good) // 2].encode() + b"\n")  # truncated
+    raw.write(good[:-2].encode() + b"00\n")  # wrong checksum
+    raw.write(good.replace("30", "39").encode() + b"\n")  # a corrupted digit
+    time.sleep(0.3)
+    raw.write(b"N8 " + b"A" * 120 + b"\n")  # overflow
+    time.sleep(0.5)
+    lines = raw.read(4096).decode().splitlines()
+    raw.close()
+    errors = [line for line in lines if line.startswith("error:")]
+    assert errors[:4] == [
+        "error:1 N? checksum",
+        "error:1 N7 checksum",
+        "error:1 N7 checksum",
+        "error:1 N7 checksum",
+    ]
+    assert errors[4].startswith("error:8")
+    assert mega.where() == before
+
+
+def test_a_port_that_disappears_mid_probe_gives_a_clear_error_and_recovers(mega, bench):
+    bench.move_to(5.0, 5.0, 71.5)
+    killer = threading.Timer(0.5, lambda: bench._serial.close())  # the cable is pulled
+    killer.start()
+    with pytest.raises(DeviceDisconnectedError, match="went away"):
+        bench.probe(ProbeSettings(seek_feed_mm_s=0.5))
+    killer.cancel()
+    time.sleep(1.0)  # the firmware stops on the lost heartbeat
+    bench.reconnect()
+    alarm = bench.alarm()
+    assert alarm is not None and alarm.code == "heartbeat"
+    bench.unlock()
+    bench.move_to(5.0, 5.0, 71.5)  # the position is kept
+    trace = bench.probe()
+    assert trace.stop_reason == StopReason.THRESHOLD
