@@ -28,3 +28,22 @@ def test_bench_sim_prints_one_json_line():
     assert figures["probes"] == 100
     assert figures["probes_per_s"] > 0 and figures["realtime_factor"] > 0
     assert set(figures["probes_per_s_by_material"]) == {"pla15", "pla5", "tpu", "porcine"}
+
+
+def test_bench_serial_prints_one_json_line():
+    out = (
+        subprocess.run(
+            [sys.executable, str(BENCHMARKS / "bench_serial.py"), "--quick"],
+            capture_output=True,
+            text=True,
+            check=True,
+            timeout=300,
+        )
+        .stdout.strip()
+        .splitlines()
+    )
+    assert len(out) == 1
+    figures = json.loads(out[0])
+    assert figures["round_trip_ms_median"] > 0
+    assert figures["sample_rate_hz"] > 500
+    assert figures["uart_limit_lines_per_s"] > figures["sample_rate_hz"]

@@ -68,7 +68,7 @@ def start_mega(built: Path, *, stiffness: float = 5.0, surface_mm: float = 70.0)
         ],
         stdin=subprocess.PIPE,
         stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
         text=True,
     )
     assert process.stdout is not None
@@ -186,9 +186,15 @@ def test_losing_the_heartbeat_mid_move_stops_motion(mega, bench):
 
 
 def test_estop_pin_mid_move_stops_within_one_sample_period(mega, bench):
-    worker = threading.Thread(
-        target=lambda: pytest.raises(AlarmError, bench.move_to, 60.0, 5.0, 74.0)
-    )
+    errors: list[Exception] = []
+
+    def move() -> None:
+        try:
+            bench.move_to(60.0, 5.0, 74.0)
+        except AlarmError as error:
+            errors.append(error)
+
+    worker = threading.Thread(target=move)
     worker.start()
     time.sleep(1.0)
     mega.send("estop 1")
@@ -196,7 +202,7 @@ def test_estop_pin_mid_move_stops_within_one_sample_period(mega, bench):
     time.sleep(0.3)
     after = mega.where()
     worker.join(timeout=5)
-    assert not worker.is_alive()
+    assert not worker.is_alive() and errors and "estop_pin" in str(errors[0])
     # 25 mm/s on X: one 1 ms sample period is 0.025 mm; allow one period plus a step
     assert abs(after[0] - at_press[0]) <= 0.025 + 1 / 320
     alarm = bench.alarm()
@@ -271,3 +277,38 @@ def test_a_port_that_disappears_mid_probe_gives_a_clear_error_and_recovers(mega,
     bench.move_to(5.0, 5.0, 71.5)  # the position is kept
     trace = bench.probe()
     assert trace.stop_reason == StopReason.THRESHOLD
+
+
+def test_cli_probe_on_the_serial_bench(built):
+    import json
+    import sys
+
+    mega = start_mega(built, stiffness=8.0, surface_mm=74.0)
+    try:
+        exe = Path(sys.executable).with_name("delineate")
+        result = subprocess.run(
+            [
+                str(exe),
+                "probe",
+                "--bench",
+                "serial",
+                "--port",
+                mega.port,
+                "--x",
+                "4",
+                "--y",
+                "4",
+                "--json",
+            ],
+            capture_output=True,
+            text=True,
+            timeout=180,
+        )
+        assert result.returncode == 0, result.stderr
+        summary = json.loads(result.stdout)
+        assert summary["stop_reason"] == "threshold"
+        assert summary["stiffness_n_per_mm"] == pytest.approx(8.0, rel=0.05)
+        assert summary["contact_z_mm"] == pytest.approx(74.0, abs=0.05)
+    finally:
+        mega.process.kill()
+        mega.process.wait()
