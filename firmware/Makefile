@@ -75,7 +75,7 @@ $(BUILD)/bench-sim: sim/bench_sim.c
 	@mkdir -p $(BUILD)
 	gcc -O2 -Wall -o $@ $< $$(pkg-config --cflags simavr simavrparts) -lsimavrparts -lsimavr -lelf -lpthread -lutil -lm
 
-harness: $(BUILD)/bench-sim $(BUILD)/bench.elf
+harness: $(BUILD)/bench-sim $(BUILD)/bench.hex
 
 sim: harness
 	./$(BUILD)/bench-sim --elf $(BUILD)/bench.elf
