@@ -87,3 +87,10 @@ def test_serial_bench_is_refused_with_a_clear_message(tmp_path):
     result = run("probe", "--bench-file", str(bench), check=False)
     assert result.returncode == 2
     assert "/dev/ttyACM7" in result.stderr
+
+
+def test_devices_lists_serial_ports_as_json():
+    listing = json.loads(run("devices", "--json").stdout)
+    assert isinstance(listing["serial"], list)
+    for port in listing["serial"]:
+        assert set(port) == {"device", "description", "hwid"}

@@ -312,3 +312,16 @@ def test_cli_probe_on_the_serial_bench(built):
     finally:
         mega.process.kill()
         mega.process.wait()
+
+
+def test_a_limit_switch_outside_homing_latches_hard_limit_and_loses_position(mega, bench):
+    mega.send("limit y 1")  # a switch opens (or its wire breaks) while idle
+    time.sleep(0.2)
+    alarm = bench.alarm()
+    assert alarm is not None and alarm.code == "hard_limit"
+    mega.send("limit y auto")
+    time.sleep(0.1)
+    bench.unlock()
+    assert not bench.homed
+    with pytest.raises(Exception, match="home"):
+        bench.move_to(5.0, 5.0, 74.0)
