@@ -13,6 +13,7 @@ import tyro
 
 from app.benches import build_bench
 from app.config import Config, ConfigError, SerialBenchConfig, SimBenchConfig, load_config
+from app.session import SessionError
 from hardware.errors import BenchError, SceneError
 from hardware.sim.scene import bundled_scene_names, load_scene
 
@@ -152,6 +153,245 @@ def serve(
         console.stop()
 
 
+def _plan_from_args(
+    bench,
+    plan: str,
+    sample: str | None,
+    center: tuple[float, float] | None,
+    n: int,
+    m: int,
+    step_mm: float,
+    vertices: tuple[float, ...] | None,
+    spokes: int,
+    margin_mm: float,
+    spacing_mm: float,
+    offset_mm: float,
+):
+    from analysis import planning
+    from app.scan import workspace_of
+    from hardware.sim.bench import SimBench
+
+    workspace = workspace_of(bench)
+    points = None
+    if vertices is not None:
+        if len(vertices) % 2:
+            raise ValueError("--vertices takes x y pairs in mm (an even count of numbers)")
+        points = [(vertices[i], vertices[i + 1]) for i in range(0, len(vertices), 2)]
+    if plan == "raster":
+        if center is None:
+            if sample is None:
+                raise ValueError("a raster needs --center X Y or --sample NAME")
+            if not isinstance(bench.motion, SimBench):
+                raise ValueError("the real bench has no named samples: give --center X Y")
+            center = bench.motion.scene.sample(sample).center_xy_mm
+        return planning.raster(center, n, m, step_mm, workspace=workspace)
+    if points is None:
+        raise ValueError(f"a {plan} plan needs --vertices x1 y1 x2 y2 ... (mm)")
+    if plan == "spokes":
+        return planning.spokes(points, spokes, step_mm, margin_mm, workspace=workspace)
+    return planning.polyline(points, spacing_mm, offset_mm, workspace=workspace)
+
+
+def scan(
+    plan: Literal["raster", "spokes", "polyline"] = "raster",
+    scene: str = "materials",
+    sample: str | None = None,
+    center: tuple[float, float] | None = None,
+    n: int = 10,
+    m: int = 10,
+    step_mm: float = 1.0,
+    vertices: tuple[float, ...] | None = None,
+    spokes: int = 8,
+    margin_mm: float = 2.0,
+    spacing_mm: float = 1.0,
+    offset_mm: float = 0.0,
+    session: Path | None = None,
+    resume: Path | None = None,
+    model: Path | None = None,
+    label: str | None = None,
+    seed: int = 0,
+    bench: Literal["sim", "serial"] | None = None,
+    port: str | None = None,
+    bench_file: Path | None = None,
+    force_threshold_n: float | None = None,
+    feed_mm_s: float | None = None,
+    json_output: Annotated[bool, tyro.conf.arg(name="json")] = False,
+) -> None:
+    """Run a probe plan headless (raster, spokes or polyline), recording a session.
+
+    Args:
+        plan: raster (by --center or --sample), spokes (ROI --vertices), polyline (--vertices).
+        scene: Bundled scene name or scene file (simulated bench).
+        sample: Centre the raster on this sample of the scene.
+        center: Raster centre X Y, mm.
+        n: Raster columns (along X).
+        m: Raster rows (along Y).
+        step_mm: Raster step, or step along each spoke, mm.
+        vertices: ROI polygon (spokes) or polyline vertices: x1 y1 x2 y2 ..., mm.
+        spokes: Number of spokes from the ROI centroid.
+        margin_mm: How far spokes run past the ROI edge, mm.
+        spacing_mm: Distance between polyline stations, mm.
+        offset_mm: Probe +/- this far across the polyline at each station, mm.
+        session: Session directory (default: a new one in the per-user sessions folder).
+        resume: Continue the interrupted job of this session instead of starting a new one.
+        model: Trained model to classify each probe with.
+        label: What was probed (e.g. tpu), stored with the job for training.
+        seed: Simulator seed.
+        bench: The simulated twin (default) or the real bench over serial.
+        port: Serial port of the real bench.
+        bench_file: TOML bench file.
+        force_threshold_n: Stop each descent at this force, N.
+        feed_mm_s: Descent feed while recording, mm/s.
+        json_output: Print the session path, probe count and exit status as JSON.
+    """
+    from app.jobs import JobSpec
+    from app.scan import resume_scan, start_scan
+    from app.session import new_session_dir
+
+    bench_config = _bench_config(bench, port, scene, seed, bench_file)
+    config = _config(bench_file)
+    settings = config.probe
+    if force_threshold_n is not None:
+        settings = replace(settings, force_threshold_n=force_threshold_n)
+    if feed_mm_s is not None:
+        settings = replace(settings, feed_mm_s=feed_mm_s)
+    settings.validate(force_limit_n=4.5)
+    device = build_bench(bench_config)
+    try:
+        if resume is not None:
+            result = resume_scan(device, resume, progress=True)
+        else:
+            the_plan = _plan_from_args(
+                device,
+                plan,
+                sample,
+                center,
+                n,
+                m,
+                step_mm,
+                vertices,
+                spokes,
+                margin_mm,
+                spacing_mm,
+                offset_mm,
+            )
+            spec = JobSpec(
+                plan=the_plan.to_dict(),
+                probe=settings,
+                model=str(model) if model else None,
+                label=label,
+            )
+            meta = {
+                "bench": device.kind,
+                "scene": device.scene,
+                "seed": seed,
+                "model": spec.model,
+                "label": label,
+            }
+            result = start_scan(device, the_plan, spec, session or new_session_dir(), meta)
+    finally:
+        device.close()
+    if json_output:
+        print(json.dumps(result.as_dict()))
+    else:
+        print(
+            f"session {result.session}: job {result.job_id} {result.state}, "
+            f"{result.probes}/{result.total} probes"
+        )
+    if result.state not in ("completed",):
+        raise SystemExit(1)
+
+
+def _bench_config(bench, port, scene, seed, bench_file):
+    config = _config(bench_file)
+    bench_config = config.bench
+    if bench == "serial" and not isinstance(bench_config, SerialBenchConfig):
+        bench_config = SerialBenchConfig()
+    elif bench == "sim" and not isinstance(bench_config, SimBenchConfig):
+        bench_config = SimBenchConfig()
+    if isinstance(bench_config, SerialBenchConfig) and port is not None:
+        bench_config = replace(bench_config, port=port)
+    elif port is not None:
+        raise ValueError("--port is for the serial bench: add --bench serial")
+    if isinstance(bench_config, SimBenchConfig):
+        bench_config = replace(
+            bench_config,
+            scene=scene if bench_file is None or scene != "materials" else bench_config.scene,
+            seed=seed if seed else bench_config.seed,
+        )
+    return bench_config
+
+
+def sessions(
+    directory: Annotated[Path | None, tyro.conf.Positional] = None,
+    json_output: Annotated[bool, tyro.conf.arg(name="json")] = False,
+) -> None:
+    """List recorded sessions with their probe counts and job states.
+
+    Args:
+        directory: Folder of sessions (default: the per-user sessions folder).
+        json_output: Print JSON.
+    """
+    from app.session import DB_NAME, SessionError, SessionReader, default_sessions_dir
+
+    root = directory or default_sessions_dir()
+    rows = []
+    candidates = [root] if (root / DB_NAME).exists() else sorted(root.glob("*"))
+    for path in candidates:
+        if not (path / DB_NAME).exists():
+            continue
+        try:
+            reader = SessionReader(path)
+        except SessionError as error:
+            rows.append({"session": str(path), "error": str(error)})
+            continue
+        try:
+            meta = reader.meta()
+            jobs = reader.jobs()
+            rows.append(
+                {
+                    "session": str(path),
+                    "scene": meta.get("scene"),
+                    "bench": meta.get("bench"),
+                    "probes": sum(j["probes"] for j in jobs),
+                    "jobs": [
+                        {"id": j["id"], "state": j["state"], "probes": j["probes"]} for j in jobs
+                    ],
+                }
+            )
+        finally:
+            reader.close()
+    if json_output:
+        print(json.dumps(rows, indent=2))
+        return
+    if not rows:
+        print(f"no sessions in {root}")
+    for row in rows:
+        if "error" in row:
+            print(f"{row['session']}: {row['error']}")
+            continue
+        states = ", ".join(f"job {j['id']} {j['state']} ({j['probes']})" for j in row["jobs"])
+        print(f"{row['session']}  {row['bench']}/{row['scene']}  {row['probes']} probes  {states}")
+
+
+def export(
+    session: Annotated[Path, tyro.conf.Positional],
+    to: Literal["parquet", "csv", "wav", "ply"],
+    out: Path,
+) -> None:
+    """Export a session: features (parquet, csv), audio (wav), keyframe clouds (ply).
+
+    Args:
+        session: The session directory.
+        to: Export format.
+        out: Directory to write into.
+    """
+    from app.export import export_session
+
+    written = export_session(session, to, out)
+    print(f"wrote {len(written)} file(s) to {out}")
+
+
 def devices(json_output: Annotated[bool, tyro.conf.arg(name="json")] = False) -> None:
     """List the devices a real bench could use (serial ports for now)."""
     from hardware.arduino.driver import list_serial_ports
@@ -168,7 +408,15 @@ def devices(json_output: Annotated[bool, tyro.conf.arg(name="json")] = False) ->
         print(f"serial  {p['device']:<16} {p['description']}  {p['hwid']}")
 
 
-COMMANDS = {"scenes": scenes, "probe": probe, "serve": serve, "devices": devices}
+COMMANDS = {
+    "scenes": scenes,
+    "probe": probe,
+    "scan": scan,
+    "sessions": sessions,
+    "export": export,
+    "serve": serve,
+    "devices": devices,
+}
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -180,7 +428,7 @@ def main(argv: list[str] | None = None) -> None:
             description="delineate: multimodal palpation bench for tissue boundary delineation.",
             args=argv,
         )
-    except (BenchError, SceneError, ConfigError, ValueError, KeyError) as error:
+    except (BenchError, SceneError, ConfigError, SessionError, ValueError, KeyError) as error:
         message = error.args[0] if isinstance(error, KeyError) and error.args else error
         print(f"delineate: error: {message}", file=sys.stderr)
         raise SystemExit(2) from None

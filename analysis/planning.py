@@ -1,0 +1,559 @@
+"""Probe plans: where the bench probes, in what order, and how long it will take.
+
+Frame and units: the stage frame, millimetres, X and Y along the stages. A target is
+an (x, y) point in mm; a plan's targets are an (N, 2) array in probing order. The
+default workspace is 0..200 mm in X and Y with a resolution of one X/Y step
+(1/320 mm).
+
+Plan kinds (each builder validates its geometry and the workspace, raising
+``PlanError``, and records its arguments in ``Plan.params``):
+
+* ``raster``: an n x m grid centred on a point, probed row by row in alternating
+  direction (boustrophedon). The paper's default is 10 x 10 at 1 mm.
+* ``spokes``: the paper's vision-guided boundary search. Rays at equal angles from
+  the centre of a region of interest (ROI) polygon, sampled every step out to the
+  ROI edge plus a margin.
+* ``polyline``: stations at equal arc length along a polyline, optionally as a pair
+  of points straddling it at +/- an offset along the local normal.
+
+New kinds register with ``@register_plan("name")`` and are built by name with
+``build_plan(kind, **params)``.
+
+The step protocol (what the worker runs)::
+
+    gen = plan.steps()
+    target = next(gen)                  # the first (x, y) target, mm
+    while True:
+        result = probe_at(target)       # whatever the worker records for one probe
+        try:
+            target = gen.send(result)   # the next target, chosen after seeing the result
+        except StopIteration:
+            break                       # the plan is complete
+
+The worker calls ``next(gen)`` for the first target, then ``gen.send(result)`` after
+every probe, and stops at ``StopIteration``. Static plans ignore the results; an
+adaptive plan may choose its next target from them, so the worker must always send
+the result of the probe it just made. To resume a saved job, rebuild the plan with
+``Plan.from_dict`` and replay the recorded results the same way (``next``, then one
+``send`` per finished probe): the generator then yields the first target not yet
+probed.
+"""
+
+from __future__ import annotations
+
+import copy
+import inspect
+import math
+from collections.abc import Callable, Generator
+from dataclasses import dataclass, field
+from typing import Any, TypeVar
+
+import numpy as np
+import numpy.typing as npt
+import shapely
+from shapely.geometry import LineString, MultiPoint, Point, Polygon
+
+MIN_ROI_AREA_MM2 = 1e-6
+_LENGTH_TOL_MM = 1e-9
+
+
+class PlanError(ValueError):
+    """A plan cannot be built or run as asked (the message says what and where)."""
+
+
+@dataclass(frozen=True)
+class Workspace:
+    """Where the X/Y stages can probe: inclusive ranges (mm) and one stage step (mm)."""
+
+    x_mm: tuple[float, float] = (0.0, 200.0)
+    y_mm: tuple[float, float] = (0.0, 200.0)
+    resolution_mm: float = 1.0 / 320.0
+
+    def __post_init__(self) -> None:
+        for name, (lo, hi) in (("X", self.x_mm), ("Y", self.y_mm)):
+            if not (math.isfinite(lo) and math.isfinite(hi)) or hi <= lo:
+                raise PlanError(f"workspace: {name} range {lo:g}..{hi:g} mm is empty")
+        if not math.isfinite(self.resolution_mm) or self.resolution_mm <= 0:
+            raise PlanError(
+                f"workspace: resolution {self.resolution_mm:g} mm must be a positive number"
+            )
+
+    def outside(self, x_mm: float, y_mm: float) -> str | None:
+        """Why (x, y) mm is not a reachable target, or ``None`` when it is inside."""
+        if not (math.isfinite(x_mm) and math.isfinite(y_mm)):
+            return "is not a finite point"
+        ranges = []
+        for name, value, (lo, hi) in (("X", x_mm, self.x_mm), ("Y", y_mm, self.y_mm)):
+            if value < lo - _LENGTH_TOL_MM or value > hi + _LENGTH_TOL_MM:
+                ranges.append(f"{name} {lo:g}..{hi:g} mm")
+        if ranges:
+            return "is outside the workspace " + " and ".join(ranges)
+        return None
+
+
+def _axis_times_s(distance_mm: np.ndarray, rate_mm_s: float, accel_mm_s2: float) -> np.ndarray:
+    """Trapezoidal (triangular when short) profile time of one axis per distance, s."""
+    d = np.abs(distance_mm)
+    full = d / rate_mm_s + rate_mm_s / accel_mm_s2
+    short = 2.0 * np.sqrt(d / accel_mm_s2)
+    return np.where(d >= rate_mm_s * rate_mm_s / accel_mm_s2, full, short)
+
+
+@dataclass(frozen=True)
+class MotionModel:
+    """Motion-time model of the X/Y stages and the probe cycle.
+
+    Each axis follows its own trapezoidal velocity profile (rate mm/s, acceleration
+    mm/s²); the axes start together and the slower one sets the move time. ``probe_s``
+    is one probe cycle (descend, press, dwell, retract), measured on the simulated bench.
+    """
+
+    xy_rate_mm_s: float = 25.0
+    xy_accel_mm_s2: float = 200.0
+    probe_s: float = 3.7
+
+    def __post_init__(self) -> None:
+        for name in ("xy_rate_mm_s", "xy_accel_mm_s2"):
+            value = getattr(self, name)
+            if not math.isfinite(value) or value <= 0:
+                raise PlanError(f"motion model: {name} must be a positive number, got {value:g}")
+        if not math.isfinite(self.probe_s) or self.probe_s < 0:
+            raise PlanError(f"motion model: probe_s must be >= 0 s, got {self.probe_s:g}")
+
+    def move_time_s(self, a: npt.ArrayLike, b: npt.ArrayLike) -> float:
+        """Time of the straight move from (x, y) ``a`` to (x, y) ``b`` (mm), s."""
+        delta = np.asarray(b, dtype=np.float64) - np.asarray(a, dtype=np.float64)
+        if delta.shape != (2,):
+            raise PlanError(
+                f"motion model: a move needs two (x, y) points, got shape {delta.shape}"
+            )
+        return float(_axis_times_s(delta, self.xy_rate_mm_s, self.xy_accel_mm_s2).max())
+
+    def plan_duration_s(self, targets: npt.ArrayLike) -> float:
+        """Moves between consecutive targets ((N, 2) mm, from the first) plus one probe each, s."""
+        points = _as_points("motion model", "targets", targets, allow_empty=True)
+        if points.shape[0] == 0:
+            return 0.0
+        times = _axis_times_s(np.diff(points, axis=0), self.xy_rate_mm_s, self.xy_accel_mm_s2)
+        moves = float(times.max(axis=1).sum()) if times.size else 0.0
+        return moves + self.probe_s * points.shape[0]
+
+
+@dataclass(frozen=True, eq=False, repr=False)
+class Plan:
+    """A probe plan: its kind, how it was made, and its targets in probing order.
+
+    ``params`` is JSON-serialisable (floats, ints, strings, lists, dicts) and records the
+    builder's arguments plus per-target bookkeeping. ``targets`` is a read-only (N, 2)
+    float array of (x, y) mm in the stage frame. Plans compare equal when kind, params
+    and targets are equal.
+    """
+
+    kind: str
+    params: dict[str, Any] = field(default_factory=dict)
+    targets: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+
+    def __post_init__(self) -> None:
+        points = _as_points(self.kind, "targets", self.targets, allow_empty=True).copy()
+        points.flags.writeable = False
+        object.__setattr__(self, "targets", points)
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, Plan):
+            return NotImplemented
+        return (
+            self.kind == other.kind
+            and self.params == other.params
+            and np.array_equal(self.targets, other.targets)
+        )
+
+    def __repr__(self) -> str:
+        return f"Plan(kind={self.kind!r}, probe_count={self.probe_count})"
+
+    @property
+    def probe_count(self) -> int:
+        """Number of targets (one probe each)."""
+        return int(self.targets.shape[0])
+
+    def estimated_duration_s(self, model: MotionModel = MotionModel()) -> float:
+        """Moves from the first target through the last plus one probe cycle per target, s."""
+        return model.plan_duration_s(self.targets)
+
+    def travel_mm(self) -> float:
+        """Length of the straight path through the targets in order, mm."""
+        if self.probe_count < 2:
+            return 0.0
+        return float(np.linalg.norm(np.diff(self.targets, axis=0), axis=1).sum())
+
+    def validate(self, workspace: Workspace = Workspace()) -> None:
+        """Raise ``PlanError`` naming the first target (index, x, y) outside ``workspace``."""
+        for index, (x, y) in enumerate(self.targets):
+            why = workspace.outside(float(x), float(y))
+            if why is not None:
+                raise PlanError(f"{self.kind}: target {index} at ({x:.2f}, {y:.2f}) mm {why}")
+
+    def steps(self) -> Generator[tuple[float, float], object, None]:
+        """Targets one at a time as (x, y) mm; accepts each probe's result via ``send``.
+
+        See the module docstring for the protocol. A static plan ignores the results.
+        """
+        for x, y in self.targets:
+            _ = yield (float(x), float(y))
+
+    def to_dict(self) -> dict[str, Any]:
+        """``{"kind", "params", "targets"}`` with targets as nested lists of floats (JSON-ready)."""
+        return {
+            "kind": self.kind,
+            "params": copy.deepcopy(self.params),
+            "targets": self.targets.tolist(),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Plan:
+        """The plan saved by ``to_dict`` (also after a JSON round trip)."""
+        if not isinstance(d, dict):
+            raise PlanError(f"plan: a saved plan is a dict, got {type(d).__name__}")
+        missing = [key for key in ("kind", "params", "targets") if key not in d]
+        if missing:
+            raise PlanError(f"plan: saved plan is missing {', '.join(missing)}")
+        kind, params = d["kind"], d["params"]
+        if not isinstance(kind, str) or not kind:
+            raise PlanError(f"plan: saved kind must be a non-empty string, got {kind!r}")
+        if not isinstance(params, dict):
+            raise PlanError(f"{kind}: saved params must be a dict, got {type(params).__name__}")
+        return cls(kind=kind, params=copy.deepcopy(params), targets=np.asarray(d["targets"]))
+
+
+PlanBuilder = TypeVar("PlanBuilder", bound=Callable[..., Plan])
+
+PLAN_BUILDERS: dict[str, Callable[..., Plan]] = {}
+"""Plan kinds by name; add to it with ``register_plan``."""
+
+
+def register_plan(name: str) -> Callable[[PlanBuilder], PlanBuilder]:
+    """Decorator registering a plan builder under ``name`` (refuses a name already taken)."""
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"a plan kind needs a non-empty string name, got {name!r}")
+
+    def decorate(builder: PlanBuilder) -> PlanBuilder:
+        if name in PLAN_BUILDERS:
+            existing = PLAN_BUILDERS[name]
+            owner = f"{existing.__module__}.{getattr(existing, '__qualname__', existing)}"
+            raise ValueError(f"plan kind {name!r} is already registered (by {owner})")
+        PLAN_BUILDERS[name] = builder
+        return builder
+
+    return decorate
+
+
+def build_plan(kind: str, **params: Any) -> Plan:
+    """Build a plan of a registered ``kind`` from keyword arguments of its builder."""
+    builder = PLAN_BUILDERS.get(kind)
+    if builder is None:
+        known = ", ".join(sorted(PLAN_BUILDERS)) or "none"
+        raise PlanError(f"unknown plan kind {kind!r}; known kinds: {known}")
+    try:
+        inspect.signature(builder).bind(**params)
+    except TypeError as exc:
+        raise PlanError(f"{kind}: {exc}") from None
+    return builder(**params)
+
+
+# -- validation helpers ---------------------------------------------------------------------
+
+
+def _as_points(
+    where: str, name: str, value: npt.ArrayLike, *, allow_empty: bool = False
+) -> np.ndarray:
+    """``value`` as a finite (K, 2) float array, mm, or ``PlanError``."""
+    try:
+        points = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise PlanError(f"{where}: {name} must be (x, y) points in mm") from None
+    if allow_empty and points.size == 0:
+        return points.reshape(0, 2)
+    if points.ndim != 2 or points.shape[1] != 2:
+        raise PlanError(f"{where}: {name} must have shape (N, 2), got {points.shape}")
+    bad = np.flatnonzero(~np.isfinite(points).all(axis=1))
+    if bad.size:
+        raise PlanError(f"{where}: {name} point {bad[0]} is not finite: {points[bad[0]].tolist()}")
+    return points
+
+
+def _as_xy(where: str, name: str, value: npt.ArrayLike) -> tuple[float, float]:
+    """``value`` as one finite (x, y) point in mm."""
+    try:
+        point = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        point = np.zeros(0)
+    if point.shape != (2,) or not np.isfinite(point).all():
+        raise PlanError(f"{where}: {name} must be a finite (x, y) point in mm, got {value!r}")
+    return float(point[0]), float(point[1])
+
+
+def _count(where: str, name: str, value: object, minimum: int) -> int:
+    """``value`` as an integer >= ``minimum`` (integral floats accepted)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise PlanError(f"{where}: {name} must be an integer >= {minimum}, got {value!r}")
+    if isinstance(value, (float, np.floating)) and not float(value).is_integer():
+        raise PlanError(f"{where}: {name} must be an integer >= {minimum}, got {value!r}")
+    count = int(value)
+    if count < minimum:
+        raise PlanError(f"{where}: {name} must be an integer >= {minimum}, got {count}")
+    return count
+
+
+def _length(where: str, label: str, value: object, *, minimum: float, reason: str) -> float:
+    """``value`` as a finite length in mm that is at least ``minimum``."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise PlanError(f"{where}: {label} must be a number of mm, got {value!r}")
+    length = float(value)
+    if not math.isfinite(length):
+        raise PlanError(f"{where}: {label} must be a finite number of mm, got {length}")
+    if length < minimum:
+        raise PlanError(f"{where}: {label} {length:g} mm is {reason}")
+    return length
+
+
+def _step(where: str, label: str, value: object, workspace: Workspace) -> float:
+    """A sampling step in mm no finer than the stage resolution."""
+    res = workspace.resolution_mm
+    return _length(
+        where, label, value, minimum=res, reason=f"below the stage resolution {res:g} mm"
+    )
+
+
+# -- builders ---------------------------------------------------------------------------------
+
+
+@register_plan("raster")
+def raster(
+    center_xy_mm: npt.ArrayLike,
+    n: int = 10,
+    m: int = 10,
+    step_mm: float = 1.0,
+    *,
+    workspace: Workspace = Workspace(),
+) -> Plan:
+    """An n x m grid (n columns along X, m rows along Y) centred on ``center_xy_mm``.
+
+    Targets are ``step_mm`` apart and visited row by row from low Y, the first row from
+    low X and each following row in the opposite direction, so consecutive targets are
+    always neighbours. The paper's default is 10 x 10 at 1 mm.
+    """
+    where = "raster"
+    cx, cy = _as_xy(where, "center_xy_mm", center_xy_mm)
+    n = _count(where, "n", n, 1)
+    m = _count(where, "m", m, 1)
+    step = _step(where, "step", step_mm, workspace)
+    xs = cx + (np.arange(n) - (n - 1) / 2.0) * step
+    ys = cy + (np.arange(m) - (m - 1) / 2.0) * step
+    rows = [
+        np.column_stack([xs if j % 2 == 0 else xs[::-1], np.full(n, y)]) for j, y in enumerate(ys)
+    ]
+    plan = Plan(
+        kind=where,
+        params={"center_xy_mm": [cx, cy], "n": n, "m": m, "step_mm": step},
+        targets=np.concatenate(rows),
+    )
+    plan.validate(workspace)
+    return plan
+
+
+def _roi_polygon(where: str, roi: np.ndarray) -> Polygon:
+    """A simple polygon with non-zero area from (K, 2) vertices, or ``PlanError``."""
+    vertices = roi[:-1] if roi.shape[0] > 1 and np.array_equal(roi[0], roi[-1]) else roi
+    if vertices.shape[0] < 3:
+        raise PlanError(f"{where}: ROI polygon needs at least 3 vertices, got {vertices.shape[0]}")
+    if MultiPoint([tuple(p) for p in vertices]).convex_hull.area <= MIN_ROI_AREA_MM2:
+        raise PlanError(f"{where}: ROI polygon has zero area (collinear vertices)")
+    polygon = Polygon(vertices)
+    reason = shapely.is_valid_reason(polygon)
+    if not shapely.is_valid(polygon):
+        if "self-intersection" in reason.lower():
+            location = reason[reason.find("[") :] if "[" in reason else ""
+            near = ""
+            if location:
+                x, y = (float(v) for v in location.strip("[]").split()[:2])
+                near = f" near ({x:.2f}, {y:.2f}) mm"
+            raise PlanError(f"{where}: ROI polygon is self-intersecting{near}")
+        raise PlanError(f"{where}: ROI polygon is not a simple polygon ({reason})")
+    if polygon.area <= MIN_ROI_AREA_MM2:
+        raise PlanError(
+            f"{where}: ROI polygon area {polygon.area:g} mm² is not above {MIN_ROI_AREA_MM2:g} mm²"
+        )
+    return polygon
+
+
+def _farthest_crossing_mm(polygon: Polygon, center: np.ndarray, direction: np.ndarray) -> float:
+    """Distance from ``center`` along ``direction`` to the ray's last boundary crossing, mm."""
+    minx, miny, maxx, maxy = polygon.bounds
+    reach = 2.0 * math.hypot(maxx - minx, maxy - miny) + 1.0
+    ray = LineString([tuple(center), tuple(center + reach * direction)])
+    crossings = shapely.get_coordinates(ray.intersection(polygon.boundary))
+    if crossings.shape[0] == 0:
+        return 0.0
+    return float(((crossings - center) @ direction).max())
+
+
+@register_plan("spokes")
+def spokes(
+    roi_xy_mm: npt.ArrayLike,
+    n_spokes: int = 8,
+    step_mm: float = 1.0,
+    margin_mm: float = 2.0,
+    *,
+    workspace: Workspace = Workspace(),
+) -> Plan:
+    """The paper's boundary search: rays from the centre of an ROI polygon ((K, 2) mm).
+
+    The ROI must be simple (not self-intersecting) with non-zero area; it may be
+    non-convex. The centre is its centroid or, when the centroid falls outside the
+    polygon, shapely's ``representative_point()`` (``params["center_kind"]`` says which).
+    ``n_spokes`` rays leave the centre at equal angles, the first along +X and the rest
+    counter-clockwise. Along each ray targets lie every ``step_mm`` from the centre out
+    to the ray's farthest boundary crossing plus ``margin_mm``.
+
+    Order: the centre first, then the spokes in angular order, alternately outward and
+    inward (spoke 0 outward, spoke 1 inward, ...) so travel stays short.
+
+    ``params`` also holds ``center_xy_mm``, ``spoke_angles_deg``, ``spoke_edge_mm`` (the
+    farthest crossing per spoke, mm) and, per target, ``spoke_of_target`` (-1 for the
+    centre) and ``radius_of_target_mm`` (distance from the centre along its spoke).
+    """
+    where = "spokes"
+    roi = _as_points(where, "ROI polygon", roi_xy_mm)
+    n_spokes = _count(where, "n_spokes", n_spokes, 1)
+    step = _step(where, "step", step_mm, workspace)
+    margin = _length(where, "margin", margin_mm, minimum=0.0, reason="negative")
+    polygon = _roi_polygon(where, roi)
+
+    center_point: Point = polygon.centroid
+    center_kind = "centroid"
+    if not polygon.contains(center_point):
+        center_point = polygon.representative_point()
+        center_kind = "representative_point"
+    center = np.array([center_point.x, center_point.y])
+
+    targets = [center]
+    spoke_of_target = [-1]
+    radius_of_target = [0.0]
+    angles_deg: list[float] = []
+    edges_mm: list[float] = []
+    for k in range(n_spokes):
+        angle = 2.0 * math.pi * k / n_spokes
+        direction = np.array([math.cos(angle), math.sin(angle)])
+        edge = _farthest_crossing_mm(polygon, center, direction)
+        count = math.floor((edge + margin) / step + 1e-9)
+        if count < 1:
+            raise PlanError(
+                f"{where}: spoke {k} at {math.degrees(angle):.1f}° reaches only "
+                f"{edge + margin:.3f} mm (edge {edge:.3f} mm + margin {margin:g} mm), "
+                f"less than one step of {step:g} mm"
+            )
+        radii = step * np.arange(1, count + 1)
+        if k % 2 == 1:
+            radii = radii[::-1]
+        targets.extend(center + radii[:, None] * direction)
+        spoke_of_target.extend([k] * count)
+        radius_of_target.extend(float(r) for r in radii)
+        angles_deg.append(math.degrees(angle))
+        edges_mm.append(edge)
+
+    plan = Plan(
+        kind=where,
+        params={
+            "roi_xy_mm": roi.tolist(),
+            "n_spokes": n_spokes,
+            "step_mm": step,
+            "margin_mm": margin,
+            "center_xy_mm": center.tolist(),
+            "center_kind": center_kind,
+            "spoke_angles_deg": angles_deg,
+            "spoke_edge_mm": edges_mm,
+            "spoke_of_target": spoke_of_target,
+            "radius_of_target_mm": radius_of_target,
+        },
+        targets=np.array(targets),
+    )
+    plan.validate(workspace)
+    return plan
+
+
+@register_plan("polyline")
+def polyline(
+    vertices_xy_mm: npt.ArrayLike,
+    spacing_mm: float = 1.0,
+    offset_mm: float = 0.0,
+    *,
+    workspace: Workspace = Workspace(),
+) -> Plan:
+    """Stations every ``spacing_mm`` of arc length along a polyline ((K, 2) vertices, mm).
+
+    Stations start at the first vertex and include the last vertex when the length is a
+    whole number of spacings. With ``offset_mm`` > 0 each station becomes two targets at
+    +/- ``offset_mm`` along the local normal, left of the direction of travel first, then
+    right, so each pair straddles the line; at a vertex the normal bisects the two
+    segments' normals. Targets keep the order along the line.
+
+    ``params`` also holds ``length_mm`` and, per target, ``station_of_target``,
+    ``arc_length_of_target_mm`` and ``side_of_target`` (+1 left, -1 right, 0 on the line).
+    """
+    where = "polyline"
+    vertices = _as_points(where, "vertices", vertices_xy_mm, allow_empty=True)
+    spacing = _step(where, "spacing", spacing_mm, workspace)
+    offset = _length(where, "offset", offset_mm, minimum=0.0, reason="negative")
+    if vertices.shape[0] < 2 or np.unique(vertices, axis=0).shape[0] < 2:
+        raise PlanError(f"{where}: needs at least 2 distinct vertices")
+    segments = np.diff(vertices, axis=0)
+    lengths = np.linalg.norm(segments, axis=1)
+    short = np.flatnonzero(lengths <= _LENGTH_TOL_MM)
+    if short.size:
+        i = int(short[0])
+        x, y = vertices[i]
+        raise PlanError(
+            f"{where}: vertices {i} and {i + 1} coincide at ({x:.2f}, {y:.2f}) mm "
+            "(zero-length segment)"
+        )
+    directions = segments / lengths[:, None]
+    normals = np.column_stack([-directions[:, 1], directions[:, 0]])
+    cumulative = np.concatenate([[0.0], np.cumsum(lengths)])
+    total = float(cumulative[-1])
+
+    count = math.floor(total / spacing + 1e-9) + 1
+    arc = np.minimum(np.arange(count) * spacing, total)
+    segment = np.clip(np.searchsorted(cumulative, arc, side="right") - 1, 0, lengths.size - 1)
+    stations = vertices[segment] + (arc - cumulative[segment])[:, None] * directions[segment]
+    station_normals = normals[segment].copy()
+    for s, (a, i) in enumerate(zip(arc, segment)):
+        if i > 0 and abs(a - cumulative[i]) <= _LENGTH_TOL_MM:
+            bisector = normals[i - 1] + normals[i]
+            norm = float(np.linalg.norm(bisector))
+            station_normals[s] = bisector / norm if norm > 1e-12 else normals[i - 1]
+
+    if offset > 0:
+        left = stations + offset * station_normals
+        right = stations - offset * station_normals
+        targets = np.stack([left, right], axis=1).reshape(-1, 2)
+        station_of_target = np.repeat(np.arange(count), 2)
+        side_of_target = [1, -1] * count
+    else:
+        targets = stations
+        station_of_target = np.arange(count)
+        side_of_target = [0] * count
+
+    plan = Plan(
+        kind=where,
+        params={
+            "vertices_xy_mm": vertices.tolist(),
+            "spacing_mm": spacing,
+            "offset_mm": offset,
+            "length_mm": total,
+            "station_of_target": station_of_target.tolist(),
+            "arc_length_of_target_mm": arc[station_of_target].tolist(),
+            "side_of_target": side_of_target,
+        },
+        targets=targets,
+    )
+    plan.validate(workspace)
+    return plan

@@ -1,0 +1,131 @@
+"""Typed events and the bus that carries them from the worker to whoever listens.
+
+The worker publishes; the session writer (critical, first), the console and live
+analysis subscribe. The worker knows none of them. A critical subscriber's exception
+propagates to the publisher (a probe that cannot be stored must stop the job); any
+other subscriber's exception is logged and the rest still get the event.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from hardware.interfaces import AudioClip, ProbeTrace
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Event:
+    """Base of every event: host time (s) and the job it belongs to."""
+
+    time_s: float
+    job_id: int
+
+
+@dataclass(frozen=True)
+class JobStateChanged(Event):
+    state: str
+    message: str = ""
+
+
+@dataclass(frozen=True)
+class ProbeStarted(Event):
+    index: int
+    x_mm: float
+    y_mm: float
+
+
+@dataclass(frozen=True)
+class ProbeCompleted(Event):
+    index: int
+    x_mm: float
+    y_mm: float
+    trace: ProbeTrace
+    clip: AudioClip | None
+    features: dict[str, float]
+    probe_id: list[int] = field(default_factory=list)
+    """Filled in by the session writer with the stored probe's id (so later events can
+    refer to it)."""
+
+
+@dataclass(frozen=True)
+class ProbeClassified(Event):
+    index: int
+    probabilities: dict[str, float]
+    predicted: str
+
+
+@dataclass(frozen=True)
+class Progress(Event):
+    done: int
+    total: int | None
+    eta_s: float | None
+
+
+Subscriber = Callable[[Event], Any]
+
+
+@dataclass(order=True)
+class _Subscription:
+    priority: int
+    order: int
+    callback: Subscriber = field(compare=False)
+    kinds: tuple[type, ...] | None = field(compare=False, default=None)
+    critical: bool = field(compare=False, default=False)
+
+
+class EventBus:
+    """Synchronous publish/subscribe; subscribers run in priority order (high first)."""
+
+    def __init__(self) -> None:
+        self._subscriptions: list[_Subscription] = []
+        self._lock = threading.Lock()
+        self._counter = 0
+
+    def subscribe(
+        self,
+        callback: Subscriber,
+        *,
+        kinds: tuple[type, ...] | None = None,
+        priority: int = 0,
+        critical: bool = False,
+    ) -> Callable[[], None]:
+        """Call ``callback(event)`` for events of ``kinds`` (all by default).
+
+        Returns a function that unsubscribes.
+        """
+        with self._lock:
+            self._counter += 1
+            # Negative priority sorts high priorities first; order keeps insertion order.
+            sub = _Subscription(-priority, self._counter, callback, kinds, critical)
+            self._subscriptions.append(sub)
+            self._subscriptions.sort()
+
+        def unsubscribe() -> None:
+            with self._lock:
+                if sub in self._subscriptions:
+                    self._subscriptions.remove(sub)
+
+        return unsubscribe
+
+    def publish(self, event: Event) -> None:
+        """Deliver ``event`` to every matching subscriber, in order."""
+        with self._lock:
+            subscriptions = list(self._subscriptions)
+        for sub in subscriptions:
+            if sub.kinds is not None and not isinstance(event, sub.kinds):
+                continue
+            if sub.critical:
+                sub.callback(event)
+                continue
+            try:
+                sub.callback(event)
+            except Exception:
+                log.exception(
+                    "event subscriber %r failed on %s", sub.callback, type(event).__name__
+                )

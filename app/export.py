@@ -1,0 +1,71 @@
+"""Export a session: features as Parquet or CSV, audio as WAV, keyframe clouds as PLY."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from app.session import SessionError, SessionReader
+
+ExportFormat = Literal["parquet", "csv", "wav", "ply"]
+
+
+def export_session(session_dir: Path, fmt: ExportFormat, out_dir: Path) -> list[Path]:
+    """Write the session's data in ``fmt`` under ``out_dir``; returns the files written."""
+    reader = SessionReader(session_dir)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        if fmt in ("csv", "parquet"):
+            return [_features(reader, fmt, out_dir)]
+        if fmt == "wav":
+            return _audio(reader, out_dir)
+        if fmt == "ply":
+            return _clouds(reader, out_dir)
+        raise ValueError(f"unknown export format {fmt!r}; use parquet, csv, wav or ply")
+    finally:
+        reader.close()
+
+
+def _features(reader: SessionReader, fmt: str, out_dir: Path) -> Path:
+    names, rows = reader.feature_table()
+    if not rows:
+        raise SessionError(f"{reader.directory} has no probes to export")
+    path = out_dir / f"features.{fmt}"
+    if fmt == "csv":
+        with path.open("w", newline="") as handle:
+            writer = csv.DictWriter(handle, fieldnames=names)
+            writer.writeheader()
+            writer.writerows(rows)
+    else:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        columns = {name: [row.get(name) for row in rows] for name in names}
+        pq.write_table(pa.table(columns), path)
+    return path
+
+
+def _audio(reader: SessionReader, out_dir: Path) -> list[Path]:
+    from scipy.io import wavfile
+
+    written = []
+    for probe in reader.probes():
+        clip = reader.clip(probe["id"])
+        if clip is None:
+            continue
+        path = out_dir / f"probe_{probe['id']:05d}_job{probe['job_id']}_{probe['index']:04d}.wav"
+        wavfile.write(path, int(clip.rate_hz), clip.samples.astype(np.float32))
+        written.append(path)
+    if not written:
+        raise SessionError(f"{reader.directory} has no audio (was the bench without microphones?)")
+    return written
+
+
+def _clouds(reader: SessionReader, out_dir: Path) -> list[Path]:
+    raise SessionError(
+        f"{reader.directory} has no camera keyframes to export as PLY (this session was "
+        "recorded without a camera)"
+    )

@@ -1,0 +1,320 @@
+"""Probe jobs: saved descriptions, a queue, and the one worker thread that owns the bench.
+
+A job is data (``JobSpec``: plan, probe settings, model, label), not a callback, so it
+can be stored in a session and resumed. The worker runs jobs one at a time; for each
+target it moves, probes, computes features and publishes events; it knows nothing of
+who listens. Pause, resume and cancel act between probes; ``estop()`` goes straight to
+the bench from the caller's thread, not through the queue. Every job ends in a
+``finally`` that retracts the probe and records the exit state.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import queue
+import threading
+import time
+from dataclasses import asdict, dataclass, field, replace
+from typing import Any
+
+from analysis.features import audio_window, probe_features
+from analysis.planning import MotionModel, Plan
+from app.bus import EventBus, JobStateChanged, ProbeCompleted, ProbeStarted, Progress
+from app.session import Session
+from hardware.errors import BenchError
+from hardware.interfaces import AudioInput, Motion, ProbeSettings, StopReason
+
+log = logging.getLogger(__name__)
+
+
+class JobState(str, enum.Enum):
+    """Where a job is in its life."""
+
+    QUEUED = "queued"
+    RUNNING = "running"
+    PAUSED = "paused"
+    COMPLETED = "completed"
+    CANCELLED = "cancelled"
+    FAILED = "failed"
+    INTERRUPTED = "interrupted"
+
+
+FINAL_STATES = {JobState.COMPLETED, JobState.CANCELLED, JobState.FAILED, JobState.INTERRUPTED}
+
+
+@dataclass(frozen=True)
+class JobSpec:
+    """Everything needed to run (or resume) a scan job; JSON-serialisable via ``to_dict``."""
+
+    plan: dict[str, Any]
+    """``Plan.to_dict()``."""
+    probe: ProbeSettings = field(default_factory=ProbeSettings)
+    model: str | None = None
+    """Path of a trained model to classify each probe with (or ``None``)."""
+    label: str | None = None
+    """What the user says was probed (e.g. ``tpu``), for training."""
+    travel_clearance_mm: float = 5.0
+    """Between probes the tool travels this far above the highest contact seen so far
+    (never above the safe height; the first probe starts from the safe height)."""
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain data for the session store."""
+        return {
+            "plan": self.plan,
+            "probe": asdict(self.probe),
+            "model": self.model,
+            "label": self.label,
+            "travel_clearance_mm": self.travel_clearance_mm,
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> JobSpec:
+        """Inverse of ``to_dict``."""
+        return cls(
+            plan=data["plan"],
+            probe=ProbeSettings(**data["probe"]),
+            model=data.get("model"),
+            label=data.get("label"),
+            travel_clearance_mm=float(data.get("travel_clearance_mm", 5.0)),
+        )
+
+
+class JobCancelled(Exception):
+    """Raised inside the worker when the running job was cancelled."""
+
+
+@dataclass
+class Job:
+    """A job handed to the worker, with its live state and controls."""
+
+    id: int
+    spec: JobSpec
+    start_index: int = 0
+    state: JobState = JobState.QUEUED
+    message: str = ""
+    done: threading.Event = field(default_factory=threading.Event)
+    _pause: threading.Event = field(default_factory=threading.Event)
+    _cancel: threading.Event = field(default_factory=threading.Event)
+    probes_done: int = 0
+
+    def wait(self, timeout: float | None = None) -> JobState:
+        """Block until the job has ended; returns its final state."""
+        self.done.wait(timeout)
+        return self.state
+
+
+class Worker:
+    """The single thread that commands the bench. Submit jobs; control them by id."""
+
+    def __init__(
+        self,
+        motion: Motion,
+        audio: AudioInput | None,
+        bus: EventBus,
+        *,
+        clock=time.monotonic,
+        motion_model: MotionModel | None = None,
+    ) -> None:
+        self.motion = motion
+        self.audio = audio
+        self.bus = bus
+        self.clock = clock
+        self.motion_model = motion_model or MotionModel()
+        self._queue: queue.Queue[Job | None] = queue.Queue()
+        self._jobs: dict[int, Job] = {}
+        self._current: Job | None = None
+        self._estopped = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="bench-worker", daemon=True)
+        self._thread.start()
+
+    # -- control ---------------------------------------------------------------------
+
+    def submit(self, job: Job) -> Job:
+        """Queue a job (its id comes from the session)."""
+        self._jobs[job.id] = job
+        self._publish_state(job, JobState.QUEUED)
+        self._queue.put(job)
+        return job
+
+    def pause(self, job_id: int) -> None:
+        """Hold the job before its next probe."""
+        self._jobs[job_id]._pause.set()
+
+    def resume(self, job_id: int) -> None:
+        """Let a paused job go on."""
+        self._jobs[job_id]._pause.clear()
+
+    def cancel(self, job_id: int) -> None:
+        """End the job: a queued one never starts, a running one stops after its probe."""
+        job = self._jobs[job_id]
+        job._cancel.set()
+        job._pause.clear()
+
+    def estop(self) -> None:
+        """Stop the bench at once (not through the queue); the running job fails."""
+        self._estopped.set()
+        self.motion.estop()
+        job = self._current
+        if job is not None:
+            job._cancel.set()
+            job._pause.clear()
+
+    def shutdown(self, timeout: float = 10.0) -> None:
+        """Finish the running job, drop the queued ones, stop the thread."""
+        self._queue.put(None)
+        self._thread.join(timeout)
+
+    # -- the thread ------------------------------------------------------------------
+
+    def _publish_state(self, job: Job, state: JobState, message: str = "") -> None:
+        job.state = state
+        job.message = message
+        self.bus.publish(JobStateChanged(self.clock(), job.id, state.value, message))
+
+    def _run(self) -> None:
+        while True:
+            job = self._queue.get()
+            if job is None:
+                return
+            if job._cancel.is_set():
+                self._publish_state(job, JobState.CANCELLED, "cancelled before it started")
+                job.done.set()
+                continue
+            self._current = job
+            try:
+                self._execute(job)
+            finally:
+                self._current = None
+                job.done.set()
+
+    def _wait_if_paused(self, job: Job) -> None:
+        if not job._pause.is_set():
+            return
+        self._publish_state(job, JobState.PAUSED)
+        while job._pause.is_set() and not job._cancel.is_set():
+            time.sleep(0.05)
+        if not job._cancel.is_set():
+            self._publish_state(job, JobState.RUNNING, "resumed")
+
+    def _execute(self, job: Job) -> None:
+        plan = Plan.from_dict(job.spec.plan)
+        total = plan.probe_count
+        self._publish_state(job, JobState.RUNNING, f"from target {job.start_index}")
+        final, message = JobState.COMPLETED, ""
+        started = time.monotonic()
+        try:
+            if not self.motion.homed:
+                self.motion.home()
+            steps = plan.steps()
+            target = next(steps, None)
+            index = 0
+            while target is not None and index < job.start_index:  # resume: skip done targets
+                target = _advance(steps, None)
+                index += 1
+            highest_contact: float | None = None
+            while target is not None:
+                if job._cancel.is_set():
+                    raise JobCancelled()
+                self._wait_if_paused(job)
+                if job._cancel.is_set():
+                    raise JobCancelled()
+                result = self._probe_target(job, index, target, highest_contact)
+                contact = result.get("contact_z_mm")
+                if contact is not None:
+                    highest_contact = max(highest_contact or contact, contact)
+                job.probes_done += 1
+                done = index + 1
+                elapsed = time.monotonic() - started
+                probed_now = done - job.start_index
+                eta = elapsed / probed_now * (total - done) if probed_now else None
+                self.bus.publish(Progress(self.clock(), job.id, done, total, eta))
+                target = _advance(steps, result)
+                index += 1
+        except JobCancelled:
+            if self._estopped.is_set():
+                final, message = JobState.FAILED, "E-stop"
+            else:
+                final, message = JobState.CANCELLED, f"cancelled after {job.probes_done} probes"
+        except BenchError as error:
+            final = JobState.FAILED
+            message = "E-stop" if self._estopped.is_set() else f"{type(error).__name__}: {error}"
+        except Exception as error:  # anything else: record it, never leave the job running
+            log.exception("job %d failed", job.id)
+            final, message = JobState.FAILED, f"{type(error).__name__}: {error}"
+        finally:
+            try:
+                if self.motion.alarm() is None:
+                    self.motion.retract()
+            except Exception as error:  # the bench may be gone; the state is still recorded
+                log.warning("could not retract after job %d: %s", job.id, error)
+            self._estopped.clear()
+            self._publish_state(job, final, message)
+
+    def _probe_target(
+        self, job: Job, index: int, target: tuple[float, float], highest_contact: float | None
+    ) -> dict[str, Any]:
+        x, y = target
+        safe = self.motion.safe_z_mm
+        travel = safe
+        if highest_contact is not None:
+            travel = min(safe, highest_contact + job.spec.travel_clearance_mm)
+        self.bus.publish(ProbeStarted(self.clock(), job.id, index, x, y))
+        here = self.motion.position()
+        if travel > here.z_mm:
+            self.motion.move_to(here.x_mm, here.y_mm, travel)
+        self.motion.move_to(x, y, travel)
+        trace = self.motion.probe(replace(job.spec.probe, start_height_mm=None))
+        clip = None
+        if self.audio is not None:
+            t0, t1 = audio_window(trace)
+            clip = self.audio.clip(
+                min(t0, float(trace.time_s[0])), max(t1, float(trace.time_s[-1]))
+            )
+        features: dict[str, float] = {}
+        if trace.contact_index is not None and trace.stop_reason in (
+            StopReason.THRESHOLD,
+            StopReason.DEPTH_LIMIT,
+        ):
+            features = probe_features(trace, clip)
+        self.bus.publish(ProbeCompleted(self.clock(), job.id, index, x, y, trace, clip, features))
+        if self.motion.alarm() is None:
+            self.motion.move_to(x, y, travel)
+        contact_z = (
+            float(trace.tool_z_mm[trace.contact_index]) if trace.contact_index is not None else None
+        )
+        if trace.stop_reason == StopReason.FORCE_LIMIT:
+            raise BenchError(f"force limit tripped at target {index} ({x:.2f}, {y:.2f}) mm")
+        return {
+            "index": index,
+            "features": features,
+            "contact_z_mm": contact_z,
+            "stop_reason": trace.stop_reason.value,
+        }
+
+
+def _advance(steps, result):
+    try:
+        return steps.send(result)
+    except StopIteration:
+        return None
+
+
+class SessionWriter:
+    """The critical, first subscriber: every event goes to the session before anyone else."""
+
+    def __init__(self, session: Session, bus: EventBus) -> None:
+        self.session = session
+        self._unsubscribe = bus.subscribe(self._on_event, priority=1000, critical=True)
+
+    def _on_event(self, event) -> None:
+        if isinstance(event, ProbeCompleted):
+            probe_id = self.session.record_probe(
+                event.job_id, event.index, event.trace, event.clip, event.features
+            )
+            event.probe_id.append(probe_id)
+        elif isinstance(event, JobStateChanged):
+            self.session.set_job_state(event.job_id, event.state, event.message)
+
+    def close(self) -> None:
+        self._unsubscribe()

@@ -1,0 +1,164 @@
+"""Headless scans: a plan run as a job on a bench, recorded in a session, with progress."""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from analysis.planning import Plan, Workspace
+from app.benches import Bench
+from app.bus import EventBus, JobStateChanged, ProbeCompleted, Progress
+from app.jobs import FINAL_STATES, Job, JobSpec, JobState, SessionWriter, Worker
+from app.session import Session, SessionError
+
+
+@dataclass(frozen=True)
+class ScanResult:
+    """How a scan ended."""
+
+    session: Path
+    job_id: int
+    state: str
+    message: str
+    probes: int
+    total: int
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "session": str(self.session),
+            "job_id": self.job_id,
+            "exit_status": self.state,
+            "message": self.message,
+            "probes": self.probes,
+            "planned": self.total,
+        }
+
+
+def workspace_of(bench: Bench) -> Workspace:
+    """The XY workspace of a bench (the simulated scene's travel, or the firmware's)."""
+    motion = bench.motion
+    params = getattr(motion, "params", None)
+    if params is not None:
+        return Workspace(x_mm=(0.0, params.x.travel_mm), y_mm=(0.0, params.y.travel_mm))
+    settings = getattr(motion, "settings", {})
+    return Workspace(
+        x_mm=(0.5, float(settings.get("travel_x", 200.0))),
+        y_mm=(0.5, float(settings.get("travel_y", 200.0))),
+    )
+
+
+class _ProgressLine:
+    """A one-line progress bar with ETA on stderr."""
+
+    def __init__(self, total: int, enabled: bool) -> None:
+        self.total = total
+        self.enabled = enabled
+        self.last = ""
+        self.tty = sys.stderr.isatty()
+
+    def __call__(self, event) -> None:
+        if not self.enabled:
+            return
+        if isinstance(event, Progress):
+            width = 30
+            filled = int(width * event.done / max(1, self.total))
+            eta = f"{event.eta_s:5.0f} s" if event.eta_s is not None else "   ? s"
+            line = (
+                f"\r[{'#' * filled}{'.' * (width - filled)}] {event.done}/{self.total} "
+                f"probes, ETA {eta}"
+            )
+            sys.stderr.write(line)
+            sys.stderr.flush()
+            self.last = line
+        elif isinstance(event, JobStateChanged) and event.state in {s.value for s in FINAL_STATES}:
+            if self.last and self.tty:
+                sys.stderr.write("\n")
+            sys.stderr.write(f"job {event.job_id}: {event.state} {event.message}\n")
+            sys.stderr.flush()
+
+
+def run_job(
+    bench: Bench,
+    session: Session,
+    job_id: int,
+    spec: JobSpec,
+    *,
+    start_index: int = 0,
+    progress: bool = True,
+) -> ScanResult:
+    """Run one stored job to its end on ``bench``, recording into ``session``."""
+    plan = Plan.from_dict(spec.plan)
+    bus = EventBus()
+    writer = SessionWriter(session, bus)
+    counter = {"probes": 0}
+
+    def count(event) -> None:
+        if isinstance(event, ProbeCompleted):
+            counter["probes"] += 1
+
+    bus.subscribe(count, kinds=(ProbeCompleted,))
+    bus.subscribe(_ProgressLine(plan.probe_count, progress))
+    worker = Worker(bench.motion, bench.audio, bus)
+    job = worker.submit(Job(id=job_id, spec=spec, start_index=start_index))
+    try:
+        while not job.done.wait(0.2):
+            pass
+    except KeyboardInterrupt:
+        # Ctrl-C: stop after the probe in flight; everything recorded is kept.
+        worker.cancel(job_id)
+        job.done.wait()
+    finally:
+        worker.shutdown()
+        writer.close()
+    return ScanResult(
+        session=session.directory,
+        job_id=job_id,
+        state=job.state.value,
+        message=job.message,
+        probes=start_index + counter["probes"],
+        total=plan.probe_count,
+    )
+
+
+def start_scan(
+    bench: Bench,
+    plan: Plan,
+    spec: JobSpec,
+    session_dir: Path,
+    meta: dict[str, Any],
+    *,
+    progress: bool = True,
+) -> ScanResult:
+    """Validate the plan, create the session (refusing bad directories first), run."""
+    plan.validate(workspace_of(bench))
+    session = Session.create(session_dir, meta)
+    try:
+        job_id = session.add_job("scan", spec.to_dict())
+        return run_job(bench, session, job_id, spec, progress=progress)
+    finally:
+        session.close()
+
+
+def resume_scan(bench: Bench, session_dir: Path, *, progress: bool = True) -> ScanResult:
+    """Continue the session's interrupted (or paused) job from its next target."""
+    session = Session.open(session_dir)
+    try:
+        candidates = [
+            j for j in _jobs(session) if j["state"] in (JobState.INTERRUPTED.value, "paused")
+        ]
+        if not candidates:
+            raise SessionError(f"{session_dir} has no interrupted job to resume")
+        job = candidates[-1]
+        spec = JobSpec.from_dict(job["spec"])
+        start = session.next_index(job["id"])
+        return run_job(bench, session, job["id"], spec, start_index=start, progress=progress)
+    finally:
+        session.close()
+
+
+def _jobs(session: Session) -> list[dict[str, Any]]:
+    from app.session import SessionReader
+
+    return SessionReader.from_connection(session._db, session.directory).jobs()

@@ -1,0 +1,515 @@
+"""Crash-safe session store: one SQLite database (WAL) per session directory.
+
+A session holds its metadata (bench and scene, calibration, model), its jobs with
+their state history, every probe (target, timing, stop reason, features, prediction)
+with its recordings as blobs (force trace, both audio channels), and the ordered event
+log the review timeline replays. A probe is committed, in one transaction with its
+blobs and its event, before anything else hears of it; a crash loses at most the probe
+in flight. Opening a session whose job was running marks that job ``interrupted``.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import shutil
+import sqlite3
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from hardware.interfaces import AudioClip, ProbeSettings, ProbeTrace, StopReason
+
+SCHEMA_VERSION = 1
+DB_NAME = "session.sqlite"
+MIN_FREE_BYTES = 200 * 1024 * 1024
+ACTIVE_STATES = ("queued", "running", "paused")
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS jobs (
+    id INTEGER PRIMARY KEY,
+    kind TEXT NOT NULL,
+    spec TEXT NOT NULL,
+    state TEXT NOT NULL,
+    created_s REAL NOT NULL,
+    updated_s REAL NOT NULL,
+    message TEXT NOT NULL DEFAULT ''
+);
+CREATE TABLE IF NOT EXISTS job_history (
+    job_id INTEGER NOT NULL REFERENCES jobs(id),
+    time_s REAL NOT NULL,
+    state TEXT NOT NULL,
+    message TEXT NOT NULL DEFAULT ''
+);
+CREATE TABLE IF NOT EXISTS probes (
+    id INTEGER PRIMARY KEY,
+    job_id INTEGER NOT NULL REFERENCES jobs(id),
+    idx INTEGER NOT NULL,
+    x_mm REAL NOT NULL,
+    y_mm REAL NOT NULL,
+    started_s REAL NOT NULL,
+    ended_s REAL NOT NULL,
+    stop_reason TEXT NOT NULL,
+    features TEXT NOT NULL,
+    prediction TEXT,
+    UNIQUE (job_id, idx)
+);
+CREATE TABLE IF NOT EXISTS blobs (
+    probe_id INTEGER NOT NULL REFERENCES probes(id),
+    name TEXT NOT NULL,
+    data BLOB NOT NULL,
+    PRIMARY KEY (probe_id, name)
+);
+CREATE TABLE IF NOT EXISTS events (
+    seq INTEGER PRIMARY KEY AUTOINCREMENT,
+    time_s REAL NOT NULL,
+    kind TEXT NOT NULL,
+    job_id INTEGER,
+    probe_id INTEGER,
+    payload TEXT NOT NULL
+);
+"""
+
+
+class SessionError(Exception):
+    """A session directory cannot be used (the message says why and what to do)."""
+
+
+def default_sessions_dir() -> Path:
+    """Per-user default place for sessions (``$XDG_DATA_HOME/delineate/sessions``)."""
+    base = os.environ.get("XDG_DATA_HOME") or str(Path.home() / ".local" / "share")
+    return Path(base) / "delineate" / "sessions"
+
+
+def new_session_dir(parent: Path | None = None) -> Path:
+    """A fresh, time-stamped session directory path (not created)."""
+    parent = parent or default_sessions_dir()
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    path = parent / stamp
+    n = 1
+    while path.exists():
+        n += 1
+        path = parent / f"{stamp}-{n}"
+    return path
+
+
+def _check_writable(directory: Path) -> None:
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise SessionError(f"cannot create the session directory {directory}: {error}") from None
+    if not os.access(directory, os.W_OK | os.X_OK):
+        raise SessionError(
+            f"the session directory {directory} is read-only: choose another with --session"
+        )
+    free = shutil.disk_usage(directory).free
+    if free < MIN_FREE_BYTES:
+        raise SessionError(
+            f"only {free / 1e6:.0f} MB free where the session would go ({directory}); "
+            f"at least {MIN_FREE_BYTES / 1e6:.0f} MB are needed"
+        )
+
+
+def _npz(**arrays: Any) -> bytes:
+    buffer = io.BytesIO()
+    np.savez_compressed(buffer, **arrays)
+    return buffer.getvalue()
+
+
+def _unnpz(data: bytes) -> dict[str, np.ndarray]:
+    with np.load(io.BytesIO(data), allow_pickle=False) as archive:
+        return {k: archive[k] for k in archive.files}
+
+
+def encode_trace(trace: ProbeTrace) -> bytes:
+    """A probe trace as compressed npz bytes (arrays plus JSON of the scalars)."""
+    scalars = {
+        "x_mm": trace.x_mm,
+        "y_mm": trace.y_mm,
+        "contact_index": trace.contact_index,
+        "stop_index": trace.stop_index,
+        "stop_reason": trace.stop_reason.value,
+        "settings": asdict(trace.settings),
+        "meta": trace.meta,
+    }
+    return _npz(
+        time_s=trace.time_s,
+        tool_z_mm=trace.tool_z_mm,
+        force_n=trace.force_n,
+        adc_counts=trace.adc_counts,
+        scalars=np.frombuffer(json.dumps(scalars).encode(), dtype=np.uint8),
+    )
+
+
+def decode_trace(data: bytes) -> ProbeTrace:
+    """Inverse of :func:`encode_trace`."""
+    arrays = _unnpz(data)
+    scalars = json.loads(arrays["scalars"].tobytes().decode())
+    return ProbeTrace(
+        x_mm=scalars["x_mm"],
+        y_mm=scalars["y_mm"],
+        time_s=arrays["time_s"],
+        tool_z_mm=arrays["tool_z_mm"],
+        force_n=arrays["force_n"],
+        adc_counts=arrays["adc_counts"],
+        contact_index=scalars["contact_index"],
+        stop_index=scalars["stop_index"],
+        stop_reason=StopReason(scalars["stop_reason"]),
+        settings=ProbeSettings(**scalars["settings"]),
+        meta=scalars["meta"],
+    )
+
+
+def encode_clip(clip: AudioClip) -> bytes:
+    """Both microphone channels (float32) with their rate, start time and names."""
+    info = {
+        "rate_hz": clip.rate_hz,
+        "start_s": clip.start_s,
+        "channels": list(clip.channel_names),
+        "overflowed": clip.overflowed,
+    }
+    return _npz(samples=clip.samples, info=np.frombuffer(json.dumps(info).encode(), np.uint8))
+
+
+def decode_clip(data: bytes) -> AudioClip:
+    """Inverse of :func:`encode_clip`."""
+    arrays = _unnpz(data)
+    info = json.loads(arrays["info"].tobytes().decode())
+    names = info["channels"]
+    return AudioClip(
+        samples=arrays["samples"],
+        rate_hz=info["rate_hz"],
+        start_s=info["start_s"],
+        channel_names=(names[0], names[1]),
+        overflowed=info["overflowed"],
+    )
+
+
+class Session:
+    """Writer of one session directory. Thread-safe; every write is its own transaction."""
+
+    def __init__(self, directory: Path, connection: sqlite3.Connection) -> None:
+        self.directory = directory
+        self._db = connection
+        self._lock = threading.Lock()
+        self.interrupted_jobs: list[int] = []
+
+    @classmethod
+    def create(cls, directory: Path, meta: dict[str, Any]) -> Session:
+        """Make a new session in ``directory`` (refused if read-only, full or in use)."""
+        _check_writable(directory)
+        if (directory / DB_NAME).exists():
+            raise SessionError(f"{directory} already holds a session: open it or choose another")
+        session = cls(directory, cls._connect(directory))
+        with session._lock, session._db:
+            session._db.executescript(_SCHEMA)
+            rows = {"schema_version": SCHEMA_VERSION, "created_s": time.time(), **meta}
+            session._db.executemany(
+                "INSERT INTO meta (key, value) VALUES (?, ?)",
+                [(k, json.dumps(v)) for k, v in rows.items()],
+            )
+        return session
+
+    @classmethod
+    def open(cls, directory: Path) -> Session:
+        """Open an existing session for writing; running jobs become ``interrupted``."""
+        if not (directory / DB_NAME).exists():
+            raise SessionError(f"{directory} holds no session ({DB_NAME} is missing)")
+        _check_writable(directory)
+        session = cls(directory, cls._connect(directory))
+        session._check_schema()
+        now = time.time()
+        with session._lock, session._db:
+            rows = session._db.execute(
+                "SELECT id FROM jobs WHERE state IN ('running', 'paused')"
+            ).fetchall()
+            for (job_id,) in rows:
+                session._db.execute(
+                    "UPDATE jobs SET state='interrupted', updated_s=?, message=? WHERE id=?",
+                    (now, "the process stopped while the job was running", job_id),
+                )
+                session._db.execute(
+                    "INSERT INTO job_history VALUES (?, ?, 'interrupted', ?)",
+                    (job_id, now, "found running when the session was reopened"),
+                )
+            session.interrupted_jobs = [r[0] for r in rows]
+        return session
+
+    @staticmethod
+    def _connect(directory: Path) -> sqlite3.Connection:
+        try:
+            db = sqlite3.connect(directory / DB_NAME, check_same_thread=False, timeout=10.0)
+            db.execute("PRAGMA journal_mode=WAL")
+            db.execute("PRAGMA synchronous=FULL")
+        except sqlite3.DatabaseError as error:
+            raise SessionError(f"{directory / DB_NAME} is not a usable session: {error}") from None
+        return db
+
+    def _check_schema(self) -> None:
+        try:
+            row = self._db.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()
+        except sqlite3.DatabaseError as error:
+            raise SessionError(f"{self.directory} is corrupt or not a session: {error}") from None
+        if row is None or json.loads(row[0]) != SCHEMA_VERSION:
+            raise SessionError(f"{self.directory}: unsupported session schema {row}")
+
+    def close(self) -> None:
+        """Checkpoint and close the database."""
+        with self._lock:
+            try:
+                self._db.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+            except sqlite3.Error:
+                pass
+            self._db.close()
+
+    # -- writing -------------------------------------------------------------------
+
+    def _event(self, kind: str, job_id: int | None, probe_id: int | None, payload: dict) -> None:
+        self._db.execute(
+            "INSERT INTO events (time_s, kind, job_id, probe_id, payload) VALUES (?, ?, ?, ?, ?)",
+            (time.time(), kind, job_id, probe_id, json.dumps(payload)),
+        )
+
+    def add_job(self, kind: str, spec: dict[str, Any]) -> int:
+        """Store a job description (queued); returns its id."""
+        now = time.time()
+        with self._lock, self._db:
+            cursor = self._db.execute(
+                "INSERT INTO jobs (kind, spec, state, created_s, updated_s) VALUES (?, ?, ?, ?, ?)",
+                (kind, json.dumps(spec), "queued", now, now),
+            )
+            job_id = int(cursor.lastrowid or 0)
+        return job_id
+
+    def set_job_state(self, job_id: int, state: str, message: str = "") -> None:
+        """Record a job's new state in its row, its history and the event log."""
+        now = time.time()
+        with self._lock, self._db:
+            self._db.execute(
+                "UPDATE jobs SET state=?, updated_s=?, message=? WHERE id=?",
+                (state, now, message, job_id),
+            )
+            self._db.execute(
+                "INSERT INTO job_history VALUES (?, ?, ?, ?)", (job_id, now, state, message)
+            )
+            self._event("job_state", job_id, None, {"state": state, "message": message})
+
+    def record_probe(
+        self,
+        job_id: int,
+        index: int,
+        trace: ProbeTrace,
+        clip: AudioClip | None,
+        features: dict[str, float],
+    ) -> int:
+        """Commit one probe with its blobs and event; returns the probe id."""
+        trace_blob = encode_trace(trace)
+        clip_blob = encode_clip(clip) if clip is not None else None
+        started = float(trace.time_s[0]) if trace.time_s.size else 0.0
+        ended = float(trace.time_s[-1]) if trace.time_s.size else 0.0
+        with self._lock, self._db:
+            cursor = self._db.execute(
+                "INSERT INTO probes (job_id, idx, x_mm, y_mm, started_s, ended_s, stop_reason, "
+                "features) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                (
+                    job_id,
+                    index,
+                    trace.x_mm,
+                    trace.y_mm,
+                    started,
+                    ended,
+                    trace.stop_reason.value,
+                    json.dumps(features),
+                ),
+            )
+            probe_id = int(cursor.lastrowid or 0)
+            self._db.execute("INSERT INTO blobs VALUES (?, 'trace', ?)", (probe_id, trace_blob))
+            if clip_blob is not None:
+                self._db.execute("INSERT INTO blobs VALUES (?, 'audio', ?)", (probe_id, clip_blob))
+            self._event(
+                "probe",
+                job_id,
+                probe_id,
+                {
+                    "index": index,
+                    "x_mm": trace.x_mm,
+                    "y_mm": trace.y_mm,
+                    "stop_reason": trace.stop_reason.value,
+                    "features": features,
+                },
+            )
+        return probe_id
+
+    def record_prediction(
+        self, probe_id: int, probabilities: dict[str, float], predicted: str
+    ) -> None:
+        """Attach a classifier's output to a stored probe."""
+        payload = {"probabilities": probabilities, "predicted": predicted}
+        with self._lock, self._db:
+            self._db.execute(
+                "UPDATE probes SET prediction=? WHERE id=?", (json.dumps(payload), probe_id)
+            )
+            job = self._db.execute("SELECT job_id FROM probes WHERE id=?", (probe_id,)).fetchone()
+            self._event("prediction", job[0] if job else None, probe_id, payload)
+
+    # -- reading back for resume ----------------------------------------------------
+
+    def job(self, job_id: int) -> dict[str, Any]:
+        """A job's row: id, kind, spec (dict), state, message."""
+        return SessionReader.from_connection(self._db, self.directory).job(job_id)
+
+    def next_index(self, job_id: int) -> int:
+        """Index of the first target not yet probed (probes are committed in order)."""
+        with self._lock:
+            rows = self._db.execute(
+                "SELECT idx FROM probes WHERE job_id=? ORDER BY idx", (job_id,)
+            ).fetchall()
+        indices = [r[0] for r in rows]
+        if indices != list(range(len(indices))):
+            raise SessionError(f"job {job_id} has a gap or duplicate in its probes: {indices}")
+        return len(indices)
+
+
+class SessionReader:
+    """Read-only access: ordered events for review, tables for training, blobs."""
+
+    def __init__(self, directory: Path) -> None:
+        if not (directory / DB_NAME).exists():
+            raise SessionError(f"{directory} holds no session ({DB_NAME} is missing)")
+        self.directory = directory
+        uri = f"file:{directory / DB_NAME}?mode=ro"
+        try:
+            self._db = sqlite3.connect(uri, uri=True, check_same_thread=False)
+            self._db.execute("SELECT count(*) FROM meta").fetchone()
+        except sqlite3.DatabaseError as error:
+            raise SessionError(f"{directory} is corrupt or not a session: {error}") from None
+
+    @classmethod
+    def from_connection(cls, db: sqlite3.Connection, directory: Path) -> SessionReader:
+        reader = cls.__new__(cls)
+        reader.directory = directory
+        reader._db = db
+        return reader
+
+    def close(self) -> None:
+        self._db.close()
+
+    def meta(self) -> dict[str, Any]:
+        """The session's metadata."""
+        return {k: json.loads(v) for k, v in self._db.execute("SELECT key, value FROM meta")}
+
+    def jobs(self) -> list[dict[str, Any]]:
+        """Every job: id, kind, spec, state, message, probe count."""
+        rows = self._db.execute("SELECT id FROM jobs ORDER BY id").fetchall()
+        return [self.job(r[0]) for r in rows]
+
+    def job(self, job_id: int) -> dict[str, Any]:
+        row = self._db.execute(
+            "SELECT id, kind, spec, state, message, created_s, updated_s FROM jobs WHERE id=?",
+            (job_id,),
+        ).fetchone()
+        if row is None:
+            raise SessionError(f"{self.directory} has no job {job_id}")
+        count = self._db.execute("SELECT count(*) FROM probes WHERE job_id=?", (job_id,)).fetchone()
+        history = self._db.execute(
+            "SELECT time_s, state, message FROM job_history WHERE job_id=? ORDER BY rowid",
+            (job_id,),
+        ).fetchall()
+        return {
+            "id": row[0],
+            "kind": row[1],
+            "spec": json.loads(row[2]),
+            "state": row[3],
+            "message": row[4],
+            "created_s": row[5],
+            "updated_s": row[6],
+            "probes": count[0],
+            "history": [{"time_s": t, "state": s, "message": m} for t, s, m in history],
+        }
+
+    def probes(self, job_id: int | None = None) -> list[dict[str, Any]]:
+        """Probe rows in commit order: id, job, index, x, y, times, stop reason, features,
+        prediction."""
+        query = (
+            "SELECT id, job_id, idx, x_mm, y_mm, started_s, ended_s, stop_reason, features, "
+            "prediction FROM probes"
+        )
+        args: tuple = ()
+        if job_id is not None:
+            query += " WHERE job_id=?"
+            args = (job_id,)
+        rows = self._db.execute(query + " ORDER BY id", args).fetchall()
+        return [
+            {
+                "id": r[0],
+                "job_id": r[1],
+                "index": r[2],
+                "x_mm": r[3],
+                "y_mm": r[4],
+                "started_s": r[5],
+                "ended_s": r[6],
+                "stop_reason": r[7],
+                "features": json.loads(r[8]),
+                "prediction": json.loads(r[9]) if r[9] else None,
+            }
+            for r in rows
+        ]
+
+    def events(self) -> Iterator[dict[str, Any]]:
+        """The event log in order (the review timeline replays it)."""
+        for seq, t, kind, job, probe, payload in self._db.execute(
+            "SELECT seq, time_s, kind, job_id, probe_id, payload FROM events ORDER BY seq"
+        ):
+            yield {
+                "seq": seq,
+                "time_s": t,
+                "kind": kind,
+                "job_id": job,
+                "probe_id": probe,
+                "payload": json.loads(payload),
+            }
+
+    def _blob(self, probe_id: int, name: str) -> bytes | None:
+        row = self._db.execute(
+            "SELECT data FROM blobs WHERE probe_id=? AND name=?", (probe_id, name)
+        ).fetchone()
+        return None if row is None else bytes(row[0])
+
+    def trace(self, probe_id: int) -> ProbeTrace:
+        """The force trace of a stored probe."""
+        data = self._blob(probe_id, "trace")
+        if data is None:
+            raise SessionError(f"probe {probe_id} has no stored trace")
+        return decode_trace(data)
+
+    def clip(self, probe_id: int) -> AudioClip | None:
+        """Both microphone channels of a stored probe, if it had audio."""
+        data = self._blob(probe_id, "audio")
+        return None if data is None else decode_clip(data)
+
+    def feature_table(self) -> tuple[list[str], list[dict[str, Any]]]:
+        """Columns and rows of the features table (one row per probe with features)."""
+        rows = []
+        names: list[str] = []
+        for probe in self.probes():
+            row = {
+                "probe_id": probe["id"],
+                "job_id": probe["job_id"],
+                "index": probe["index"],
+                "x_mm": probe["x_mm"],
+                "y_mm": probe["y_mm"],
+                "stop_reason": probe["stop_reason"],
+                **probe["features"],
+            }
+            for key in row:
+                if key not in names:
+                    names.append(key)
+            rows.append(row)
+        return names, rows

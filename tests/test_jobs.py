@@ -1,0 +1,134 @@
+"""Jobs on the simulated bench: the state machine, controls, faults, durable-first events."""
+
+from __future__ import annotations
+
+import threading
+
+import pytest
+
+from analysis.planning import PlanError, Workspace, raster
+from app.benches import Bench
+from app.bus import EventBus, JobStateChanged, ProbeCompleted, Progress
+from app.jobs import Job, JobSpec, JobState, SessionWriter, Worker
+from app.scan import start_scan
+from app.session import Session, SessionReader
+from hardware.sim.bench import SimBench
+
+
+def setup(tmp_path, *, n=3, realtime=False):
+    bench = SimBench("materials", seed=0, realtime=realtime)
+    plan = raster(bench.scene.sample("tpu").center_xy_mm, n, n, 1.0)
+    session = Session.create(tmp_path / "s", {"scene": "materials"})
+    spec = JobSpec(plan=plan.to_dict())
+    job_id = session.add_job("scan", spec.to_dict())
+    bus = EventBus()
+    writer = SessionWriter(session, bus)
+    events: list = []
+    bus.subscribe(events.append)
+    worker = Worker(bench, bench.audio, bus)
+    return bench, plan, session, spec, job_id, bus, writer, events, worker
+
+
+def test_a_job_runs_to_completion_and_everything_is_stored(tmp_path):
+    bench, _plan, session, spec, job_id, _bus, _writer, events, worker = setup(tmp_path)
+    job = worker.submit(Job(id=job_id, spec=spec))
+    assert job.wait(120) == JobState.COMPLETED
+    worker.shutdown()
+    states = [e.state for e in events if isinstance(e, JobStateChanged)]
+    assert states == ["queued", "running", "completed"]
+    assert [e.done for e in events if isinstance(e, Progress)] == list(range(1, 10))
+    reader = SessionReader(session.directory)
+    probes = reader.probes(job_id)
+    assert [p["index"] for p in probes] == list(range(9))
+    assert all(p["features"]["stiffness_n_per_mm"] > 5 for p in probes)
+    assert reader.job(job_id)["state"] == "completed"
+    assert bench.position().z_mm == pytest.approx(bench.params.safe_z_mm)  # retracted
+
+
+def test_the_session_has_the_probe_before_any_other_subscriber_hears_of_it(tmp_path):
+    _bench, _plan, session, spec, job_id, bus, _writer, _events, worker = setup(tmp_path, n=2)
+    seen_in_db: list[int] = []
+
+    def check(event):
+        if isinstance(event, ProbeCompleted):
+            reader = SessionReader(session.directory)
+            seen_in_db.append(len(reader.probes(job_id)))
+            reader.close()
+
+    bus.subscribe(check, kinds=(ProbeCompleted,), priority=5)
+    worker.submit(Job(id=job_id, spec=spec)).wait(60)
+    worker.shutdown()
+    assert seen_in_db == [1, 2, 3, 4]
+
+
+def test_pause_resume_and_cancel(tmp_path):
+    _bench, _plan, _session, spec, job_id, bus, _writer, events, worker = setup(tmp_path, n=4)
+    paused = threading.Event()
+
+    def on_progress(event):
+        if isinstance(event, Progress) and event.done == 2:
+            worker.pause(job_id)
+        if isinstance(event, JobStateChanged) and event.state == "paused":
+            paused.set()
+
+    bus.subscribe(on_progress)
+    job = worker.submit(Job(id=job_id, spec=spec))
+    assert paused.wait(60)
+    done_while_paused = job.probes_done
+    assert done_while_paused == 2
+    worker.resume(job_id)
+    worker.cancel(job_id)
+    assert job.wait(60) == JobState.CANCELLED
+    worker.shutdown()
+    assert 2 <= job.probes_done < 16
+    states = [e.state for e in events if isinstance(e, JobStateChanged)]
+    assert "paused" in states and states[-1] == "cancelled"
+
+
+def test_estop_bypasses_the_queue_and_fails_the_job(tmp_path):
+    bench, _plan, session, spec, job_id, bus, _writer, _events, worker = setup(tmp_path, n=4)
+
+    def on_progress(event):
+        if isinstance(event, Progress) and event.done == 3:
+            worker.estop()
+
+    bus.subscribe(on_progress)
+    job = worker.submit(Job(id=job_id, spec=spec))
+    assert job.wait(60) == JobState.FAILED
+    worker.shutdown()
+    assert job.message == "E-stop"
+    alarm = bench.alarm()
+    assert alarm is not None and alarm.code == "estop"
+    assert len(SessionReader(session.directory).probes(job_id)) == 3  # kept
+
+
+def test_a_device_that_disappears_mid_scan_fails_the_job_and_keeps_the_probes(tmp_path):
+    bench, _plan, session, spec, job_id, _bus, _writer, _events, worker = setup(tmp_path, n=3)
+    bench.faults.disconnect_after = 4
+    job = worker.submit(Job(id=job_id, spec=spec))
+    assert job.wait(60) == JobState.FAILED
+    worker.shutdown()
+    assert "DeviceDisconnectedError" in job.message
+    assert [p["index"] for p in SessionReader(session.directory).probes(job_id)] == [0, 1, 2, 3]
+
+
+def test_a_queued_job_that_is_cancelled_never_starts(tmp_path):
+    _bench, _plan, session, spec, job_id, _bus, _writer, _events, worker = setup(tmp_path, n=3)
+    second = session.add_job("scan", spec.to_dict())
+    first_job = worker.submit(Job(id=job_id, spec=spec))
+    second_job = worker.submit(Job(id=second, spec=spec))
+    worker.cancel(second)
+    assert first_job.wait(60) == JobState.COMPLETED
+    assert second_job.wait(60) == JobState.CANCELLED
+    worker.shutdown()
+    assert SessionReader(session.directory).probes(second) == []
+
+
+def test_an_invalid_plan_never_reaches_the_bench(tmp_path):
+    bench = SimBench("materials", seed=0)
+    # built for a wider workspace than this bench has
+    plan = raster((199.5, 100.0), 10, 10, 1.0, workspace=Workspace(x_mm=(0, 300)))
+    spec = JobSpec(plan=plan.to_dict())
+    with pytest.raises(PlanError, match="outside the workspace"):
+        start_scan(Bench(bench, bench.audio, "sim", "materials"), plan, spec, tmp_path / "s", {})
+    assert not bench.homed and not (tmp_path / "s").exists()

@@ -1,0 +1,170 @@
+"""Headless scans from the command line: kill -9 mid-job, resume, sessions, export."""
+
+from __future__ import annotations
+
+import csv
+import json
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from app.session import Session, SessionReader
+
+EXE = str(Path(sys.executable).with_name("delineate"))
+
+
+def run(*args: str, check: bool = True) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([EXE, *args], capture_output=True, text=True, check=check, timeout=600)
+
+
+def committed(session_dir: Path) -> int:
+    try:
+        db = sqlite3.connect(f"file:{session_dir / 'session.sqlite'}?mode=ro", uri=True)
+        try:
+            return db.execute("SELECT count(*) FROM probes").fetchone()[0]
+        finally:
+            db.close()
+    except sqlite3.Error:
+        return 0
+
+
+def test_a_scan_killed_mid_job_resumes_exactly_once(tmp_path):
+    session_dir = tmp_path / "session"
+    process = subprocess.Popen(
+        [
+            EXE,
+            "scan",
+            "--scene",
+            "materials",
+            "--sample",
+            "pla5",
+            "--n",
+            "6",
+            "--m",
+            "6",
+            "--session",
+            str(session_dir),
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    deadline = time.monotonic() + 300
+    while committed(session_dir) < 8 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    process.send_signal(signal.SIGKILL)
+    process.wait()
+    kept = committed(session_dir)
+    assert 8 <= kept < 36
+
+    # every committed probe is intact; the job is interrupted once reopened
+    session = Session.open(session_dir)
+    assert session.interrupted_jobs == [1]
+    session.close()
+    reader = SessionReader(session_dir)
+    for probe in reader.probes():
+        assert reader.trace(probe["id"]).force_n.size > 100
+    reader.close()
+
+    result = json.loads(run("scan", "--resume", str(session_dir), "--json").stdout)
+    assert result["exit_status"] == "completed"
+    assert result["probes"] == 36
+    reader = SessionReader(session_dir)
+    indices = [p["index"] for p in reader.probes(1)]
+    assert indices == list(range(36))  # no duplicate, no gap
+    states = [h["state"] for h in reader.job(1)["history"]]
+    assert states[-4:] == ["interrupted", "queued", "running", "completed"]
+
+
+@pytest.fixture(scope="module")
+def finished_session(tmp_path_factory) -> Path:
+    session_dir = tmp_path_factory.mktemp("scan") / "session"
+    out = run(
+        "scan",
+        "--scene",
+        "concentric",
+        "--plan",
+        "spokes",
+        "--vertices",
+        "90",
+        "90",
+        "110",
+        "90",
+        "110",
+        "110",
+        "90",
+        "110",
+        "--spokes",
+        "4",
+        "--step-mm",
+        "4",
+        "--margin-mm",
+        "4",
+        "--label",
+        "stack",
+        "--session",
+        str(session_dir),
+        "--json",
+    ).stdout
+    result = json.loads(out)
+    assert result["exit_status"] == "completed" and result["probes"] == result["planned"]
+    return session_dir
+
+
+def test_sessions_lists_the_scan(finished_session):
+    rows = json.loads(run("sessions", str(finished_session.parent), "--json").stdout)
+    (row,) = rows
+    assert row["scene"] == "concentric" and row["probes"] > 5
+    assert row["jobs"][0]["state"] == "completed"
+
+
+def test_export_round_trips(finished_session, tmp_path):
+    reader = SessionReader(finished_session)
+    _names, rows = reader.feature_table()
+    run("export", str(finished_session), "--to", "csv", "--out", str(tmp_path))
+    with (tmp_path / "features.csv").open() as handle:
+        table = list(csv.DictReader(handle))
+    assert len(table) == len(rows)
+    assert float(table[0]["stiffness_n_per_mm"]) == pytest.approx(rows[0]["stiffness_n_per_mm"])
+
+    run("export", str(finished_session), "--to", "parquet", "--out", str(tmp_path))
+    import pyarrow.parquet as pq
+
+    parquet = pq.read_table(tmp_path / "features.parquet").to_pylist()
+    assert [r["probe_id"] for r in parquet] == [r["probe_id"] for r in rows]
+
+    run("export", str(finished_session), "--to", "wav", "--out", str(tmp_path / "wav"))
+    from scipy.io import wavfile
+
+    files = sorted((tmp_path / "wav").glob("*.wav"))
+    assert len(files) == len(rows)
+    rate, data = wavfile.read(files[0])
+    clip = reader.clip(rows[0]["probe_id"])
+    assert clip is not None and rate == int(clip.rate_hz)
+    assert data.shape == clip.samples.shape and (data == clip.samples).all()
+
+    result = run(
+        "export", str(finished_session), "--to", "ply", "--out", str(tmp_path), check=False
+    )
+    assert result.returncode == 2 and "no camera keyframes" in result.stderr
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (("scan", "--plan", "spokes"), "needs --vertices"),
+        (("scan", "--plan", "spokes", "--vertices", "1", "1", "5", "5", "9", "9"), "zero area"),
+        (("scan", "--center", "199", "100"), "outside the workspace"),
+        (("scan", "--plan", "polyline", "--vertices", "10", "10", "10", "10"), "distinct"),
+        (("scan", "--resume", "/nonexistent/session"), "holds no session"),
+    ],
+)
+def test_bad_scans_are_refused_before_anything_moves(args, message, tmp_path):
+    result = run(*args, "--session", str(tmp_path / "s"), check=False)
+    assert result.returncode == 2, result.stderr
+    assert message in result.stderr
+    assert not (tmp_path / "s").exists()
