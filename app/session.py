@@ -117,9 +117,12 @@ def _check_writable(directory: Path) -> None:
         )
 
 
-def _npz(**arrays: Any) -> bytes:
+def _npz(*, compress: bool = True, **arrays: Any) -> bytes:
     buffer = io.BytesIO()
-    np.savez_compressed(buffer, **arrays)
+    if compress:
+        np.savez_compressed(buffer, **arrays)
+    else:
+        np.savez(buffer, **arrays)
     return buffer.getvalue()
 
 
@@ -175,7 +178,12 @@ def encode_clip(clip: AudioClip) -> bytes:
         "channels": list(clip.channel_names),
         "overflowed": clip.overflowed,
     }
-    return _npz(samples=clip.samples, info=np.frombuffer(json.dumps(info).encode(), np.uint8))
+    # Microphone noise barely compresses (~7 %) and zlib would cost ~20 ms per probe.
+    return _npz(
+        compress=False,
+        samples=clip.samples,
+        info=np.frombuffer(json.dumps(info).encode(), np.uint8),
+    )
 
 
 def decode_clip(data: bytes) -> AudioClip:

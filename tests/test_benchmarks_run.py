@@ -47,3 +47,22 @@ def test_bench_serial_prints_one_json_line():
     assert figures["round_trip_ms_median"] > 0
     assert figures["sample_rate_hz"] > 500
     assert figures["uart_limit_lines_per_s"] > figures["sample_rate_hz"]
+
+
+def test_bench_scan_prints_one_json_line():
+    out = (
+        subprocess.run(
+            [sys.executable, str(BENCHMARKS / "bench_scan.py"), "--quick"],
+            capture_output=True,
+            text=True,
+            check=True,
+            timeout=300,
+        )
+        .stdout.strip()
+        .splitlines()
+    )
+    assert len(out) == 1
+    figures = json.loads(out[0])
+    assert figures["overhead_ms_median"] > 0
+    assert figures["raster_exit_status"] == "completed"
+    assert figures["raster25_wall_s"] > 0
