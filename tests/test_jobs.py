@@ -132,3 +132,19 @@ def test_an_invalid_plan_never_reaches_the_bench(tmp_path):
     with pytest.raises(PlanError, match="outside the workspace"):
         start_scan(Bench(bench, bench.audio, "sim", "materials"), plan, spec, tmp_path / "s", {})
     assert not bench.homed and not (tmp_path / "s").exists()
+
+
+def test_a_stalled_axis_fails_the_job_cleanly(tmp_path):
+    bench, _plan, session, spec, job_id, bus, _writer, _events, worker = setup(tmp_path, n=3)
+
+    def stall(event):
+        if isinstance(event, Progress) and event.done == 2:
+            bench.faults.stalled_axis = "x"
+
+    bus.subscribe(stall)
+    job = worker.submit(Job(id=job_id, spec=spec))
+    assert job.wait(60) == JobState.FAILED
+    worker.shutdown()
+    assert "StallError" in job.message and "X axis" in job.message
+    assert len(SessionReader(session.directory).probes(job_id)) == 2
+    assert SessionReader(session.directory).job(job_id)["state"] == "failed"
