@@ -1,0 +1,258 @@
+"""Material classifiers: scikit-learn pipelines per sensor set, trained, evaluated, saved.
+
+Sensor sets (feature names from ``analysis.features``):
+
+* ``force``: stiffness, indentation, smoothness;
+* ``mic_left`` / ``mic_right``: the 12 MFCCs of one microphone;
+* ``audio``: both microphones; ``all``: force and audio.
+
+Models are ``StandardScaler`` + an RBF ``SVC`` with sigmoid-calibrated probabilities (``svm``) or
+``StandardScaler`` + ``MLPClassifier`` (``mlp``). They are saved with skops (not
+pickle) together with their feature names, classes, sensor set and library versions;
+loading refuses files containing anything but scikit-learn and numpy types, and
+predicting refuses data whose features do not match.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from analysis.features import FORCE_FEATURES, mfcc_names
+
+ModelKind = Literal["svm", "mlp"]
+SensorSet = Literal["force", "mic_left", "mic_right", "audio", "all"]
+SENSOR_SETS: tuple[str, ...] = ("force", "mic_left", "mic_right", "audio", "all")
+MODEL_KINDS: tuple[str, ...] = ("svm", "mlp")
+FORMAT_VERSION = 1
+
+
+class ModelError(ValueError):
+    """A model cannot be trained, loaded or applied (the message says why)."""
+
+
+def feature_names(sensors: str, channels: tuple[str, str] = ("left", "right")) -> list[str]:
+    """Feature columns of a sensor set, in model order."""
+    left, right = mfcc_names(channels[0]), mfcc_names(channels[1])
+    table = {
+        "force": list(FORCE_FEATURES),
+        "mic_left": left,
+        "mic_right": right,
+        "audio": left + right,
+        "all": list(FORCE_FEATURES) + left + right,
+    }
+    if sensors not in table:
+        raise ModelError(f"unknown sensor set {sensors!r}; choose one of {', '.join(SENSOR_SETS)}")
+    return table[sensors]
+
+
+def make_pipeline(kind: str, seed: int = 0):
+    """An untrained scaling + classifier pipeline."""
+    from sklearn.calibration import CalibratedClassifierCV
+    from sklearn.neural_network import MLPClassifier
+    from sklearn.pipeline import Pipeline
+    from sklearn.preprocessing import StandardScaler
+    from sklearn.svm import SVC
+
+    if kind == "svm":
+        # Probabilities by Platt scaling over internal folds (SVC's own `probability`
+        # option is deprecated in scikit-learn 1.9).
+        classifier = CalibratedClassifierCV(
+            SVC(kernel="rbf", C=10.0, gamma="scale", random_state=seed),
+            method="sigmoid",
+            cv=3,
+            ensemble=False,  # pyright: ignore[reportArgumentType]
+        )
+    elif kind == "mlp":
+        classifier = MLPClassifier(
+            hidden_layer_sizes=(64, 32), max_iter=3000, random_state=seed, early_stopping=False
+        )
+    else:
+        raise ModelError(f"unknown model {kind!r}; choose one of {', '.join(MODEL_KINDS)}")
+    return Pipeline([("scale", StandardScaler()), ("classify", classifier)])
+
+
+@dataclass(frozen=True)
+class Metrics:
+    """How a model did: held-out accuracy, cross-validation, per-class recall, confusion."""
+
+    accuracy: float
+    cv_accuracy_mean: float
+    cv_accuracy_sd: float
+    per_class_recall: dict[str, float]
+    confusion: list[list[int]]
+    """Rows: true class, columns: predicted class, in ``classes`` order."""
+    classes: list[str]
+    n_train: int
+    n_test: int
+
+    def as_dict(self) -> dict[str, Any]:
+        return dict(self.__dict__)
+
+
+@dataclass
+class Model:
+    """A trained pipeline and everything needed to apply it safely."""
+
+    pipeline: Any
+    kind: str
+    sensors: str
+    feature_names: list[str]
+    classes: list[str]
+    versions: dict[str, str] = field(default_factory=dict)
+    metrics: dict[str, Any] = field(default_factory=dict)
+
+    def matrix(self, rows: Sequence[Mapping[str, float]]) -> np.ndarray:
+        """(N, F) features in model order; ``ModelError`` naming missing features."""
+        missing = sorted({n for row in rows for n in self.feature_names if n not in row})
+        if missing:
+            shown = ", ".join(missing[:6]) + (" ..." if len(missing) > 6 else "")
+            raise ModelError(
+                f"the {self.kind}/{self.sensors} model needs features the data lacks: {shown}"
+            )
+        return np.array([[float(row[n]) for n in self.feature_names] for row in rows])
+
+    def predict_proba(self, rows: Sequence[Mapping[str, float]]) -> np.ndarray:
+        """Class probabilities (N, C) in ``classes`` order."""
+        return np.asarray(self.pipeline.predict_proba(self.matrix(rows)))
+
+    def predict(self, rows: Sequence[Mapping[str, float]]) -> list[str]:
+        """Most probable class per row."""
+        probabilities = self.predict_proba(rows)
+        return [self.classes[i] for i in probabilities.argmax(axis=1)]
+
+
+def _versions() -> dict[str, str]:
+    import sklearn
+
+    return {"scikit-learn": sklearn.__version__, "numpy": np.__version__, "format": "1"}
+
+
+def train(
+    rows: Sequence[Mapping[str, float]],
+    labels: Sequence[str],
+    *,
+    kind: str = "svm",
+    sensors: str = "all",
+    seed: int = 0,
+    test_fraction: float = 0.25,
+    cv_folds: int = 5,
+    channels: tuple[str, str] = ("left", "right"),
+) -> tuple[Model, Metrics]:
+    """Fit a model on a stratified split and evaluate it.
+
+    Returns the model refitted on all the data and the metrics of the held-out split
+    plus stratified k-fold cross-validation on the training part.
+    """
+    from sklearn.metrics import confusion_matrix, recall_score
+    from sklearn.model_selection import StratifiedKFold, cross_val_score, train_test_split
+
+    names = feature_names(sensors, channels)
+    if len(rows) != len(labels):
+        raise ModelError(f"{len(rows)} feature rows but {len(labels)} labels")
+    classes = sorted(set(labels))
+    if len(classes) < 2:
+        raise ModelError(f"training needs at least two classes (got {classes})")
+    counts = {c: list(labels).count(c) for c in classes}
+    smallest = min(counts.values())
+    if smallest < 4:
+        raise ModelError(f"every class needs at least 4 probes to train and test: {counts}")
+    model = Model(make_pipeline(kind, seed), kind, sensors, names, classes, _versions())
+    x = model.matrix(rows)
+    if not np.isfinite(x).all():
+        raise ModelError("some features are NaN or infinite; check the probes' stop reasons")
+    y = np.asarray(labels)
+    x_train, x_test, y_train, y_test = train_test_split(
+        x, y, test_size=test_fraction, stratify=y, random_state=seed
+    )
+    folds = max(2, min(cv_folds, int(min(np.unique(y_train, return_counts=True)[1]))))
+    cv = cross_val_score(
+        make_pipeline(kind, seed),
+        x_train,
+        y_train,
+        cv=StratifiedKFold(folds, shuffle=True, random_state=seed),
+    )
+    held_out = make_pipeline(kind, seed).fit(x_train, y_train)
+    predicted = held_out.predict(x_test)
+    recall = np.atleast_1d(
+        recall_score(
+            y_test,
+            predicted,
+            labels=classes,
+            average=None,  # pyright: ignore[reportArgumentType]
+            zero_division=0,  # pyright: ignore[reportArgumentType]
+        )
+    )
+    metrics = Metrics(
+        accuracy=float(np.mean(predicted == y_test)),
+        cv_accuracy_mean=float(cv.mean()),
+        cv_accuracy_sd=float(cv.std()),
+        per_class_recall={c: float(r) for c, r in zip(classes, recall)},
+        confusion=confusion_matrix(y_test, predicted, labels=classes).tolist(),
+        classes=classes,
+        n_train=int(len(y_train)),
+        n_test=int(len(y_test)),
+    )
+    model.pipeline.fit(x, y)
+    model.metrics = metrics.as_dict()
+    return model, metrics
+
+
+def save(model: Model, path: Path) -> Path:
+    """Write ``model`` with skops; the metadata travels in the same file."""
+    import skops.io as sio
+
+    payload = {
+        "format_version": FORMAT_VERSION,
+        "pipeline": model.pipeline,
+        "kind": model.kind,
+        "sensors": model.sensors,
+        "feature_names": list(model.feature_names),
+        "classes": list(model.classes),
+        "versions": dict(model.versions),
+        "metrics": _plain(model.metrics),
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    sio.dump(payload, path)
+    return path
+
+
+def _plain(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if isinstance(value, (np.floating, np.integer)):
+        return value.item()
+    return value
+
+
+def load(path: Path) -> Model:
+    """Read a model saved by :func:`save`, trusting only scikit-learn and numpy types."""
+    import skops.io as sio
+
+    if not path.exists():
+        raise ModelError(f"no model file at {path}")
+    try:
+        untrusted = sio.get_untrusted_types(file=path)
+    except Exception as error:
+        raise ModelError(f"{path} is not a skops model file: {error}") from None
+    unexpected = [t for t in untrusted if not t.startswith(("sklearn.", "numpy."))]
+    if unexpected:
+        raise ModelError(f"{path} contains types this loader does not trust: {unexpected}")
+    payload = sio.load(path, trusted=untrusted)
+    if not isinstance(payload, dict) or payload.get("format_version") != FORMAT_VERSION:
+        raise ModelError(f"{path} is not a delineate model (format {FORMAT_VERSION})")
+    return Model(
+        pipeline=payload["pipeline"],
+        kind=payload["kind"],
+        sensors=payload["sensors"],
+        feature_names=list(payload["feature_names"]),
+        classes=list(payload["classes"]),
+        versions=dict(payload["versions"]),
+        metrics=dict(payload["metrics"]),
+    )
