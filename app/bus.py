@@ -58,6 +58,8 @@ class ProbeClassified(Event):
     index: int
     probabilities: dict[str, float]
     predicted: str
+    probe_id: int | None = None
+    """The stored probe this classifies (when a session recorded it)."""
 
 
 @dataclass(frozen=True)

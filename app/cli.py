@@ -392,6 +392,48 @@ def export(
     print(f"wrote {len(written)} file(s) to {out}")
 
 
+def train(
+    sessions: tuple[Path, ...],
+    out: Path,
+    model: Literal["svm", "mlp"] = "svm",
+    sensors: Literal["force", "mic_left", "mic_right", "audio", "all"] = "all",
+    seed: int = 0,
+    json_output: Annotated[bool, tyro.conf.arg(name="json")] = False,
+) -> None:
+    """Train a material classifier from recorded sessions and print its metrics.
+
+    Args:
+        sessions: Session directories to train on (labels: the job's --label, else the
+            simulator's ground truth).
+        out: Where to save the model (.skops).
+        model: svm or mlp.
+        sensors: Which features: force, mic_left, mic_right, audio or all.
+        seed: Seed of the split and the fit.
+        json_output: Print the metrics as JSON.
+    """
+    from analysis.models import save
+    from analysis.models import train as fit
+    from app.training import labelled_rows
+
+    rows, labels = labelled_rows(list(sessions))
+    trained, metrics = fit(rows, labels, kind=model, sensors=sensors, seed=seed)
+    save(trained, out)
+    summary = {"model": model, "sensors": sensors, "out": str(out), **metrics.as_dict()}
+    if json_output:
+        print(json.dumps(summary))
+        return
+    print(
+        f"{model}/{sensors}: held-out accuracy {metrics.accuracy:.3f} on {metrics.n_test} "
+        f"probes; cross-validation {metrics.cv_accuracy_mean:.3f} +/- {metrics.cv_accuracy_sd:.3f}"
+    )
+    for name, recall in metrics.per_class_recall.items():
+        print(f"  recall {name:<10} {recall:.3f}")
+    print(f"  confusion (rows true, columns predicted: {', '.join(metrics.classes)})")
+    for name, row in zip(metrics.classes, metrics.confusion):
+        print(f"    {name:<10} {row}")
+    print(f"saved {out}")
+
+
 def devices(json_output: Annotated[bool, tyro.conf.arg(name="json")] = False) -> None:
     """List the devices a real bench could use (serial ports for now)."""
     from hardware.arduino.driver import list_serial_ports
@@ -414,6 +456,7 @@ COMMANDS = {
     "scan": scan,
     "sessions": sessions,
     "export": export,
+    "train": train,
     "serve": serve,
     "devices": devices,
 }

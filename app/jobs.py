@@ -20,7 +20,14 @@ from typing import Any
 
 from analysis.features import audio_window, probe_features
 from analysis.planning import MotionModel, Plan
-from app.bus import EventBus, JobStateChanged, ProbeCompleted, ProbeStarted, Progress
+from app.bus import (
+    EventBus,
+    JobStateChanged,
+    ProbeClassified,
+    ProbeCompleted,
+    ProbeStarted,
+    Progress,
+)
 from app.session import Session
 from hardware.errors import BenchError
 from hardware.interfaces import AudioInput, Motion, ProbeSettings, StopReason
@@ -115,8 +122,11 @@ class Worker:
         *,
         clock=time.monotonic,
         motion_model: MotionModel | None = None,
+        model: Any = None,
     ) -> None:
         self.motion = motion
+        self.model = model
+        """A trained ``analysis.models.Model`` classifying each probe, or ``None``."""
         self.audio = audio
         self.bus = bus
         self.clock = clock
@@ -277,7 +287,21 @@ class Worker:
             StopReason.DEPTH_LIMIT,
         ):
             features = probe_features(trace, clip)
-        self.bus.publish(ProbeCompleted(self.clock(), job.id, index, x, y, trace, clip, features))
+        completed = ProbeCompleted(self.clock(), job.id, index, x, y, trace, clip, features)
+        self.bus.publish(completed)  # the session writer stores it first
+        if self.model is not None and features:
+            probabilities = self.model.predict_proba([features])[0]
+            classes = list(self.model.classes)
+            self.bus.publish(
+                ProbeClassified(
+                    self.clock(),
+                    job.id,
+                    index,
+                    {c: float(p) for c, p in zip(classes, probabilities)},
+                    classes[int(probabilities.argmax())],
+                    probe_id=completed.probe_id[0] if completed.probe_id else None,
+                )
+            )
         if self.motion.alarm() is None:
             self.motion.move_to(x, y, travel)
         contact_z = (
@@ -313,6 +337,8 @@ class SessionWriter:
                 event.job_id, event.index, event.trace, event.clip, event.features
             )
             event.probe_id.append(probe_id)
+        elif isinstance(event, ProbeClassified) and event.probe_id is not None:
+            self.session.record_prediction(event.probe_id, event.probabilities, event.predicted)
         elif isinstance(event, JobStateChanged):
             self.session.set_job_state(event.job_id, event.state, event.message)
 

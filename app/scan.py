@@ -87,6 +87,7 @@ def run_job(
     *,
     start_index: int = 0,
     progress: bool = True,
+    model: Any = None,
 ) -> ScanResult:
     """Run one stored job to its end on ``bench``, recording into ``session``."""
     plan = Plan.from_dict(spec.plan)
@@ -100,7 +101,7 @@ def run_job(
 
     bus.subscribe(count, kinds=(ProbeCompleted,))
     bus.subscribe(_ProgressLine(plan.probe_count, progress))
-    worker = Worker(bench.motion, bench.audio, bus)
+    worker = Worker(bench.motion, bench.audio, bus, model=model)
     job = worker.submit(Job(id=job_id, spec=spec, start_index=start_index))
     try:
         while not job.done.wait(0.2):
@@ -131,12 +132,13 @@ def start_scan(
     *,
     progress: bool = True,
 ) -> ScanResult:
-    """Validate the plan, create the session (refusing bad directories first), run."""
+    """Validate the plan and model, create the session (refusing bad directories), run."""
     plan.validate(workspace_of(bench))
+    model = _load_model(spec)
     session = Session.create(session_dir, meta)
     try:
         job_id = session.add_job("scan", spec.to_dict())
-        return run_job(bench, session, job_id, spec, progress=progress)
+        return run_job(bench, session, job_id, spec, progress=progress, model=model)
     finally:
         session.close()
 
@@ -153,9 +155,25 @@ def resume_scan(bench: Bench, session_dir: Path, *, progress: bool = True) -> Sc
         job = candidates[-1]
         spec = JobSpec.from_dict(job["spec"])
         start = session.next_index(job["id"])
-        return run_job(bench, session, job["id"], spec, start_index=start, progress=progress)
+        return run_job(
+            bench,
+            session,
+            job["id"],
+            spec,
+            start_index=start,
+            progress=progress,
+            model=_load_model(spec),
+        )
     finally:
         session.close()
+
+
+def _load_model(spec: JobSpec) -> Any:
+    if spec.model is None:
+        return None
+    from analysis.models import load
+
+    return load(Path(spec.model))
 
 
 def _jobs(session: Session) -> list[dict[str, Any]]:
