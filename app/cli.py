@@ -434,6 +434,29 @@ def train(
     print(f"saved {out}")
 
 
+def report(
+    out: Path,
+    quick: bool = False,
+    seed: int = 0,
+    json_output: Annotated[bool, tyro.conf.arg(name="json")] = False,
+) -> None:
+    """Re-run the paper's experiments on the simulated bench: figures, report.md, metrics.
+
+    Args:
+        out: Directory for the PNG figures, report.md and metrics.json.
+        quick: Smaller rasters and fewer spokes (about a minute).
+        seed: Simulator and model seed.
+        json_output: Print metrics.json to stdout as well.
+    """
+    from app.report import run_report
+
+    metrics = run_report(out, quick=quick, seed=seed)
+    if json_output:
+        print(json.dumps(metrics))
+    else:
+        print(f"report written to {out / 'report.md'} ({metrics['runtime_s']} s)")
+
+
 def devices(json_output: Annotated[bool, tyro.conf.arg(name="json")] = False) -> None:
     """List the devices a real bench could use (serial ports for now)."""
     from hardware.arduino.driver import list_serial_ports
@@ -457,6 +480,7 @@ COMMANDS = {
     "sessions": sessions,
     "export": export,
     "train": train,
+    "report": report,
     "serve": serve,
     "devices": devices,
 }
