@@ -71,6 +71,7 @@ static volatile uint32_t now_ms = 0;
 static volatile uint32_t last_rx_ms = 0;
 static volatile uint8_t isr_alarm = safety::A_NONE;
 static volatile bool homing = false;
+static volatile uint8_t homing_mask = 0;  // the limit bit that homing is allowed to trip
 static volatile bool busy = false;  // a motion command is running (heartbeat armed)
 
 static uint8_t mcusr_at_boot __attribute__((section(".noinit")));
@@ -147,7 +148,7 @@ static void push_sample(uint16_t adc) {
   volatile Sample& s = ring[ring_head];
   s.seq = sample_seq++;
   s.t_us = micros();
-  s.z = pos[AXIS_Z];
+  ATOMIC_BLOCK(ATOMIC_RESTORESTATE) { s.z = pos[AXIS_Z]; }  // the step ISR may preempt us
   s.adc = adc;
   ring_head = next;
 }
@@ -190,16 +191,21 @@ ISR(TIMER3_COMPA_vect) {
   }
 
   if (estop_pin_active()) raise_alarm(safety::A_ESTOP_PIN);
-  if (!homing && (LIMIT_PIN & LIMIT_MASK)) raise_alarm(safety::A_HARD_LIMIT);
+  if (LIMIT_PIN & LIMIT_MASK & (uint8_t)~homing_mask) raise_alarm(safety::A_HARD_LIMIT);
   uint16_t reference = tared ? tare : (uint16_t)cfg.v[settings::FORCE_OFFSET];
   if (busy && adc > reference && (uint16_t)(adc - reference) >= force_limit_counts)
     raise_alarm(safety::A_FORCE_LIMIT);
-  if (busy && safety::heartbeat_expired(now_ms, last_rx_ms, (uint32_t)cfg.v[settings::HEARTBEAT_MS]))
+  uint32_t last_rx;
+  ATOMIC_BLOCK(ATOMIC_RESTORESTATE) { last_rx = last_rx_ms; }
+  if (busy && safety::heartbeat_expired(now_ms, last_rx, (uint32_t)cfg.v[settings::HEARTBEAT_MS]))
     raise_alarm(safety::A_HEARTBEAT);
 
   if (mv.active) {
-    uint32_t v = planner::update(&prof, mv.done, SAMPLE_TICK_HZ);
-    mv.rate_q16 = planner::rate_q16(v, STEP_TICK_HZ);
+    uint32_t done;
+    ATOMIC_BLOCK(ATOMIC_RESTORESTATE) { done = mv.done; }
+    uint32_t v = planner::update(&prof, done, SAMPLE_TICK_HZ);
+    uint32_t q = planner::rate_q16(v, STEP_TICK_HZ);
+    ATOMIC_BLOCK(ATOMIC_RESTORESTATE) { mv.rate_q16 = q; }
   }
 }
 
@@ -347,12 +353,14 @@ static void finish(uint8_t error) {
   cur.kind = K_NONE;
   busy = false;
   homing = false;
+  homing_mask = 0;
 }
 
 static int8_t homing_sign(uint8_t axis) { return axis == AXIS_Z ? 1 : -1; }
 
 static void home_start_phase() {
   uint8_t axis = HOME_ORDER[cur.axis_index];
+  homing_mask = LIMIT_BIT(axis);
   int8_t toward = homing_sign(axis);
   float travel = cfg.v[settings::TRAVEL_X + axis];
   float pulloff = cfg.v[settings::HOME_PULLOFF];
@@ -472,7 +480,8 @@ static void run_command(const Command& c) {
     settings::Stored stored;
     settings::encode(&cfg, &stored);
     eeprom_update_block(&stored, (void*)0, sizeof(stored));
-    force_limit_counts = (uint16_t)(cfg.v[settings::FORCE_LIMIT] / cfg.v[settings::FORCE_N_PER_COUNT]);
+    uint16_t limit = (uint16_t)(cfg.v[settings::FORCE_LIMIT] / cfg.v[settings::FORCE_N_PER_COUNT]);
+    ATOMIC_BLOCK(ATOMIC_RESTORESTATE) { force_limit_counts = limit; }
     return reply_ok(c.seq);
   }
   if (!motion) return reply_error(c.seq, proto::E_SYNTAX);
@@ -686,7 +695,7 @@ void loop() {
   wdt_reset();
   while (Serial.available() > 0) {
     uint8_t b = (uint8_t)Serial.read();
-    last_rx_ms = now_ms;
+    ATOMIC_BLOCK(ATOMIC_RESTORESTATE) { last_rx_ms = now_ms; }
     switch (reader.feed(b)) {
       case proto::LineReader::REALTIME:
         handle_realtime(reader.realtime());
