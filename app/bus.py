@@ -14,7 +14,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from hardware.interfaces import AudioClip, ProbeTrace
+from hardware.interfaces import AudioClip, ProbeTrace, RgbdFrame
 
 log = logging.getLogger(__name__)
 
@@ -60,6 +60,13 @@ class ProbeClassified(Event):
     predicted: str
     probe_id: int | None = None
     """The stored probe this classifies (when a session recorded it)."""
+
+
+@dataclass(frozen=True)
+class KeyframeCaptured(Event):
+    frame: RgbdFrame
+    transform: Any
+    """4x4 ``T_stage_from_camera`` (mm) the frame was taken with."""
 
 
 @dataclass(frozen=True)

@@ -65,7 +65,23 @@ def _audio(reader: SessionReader, out_dir: Path) -> list[Path]:
 
 
 def _clouds(reader: SessionReader, out_dir: Path) -> list[Path]:
-    raise SessionError(
-        f"{reader.directory} has no camera keyframes to export as PLY (this session was "
-        "recorded without a camera)"
-    )
+    """One coloured point cloud per keyframe, in the stage frame (mm), as PLY."""
+    import trimesh
+
+    from analysis.geometry import deproject, transform_points
+
+    written = []
+    for keyframe_id, frame, transform in reader.keyframes():
+        k = frame.intrinsics
+        points, pixels = deproject(frame.depth_mm, k.fx, k.fy, k.ppx, k.ppy)
+        colors = frame.color.reshape(-1, 3)[pixels]
+        cloud = trimesh.PointCloud(transform_points(transform, points), colors=colors)
+        path = out_dir / f"keyframe_{keyframe_id:04d}.ply"
+        cloud.export(path)
+        written.append(path)
+    if not written:
+        raise SessionError(
+            f"{reader.directory} has no camera keyframes to export as PLY (this session was "
+            "recorded without a camera)"
+        )
+    return written

@@ -23,6 +23,7 @@ from analysis.planning import MotionModel, Plan
 from app.bus import (
     EventBus,
     JobStateChanged,
+    KeyframeCaptured,
     ProbeClassified,
     ProbeCompleted,
     ProbeStarted,
@@ -123,8 +124,13 @@ class Worker:
         clock=time.monotonic,
         motion_model: MotionModel | None = None,
         model: Any = None,
+        camera: Any = None,
+        camera_to_stage: Any = None,
     ) -> None:
         self.motion = motion
+        self.camera = camera
+        """An ``hardware.interfaces.Camera``: a keyframe is kept at the start of each job."""
+        self.camera_to_stage = camera_to_stage
         self.model = model
         """A trained ``analysis.models.Model`` classifying each probe, or ``None``."""
         self.audio = audio
@@ -216,6 +222,11 @@ class Worker:
         try:
             if not self.motion.homed:
                 self.motion.home()
+            if self.camera is not None:
+                frame = self.camera.read_latest(max_age_s=2.0)
+                self.bus.publish(
+                    KeyframeCaptured(self.clock(), job.id, frame, self.camera_to_stage)
+                )
             steps = plan.steps()
             target = next(steps, None)
             index = 0
@@ -337,6 +348,8 @@ class SessionWriter:
                 event.job_id, event.index, event.trace, event.clip, event.features
             )
             event.probe_id.append(probe_id)
+        elif isinstance(event, KeyframeCaptured):
+            self.session.record_keyframe(event.job_id, event.frame, event.transform)
         elif isinstance(event, ProbeClassified) and event.probe_id is not None:
             self.session.record_prediction(event.probe_id, event.probabilities, event.predicted)
         elif isinstance(event, JobStateChanged):

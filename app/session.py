@@ -24,7 +24,14 @@ from typing import Any
 
 import numpy as np
 
-from hardware.interfaces import AudioClip, ProbeSettings, ProbeTrace, StopReason
+from hardware.interfaces import (
+    AudioClip,
+    CameraIntrinsics,
+    ProbeSettings,
+    ProbeTrace,
+    RgbdFrame,
+    StopReason,
+)
 
 SCHEMA_VERSION = 1
 DB_NAME = "session.sqlite"
@@ -66,6 +73,16 @@ CREATE TABLE IF NOT EXISTS blobs (
     name TEXT NOT NULL,
     data BLOB NOT NULL,
     PRIMARY KEY (probe_id, name)
+);
+CREATE TABLE IF NOT EXISTS keyframes (
+    id INTEGER PRIMARY KEY,
+    job_id INTEGER REFERENCES jobs(id),
+    time_s REAL NOT NULL,
+    serial TEXT NOT NULL,
+    intrinsics TEXT NOT NULL,
+    transform TEXT NOT NULL,
+    color BLOB NOT NULL,
+    depth BLOB NOT NULL
 );
 CREATE TABLE IF NOT EXISTS events (
     seq INTEGER PRIMARY KEY AUTOINCREMENT,
@@ -115,6 +132,21 @@ def _check_writable(directory: Path) -> None:
             f"only {free / 1e6:.0f} MB free where the session would go ({directory}); "
             f"at least {MIN_FREE_BYTES / 1e6:.0f} MB are needed"
         )
+
+
+def _png(image: np.ndarray) -> bytes:
+    from PIL import Image
+
+    buffer = io.BytesIO()
+    Image.fromarray(image).save(buffer, format="PNG")
+    return buffer.getvalue()
+
+
+def _unpng(data: bytes) -> np.ndarray:
+    from PIL import Image
+
+    with Image.open(io.BytesIO(data)) as image:
+        return np.asarray(image)
 
 
 def _npz(*, compress: bool = True, **arrays: Any) -> bytes:
@@ -367,6 +399,29 @@ class Session:
             job = self._db.execute("SELECT job_id FROM probes WHERE id=?", (probe_id,)).fetchone()
             self._event("prediction", job[0] if job else None, probe_id, payload)
 
+    def record_keyframe(self, job_id: int | None, frame: RgbdFrame, transform: np.ndarray) -> int:
+        """Store an RGB-D keyframe (colour PNG, 16-bit depth PNG in mm) with its pose."""
+        color = _png(frame.color)
+        depth = _png(np.clip(np.round(frame.depth_mm), 0, 65535).astype(np.uint16))
+        intrinsics = asdict(frame.intrinsics)
+        with self._lock, self._db:
+            cursor = self._db.execute(
+                "INSERT INTO keyframes (job_id, time_s, serial, intrinsics, transform, color, "
+                "depth) VALUES (?, ?, ?, ?, ?, ?, ?)",
+                (
+                    job_id,
+                    frame.time_s,
+                    frame.serial,
+                    json.dumps(intrinsics),
+                    json.dumps(np.asarray(transform, dtype=float).tolist()),
+                    color,
+                    depth,
+                ),
+            )
+            keyframe_id = int(cursor.lastrowid or 0)
+            self._event("keyframe", job_id, None, {"keyframe_id": keyframe_id})
+        return keyframe_id
+
     # -- reading back for resume ----------------------------------------------------
 
     def job(self, job_id: int) -> dict[str, Any]:
@@ -501,6 +556,26 @@ class SessionReader:
         """Both microphone channels of a stored probe, if it had audio."""
         data = self._blob(probe_id, "audio")
         return None if data is None else decode_clip(data)
+
+    def keyframes(self) -> list[tuple[int, RgbdFrame, np.ndarray]]:
+        """Every keyframe: id, the frame (depth in mm), and ``T_stage_from_camera`` (4x4)."""
+        out = []
+        for kid, time_s, serial, intr, transform, color, depth in self._db.execute(
+            "SELECT id, time_s, serial, intrinsics, transform, color, depth FROM keyframes "
+            "ORDER BY id"
+        ):
+            info = json.loads(intr)
+            info["coeffs"] = tuple(info["coeffs"])
+            frame = RgbdFrame(
+                color=_unpng(bytes(color)),
+                depth_mm=_unpng(bytes(depth)).astype(np.float32),
+                intrinsics=CameraIntrinsics(**info),
+                time_s=time_s,
+                frame_number=kid,
+                serial=serial,
+            )
+            out.append((kid, frame, np.array(json.loads(transform))))
+        return out
 
     def feature_table(self) -> tuple[list[str], list[dict[str, Any]]]:
         """Columns and rows of the features table (one row per probe with features)."""
