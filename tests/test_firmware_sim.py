@@ -325,3 +325,35 @@ def test_a_limit_switch_outside_homing_latches_hard_limit_and_loses_position(meg
     assert not bench.homed
     with pytest.raises(Exception, match="home"):
         bench.move_to(5.0, 5.0, 74.0)
+
+
+def test_retract_never_moves_down_and_lifts_off_after_a_force_limit(mega, bench):
+    bench.move_to(5.0, 5.0, 72.0)
+    before = mega.where()
+    with pytest.raises(Exception, match="bad_value"):
+        bench.retract(71.0)  # below the tool: refused
+    assert mega.where() == before
+    # press into the 5 N/mm surface at 70 mm with a plain move: the force limit trips
+    with pytest.raises(AlarmError, match="force_limit"):
+        bench.move_to(5.0, 5.0, 68.5)
+    bench.unlock()
+    bench.retract(74.0)  # lifting off is allowed although the force is still over the limit
+    assert mega.where()[2] == pytest.approx(74.0, abs=0.01)
+    assert bench.alarm() is None
+
+
+def test_an_estop_byte_followed_by_unlock_in_one_write_is_still_reported(mega, bench):
+    port = bench.port
+    bench.close()
+    raw = serial.Serial(port, wire.BAUD, timeout=0.2)
+    raw.write(wire.frame(200, "MOVE", 60.0, 5.0, 74.0))
+    time.sleep(0.4)
+    raw.write(wire.ESTOP + wire.frame(201, "UNLOCK"))
+    time.sleep(0.5)
+    first = mega.where()
+    time.sleep(0.3)
+    lines = raw.read(4096).decode()
+    raw.close()
+    assert "ALARM:4 host_estop" in lines
+    assert "error:5 N200 alarm" in lines
+    assert mega.where() == first  # the move stayed stopped

@@ -33,6 +33,7 @@ struct Move {
   volatile uint32_t done;
   volatile uint32_t rate_q16;
   uint32_t acc;
+  bool relieving;  // pure +Z: lifting off the sample, allowed over the force limit
 };
 static Move mv;
 static volatile int32_t pos[N_AXES];
@@ -192,9 +193,12 @@ ISR(TIMER3_COMPA_vect) {
 
   if (estop_pin_active()) raise_alarm(safety::A_ESTOP_PIN);
   if (LIMIT_PIN & LIMIT_MASK & (uint8_t)~homing_mask) raise_alarm(safety::A_HARD_LIMIT);
-  uint16_t reference = tared ? tare : (uint16_t)cfg.v[settings::FORCE_OFFSET];
-  if (busy && adc > reference && (uint16_t)(adc - reference) >= force_limit_counts)
-    raise_alarm(safety::A_FORCE_LIMIT);
+  // The lower of the probe's tare and the calibrated zero: a preloaded tare cannot
+  // push the limit out of reach. A railed ADC (saturated or open sensor) trips as well.
+  uint16_t offset = (uint16_t)cfg.v[settings::FORCE_OFFSET];
+  uint16_t reference = (tared && tare < offset) ? tare : offset;
+  bool over = adc >= 1020 || (adc > reference && (uint16_t)(adc - reference) >= force_limit_counts);
+  if (busy && over && !mv.relieving) raise_alarm(safety::A_FORCE_LIMIT);
   uint32_t last_rx;
   ATOMIC_BLOCK(ATOMIC_RESTORESTATE) { last_rx = last_rx_ms; }
   if (busy && safety::heartbeat_expired(now_ms, last_rx, (uint32_t)cfg.v[settings::HEARTBEAT_MS]))
@@ -252,14 +256,29 @@ static void report_status() {
     Serial.print(position_mm(i), 3);
     if (i < 2) Serial.print(',');
   }
+  uint16_t adc;
+  ATOMIC_BLOCK(ATOMIC_RESTORESTATE) { adc = adc_latest; }
   Serial.print(F("|F:"));
-  Serial.print(adc_latest);
+  Serial.print(adc);
   Serial.print(F("|H:"));
   Serial.print(safe.homed ? 1 : 0);
   Serial.print(F("|A:"));
   Serial.print(safe.alarm);
   Serial.println('>');
 }
+
+// ---------------------------------------------------------------- commands
+enum Kind : uint8_t { K_NONE, K_MOVE, K_HOME, K_PROBE };
+struct Running {
+  Kind kind;
+  int32_t seq;
+  uint8_t axis_index;  // homing: index into HOME_ORDER
+  uint8_t phase;       // homing phase
+  bool move_started;
+};
+static Running cur = {K_NONE, -1, 0, 0, false};
+static float probe_floor_mm = 0;   // the descent's lowest point, mm
+static float probe_feed_mm_s = 0;
 
 // Start a straight move to target (steps). rate/accel limits in steps/s, steps/s^2
 // per axis are applied to the dominant axis. Returns false for a zero-length move.
@@ -288,15 +307,26 @@ static bool start_move(const int32_t* target, float feed_mm_s, uint8_t stop_on_l
   if (v > STEP_TICK_HZ / 2) v = STEP_TICK_HZ / 2;
   if (v < 1) v = 1;
   uint32_t a = planner::limit_dominant(delta, accel, N_AXES, total);
-  for (uint8_t i = 0; i < N_AXES; ++i) {
-    if (dir[i] > 0)
-      STEP_PORT |= DIR_BIT(i);
-    else
-      STEP_PORT &= ~DIR_BIT(i);
+  planner::Profile next;
+  planner::start(&next, total, v, a, SAMPLE_TICK_HZ);
+  uint32_t first_rate = planner::rate_q16(next.v, STEP_TICK_HZ);
+  bool relieving = dir[AXIS_Z] > 0 && delta[AXIS_X] == 0 && delta[AXIS_Y] == 0;
+  ATOMIC_BLOCK(ATOMIC_RESTORESTATE) {  // PORTA is shared with the step ISR
+    for (uint8_t i = 0; i < N_AXES; ++i) {
+      if (dir[i] > 0)
+        STEP_PORT |= DIR_BIT(i);
+      else
+        STEP_PORT &= ~DIR_BIT(i);
+    }
   }
   delayMicroseconds(10);  // TB6600 direction set-up time
+  bool started = false;
   ATOMIC_BLOCK(ATOMIC_RESTORESTATE) {
-    planner::start(&prof, total, v, a, SAMPLE_TICK_HZ);
+    // An alarm raised since the command was accepted wins: nothing starts.
+    if (isr_alarm != safety::A_NONE || safe.alarm != safety::A_NONE) return false;
+    if (cur.kind == K_PROBE && probe_phase != P_DESCENT) return false;
+    prof = next;
+    mv.relieving = relieving;
     for (uint8_t i = 0; i < N_AXES; ++i) {
       mv.dir[i] = dir[i];
       mv.delta[i] = delta[i];
@@ -307,11 +337,12 @@ static bool start_move(const int32_t* target, float feed_mm_s, uint8_t stop_on_l
     mv.acc = 0;
     mv.limit_hit = false;
     mv.stop_on_limit = stop_on_limit;
-    mv.rate_q16 = planner::rate_q16(prof.v, STEP_TICK_HZ);
+    mv.rate_q16 = first_rate;
     drivers_enable(true);
     mv.active = true;
+    started = true;
   }
-  return true;
+  return started;
 }
 
 static bool start_axis_move(uint8_t axis, float distance_mm, float feed, uint8_t stop_on_limit) {
@@ -330,22 +361,18 @@ static bool within_soft_limits(const float* mm) {
   return true;
 }
 
-// ---------------------------------------------------------------- commands
-enum Kind : uint8_t { K_NONE, K_MOVE, K_HOME, K_PROBE };
-struct Running {
-  Kind kind;
-  int32_t seq;
-  uint8_t axis_index;  // homing: index into HOME_ORDER
-  uint8_t phase;       // homing phase
-  bool move_started;
-};
-static Running cur = {K_NONE, -1, 0, 0, false};
-static float probe_floor_mm = 0;   // the descent's lowest point, mm
-static float probe_feed_mm_s = 0;
 static const uint8_t HOME_ORDER[N_AXES] = {AXIS_Z, AXIS_X, AXIS_Y};
 enum HomePhase : uint8_t { H_SEEK, H_PULLOFF, H_APPROACH, H_PULLOFF2 };
 
+static uint8_t alarm_before_home = safety::A_NONE;
+
 static void finish(uint8_t error) {
+  if (error != proto::E_NONE) {
+    ATOMIC_BLOCK(ATOMIC_RESTORESTATE) { halt_now(); }
+    if (cur.kind == K_HOME && safe.alarm == safety::A_NONE && alarm_before_home != safety::A_NONE)
+      safe.alarm = alarm_before_home;  // a failed HOME does not clear the alarm
+  }
+  alarm_before_home = safety::A_NONE;
   if (error == proto::E_NONE)
     reply_ok(cur.seq);
   else
@@ -429,7 +456,8 @@ static void probe_step() {
   Serial.println(']');
   uint8_t reason = probe_reason;
   probe_phase = P_OFF;
-  finish(reason == R_FORCE || reason == R_ABORTED ? proto::E_ALARM : proto::E_NONE);
+  bool alarmed = isr_alarm != safety::A_NONE || safe.alarm != safety::A_NONE;
+  finish(reason == R_FORCE || alarmed ? proto::E_ALARM : proto::E_NONE);
 }
 
 static bool number_args(const Command& c, uint8_t first, uint8_t n, float* out) {
@@ -452,7 +480,6 @@ static void run_command(const Command& c) {
   }
   if (strcmp(c.name, "UNLOCK") == 0) {
     uint8_t e = safety::unlock(&safe, estop_pin_active());
-    if (e == proto::E_NONE) isr_alarm = safety::A_NONE;
     return e ? reply_error(c.seq, e) : reply_ok(c.seq);
   }
   if (strcmp(c.name, "SETTINGS") == 0) {
@@ -489,10 +516,12 @@ static void run_command(const Command& c) {
   if (strcmp(c.name, "HOME") == 0) {
     if (c.argc) return reply_error(c.seq, proto::E_SYNTAX);
     if (estop_pin_active()) return reply_error(c.seq, proto::E_ESTOP_ACTIVE);
-    safe.alarm = safety::A_NONE;  // homing is allowed in alarm and clears it on success
+    // Homing is allowed in alarm; the alarm is set aside and cleared only on success.
+    alarm_before_home = safe.alarm;
+    safe.alarm = safety::A_NONE;
     safe.homed = false;
-    isr_alarm = safety::A_NONE;
     cur = {K_HOME, c.seq, 0, H_SEEK, false};
+    mv.relieving = false;
     busy = true;
     homing = true;
     home_start_phase();
@@ -514,13 +543,20 @@ static void run_command(const Command& c) {
       mm[AXIS_Z] = cfg.v[settings::TRAVEL_Z] - cfg.v[settings::HOME_PULLOFF];
       if (c.argc == 1 && !proto::parse_number(c.args[0], &mm[AXIS_Z]))
         return reply_error(c.seq, proto::E_BAD_VALUE);
+      if (mm[AXIS_Z] < position_mm(AXIS_Z))
+        return reply_error(c.seq, proto::E_BAD_VALUE);  // RETRACT never moves down
     }
     if (!within_soft_limits(mm)) return reply_error(c.seq, proto::E_SOFT_LIMIT);
     int32_t target[N_AXES];
     for (uint8_t i = 0; i < N_AXES; ++i) target[i] = (int32_t)lroundf(mm[i] * steps_per_mm(i));
     cur = {K_MOVE, c.seq, 0, 0, true};
+    // Set before `busy` arms the force limit: a pure lift-off may relieve an overload.
+    mv.relieving = target[AXIS_Z] > position_steps(AXIS_Z) && target[AXIS_X] == position_steps(AXIS_X) &&
+                   target[AXIS_Y] == position_steps(AXIS_Y);
     busy = true;
-    if (!start_move(target, feed, 0)) finish(proto::E_NONE);
+    if (!start_move(target, feed, 0))  // already there, or an alarm came first
+      finish(isr_alarm != safety::A_NONE || safe.alarm != safety::A_NONE ? proto::E_ALARM
+                                                                         : proto::E_NONE);
     return;
   }
 
@@ -539,6 +575,7 @@ static void run_command(const Command& c) {
     floor_reason = R_SOFT;
   }
   cur = {K_PROBE, c.seq, 0, floor_reason, false};
+  mv.relieving = false;
   busy = true;
   ATOMIC_BLOCK(ATOMIC_RESTORESTATE) {
     probe_threshold_counts = (uint16_t)ceilf(threshold / cfg.v[settings::FORCE_N_PER_COUNT]);
@@ -557,6 +594,8 @@ static void run_command(const Command& c) {
 }
 
 // ---------------------------------------------------------------- main
+static void report_alarm();
+
 static void handle_realtime(uint8_t b) {
   switch (b) {
     case proto::RT_STATUS:
@@ -579,11 +618,13 @@ static void handle_realtime(uint8_t b) {
       break;
     case proto::RT_ESTOP:
       ATOMIC_BLOCK(ATOMIC_RESTORESTATE) { raise_alarm(safety::A_HOST_ESTOP); }
+      report_alarm();
       break;
   }
 }
 
 static void handle_line(const char* line) {
+  report_alarm();  // an alarm raised since the last pass is latched before this line runs
   Command c;
   uint8_t e = proto::parse_line(line, &c);
   if (e) return reply_error(c.seq, e);
@@ -688,12 +729,12 @@ void setup() {
     safety::latch(&safe, safety::A_WATCHDOG);
     Serial.println(F("ALARM:6 watchdog"));
   }
-  wdt_enable(WDTO_250MS);
+  wdt_enable(WDTO_1S);
 }
 
 void loop() {
   wdt_reset();
-  while (Serial.available() > 0) {
+  for (uint8_t budget = 64; budget > 0 && Serial.available() > 0; --budget) {
     uint8_t b = (uint8_t)Serial.read();
     ATOMIC_BLOCK(ATOMIC_RESTORESTATE) { last_rx_ms = now_ms; }
     switch (reader.feed(b)) {
@@ -717,7 +758,7 @@ void loop() {
       if (!mv.active && isr_alarm == safety::A_NONE && safe.alarm == safety::A_NONE) finish(proto::E_NONE);
       break;
     case K_HOME:
-      if (safe.alarm == safety::A_NONE) home_step();
+      if (safe.alarm == safety::A_NONE && isr_alarm == safety::A_NONE) home_step();
       break;
     case K_PROBE:
       if (probe_phase == P_DESCENT && !cur.move_started) {
@@ -725,7 +766,13 @@ void loop() {
                                   (int32_t)lroundf(probe_floor_mm * steps_per_mm(AXIS_Z))};
         cur.move_started = true;
         if (!start_move(target, probe_feed_mm_s, 0)) {
-          ATOMIC_BLOCK(ATOMIC_RESTORESTATE) { probe_reason = cur.phase; probe_phase = P_DWELL; }
+          ATOMIC_BLOCK(ATOMIC_RESTORESTATE) {
+            if (probe_phase == P_DESCENT) {  // already at the floor (an alarm ends it otherwise)
+              probe_reason = cur.phase;
+              probe_stop_seq = sample_seq - 1;
+              probe_phase = P_DWELL;
+            }
+          }
         }
       }
       probe_step();
