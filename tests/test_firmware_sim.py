@@ -357,3 +357,13 @@ def test_an_estop_byte_followed_by_unlock_in_one_write_is_still_reported(mega, b
     assert "ALARM:4 host_estop" in lines
     assert "error:5 N200 alarm" in lines
     assert mega.where() == first  # the move stayed stopped
+
+
+def test_changing_the_axis_scale_requires_homing_again(mega, bench):
+    assert bench.homed
+    bench._command("SET", "home_feed", 6.0, timeout_s=2.0)
+    assert bench.homed  # a homing speed does not change what positions mean
+    bench._command("SET", "steps_x", 640.0, timeout_s=2.0)
+    assert not bench.homed
+    with pytest.raises(Exception, match="home"):
+        bench.move_to(5.0, 5.0, 74.0)

@@ -496,6 +496,7 @@ static void run_command(const Command& c) {
     if (cur.kind != K_NONE) return reply_error(c.seq, proto::E_BUSY);
     if (c.name[0] == 'D') {
       settings::defaults(&cfg);
+      safe.homed = false;
     } else {
       if (c.argc != 2) return reply_error(c.seq, proto::E_SYNTAX);
       int index = settings::find(c.args[0]);
@@ -503,6 +504,9 @@ static void run_command(const Command& c) {
       float value;
       if (!proto::parse_number(c.args[1], &value) || !settings::set(&cfg, (uint8_t)index, value))
         return reply_error(c.seq, proto::E_BAD_VALUE);
+      // New steps/mm or travel change what positions mean: home again before moving.
+      if (index <= settings::TRAVEL_Z && (index < settings::RATE_X || index >= settings::TRAVEL_X))
+        safe.homed = false;
     }
     settings::Stored stored;
     settings::encode(&cfg, &stored);
