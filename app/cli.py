@@ -15,6 +15,7 @@ from app.benches import build_bench
 from app.config import Config, ConfigError, SerialBenchConfig, SimBenchConfig, load_config
 from app.session import SessionError
 from hardware.errors import BenchError, SceneError
+from hardware.interfaces import ProbeSettings
 from hardware.sim.scene import bundled_scene_names, load_scene
 
 
@@ -74,27 +75,8 @@ def probe(
     """
     from app.probing import probe_once, resolve_target, result_summary
 
-    config = _config(bench_file)
-    bench_config = config.bench
-    if bench == "serial" and not isinstance(bench_config, SerialBenchConfig):
-        bench_config = SerialBenchConfig()
-    elif bench == "sim" and not isinstance(bench_config, SimBenchConfig):
-        bench_config = SimBenchConfig()
-    if isinstance(bench_config, SerialBenchConfig) and port is not None:
-        bench_config = replace(bench_config, port=port)
-    elif port is not None:
-        raise ValueError("--port is for the serial bench: add --bench serial")
-    if isinstance(bench_config, SimBenchConfig):
-        bench_config = replace(
-            bench_config,
-            scene=scene if bench_file is None or scene != "materials" else bench_config.scene,
-            seed=seed if seed else bench_config.seed,
-        )
-    settings = config.probe
-    if force_threshold_n is not None:
-        settings = replace(settings, force_threshold_n=force_threshold_n)
-    if feed_mm_s is not None:
-        settings = replace(settings, feed_mm_s=feed_mm_s)
+    bench_config = _bench_config(bench, port, scene, seed, bench_file)
+    settings = _probe_settings(_config(bench_file), force_threshold_n, feed_mm_s)
     device = build_bench(bench_config)
     try:
         tx, ty, sample_name = resolve_target(device, sample, x, y)
@@ -249,12 +231,7 @@ def scan(
     from app.session import new_session_dir
 
     bench_config = _bench_config(bench, port, scene, seed, bench_file)
-    config = _config(bench_file)
-    settings = config.probe
-    if force_threshold_n is not None:
-        settings = replace(settings, force_threshold_n=force_threshold_n)
-    if feed_mm_s is not None:
-        settings = replace(settings, feed_mm_s=feed_mm_s)
+    settings = _probe_settings(_config(bench_file), force_threshold_n, feed_mm_s)
     settings.validate(force_limit_n=4.5)
     device = build_bench(bench_config)
     try:
@@ -300,6 +277,18 @@ def scan(
         )
     if result.state not in ("completed",):
         raise SystemExit(1)
+
+
+def _probe_settings(
+    config: Config, force_threshold_n: float | None, feed_mm_s: float | None
+) -> ProbeSettings:
+    """The bench file's probe settings with the command line's overrides."""
+    settings = config.probe
+    if force_threshold_n is not None:
+        settings = replace(settings, force_threshold_n=force_threshold_n)
+    if feed_mm_s is not None:
+        settings = replace(settings, feed_mm_s=feed_mm_s)
+    return settings
 
 
 def _bench_config(bench, port, scene, seed, bench_file):
