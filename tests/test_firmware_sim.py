@@ -10,7 +10,7 @@ from __future__ import annotations
 import subprocess
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -50,6 +50,20 @@ class Mega:
         assert line[0] == "POS", line
         return float(line[1]), float(line[2]), float(line[3])
 
+    def sim_time(self) -> float:
+        """Simulated seconds since the harness started (it can lag the wall clock)."""
+        self.send("time")
+        assert self.process.stdout is not None
+        line = self.process.stdout.readline().split()
+        assert line[0] == "TIME", line
+        return float(line[1])
+
+    def wait_sim(self, seconds: float) -> None:
+        """Sleep until ``seconds`` of simulated time have passed (slow under CPU load)."""
+        end = self.sim_time() + seconds
+        while self.sim_time() < end:
+            time.sleep(0.05)
+
 
 def start_mega(built: Path, *, stiffness: float = 5.0, surface_mm: float = 70.0) -> Mega:
     process = subprocess.Popen(
@@ -77,6 +91,20 @@ def start_mega(built: Path, *, stiffness: float = 5.0, surface_mm: float = 70.0)
     mega = Mega(process, first[1])
     mega.send("estop 0")
     return mega
+
+
+def when_below(mega: Mega, z_mm: float, action: Callable[[], None]) -> threading.Thread:
+    """Run ``action`` from a thread once the harness's tool is below ``z_mm`` (sim time)."""
+
+    def watch() -> None:
+        deadline = time.monotonic() + 30.0
+        while mega.where()[2] > z_mm and time.monotonic() < deadline:
+            time.sleep(0.02)
+        action()
+
+    thread = threading.Thread(target=watch, daemon=True)
+    thread.start()
+    return thread
 
 
 def fast_homing(bench: SerialBench) -> None:
@@ -133,7 +161,7 @@ def test_a_target_outside_the_soft_limits_is_refused_and_nothing_moves(mega, ben
         bench.move_to(250.0, 4.0, 70.0)
     with pytest.raises(OutOfWorkspaceError):
         bench.move_to(4.0, 4.0, 95.0)
-    time.sleep(0.2)
+    mega.wait_sim(0.2)
     assert mega.where() == before
 
 
@@ -153,17 +181,17 @@ def test_guarded_probe_measures_the_harness_spring(mega, bench):
 
 def test_overforce_latches_an_alarm_that_unlock_clears(mega, bench):
     bench.move_to(5.0, 5.0, 71.0)
-    timer = threading.Timer(0.4, lambda: mega.send("spike 6 40"))
-    timer.start()
+    # 6 N for 40 ms while descending, before the tool reaches the surface at 70 mm
+    spiker = when_below(mega, 70.9, lambda: mega.send("spike 6 40"))
     trace = bench.probe(ProbeSettings(seek_feed_mm_s=0.5))
-    timer.cancel()
+    spiker.join()
     assert trace.stop_reason == StopReason.FORCE_LIMIT
     alarm = bench.alarm()
     assert alarm is not None and alarm.code == "force_limit"
     with pytest.raises(AlarmError, match="force_limit"):
         bench.move_to(5.0, 5.0, 74.0)
     assert trace.force_n.max() >= 4.5  # the sample that tripped the limit is recorded
-    time.sleep(0.3)  # let the 40 ms spike pass
+    mega.wait_sim(0.3)  # let the 40 ms spike pass
     bench.unlock()
     assert bench.alarm() is None
     bench.move_to(5.0, 5.0, 74.0)  # the force limit keeps the position: no re-homing
@@ -174,9 +202,9 @@ def test_losing_the_heartbeat_mid_move_stops_motion(mega, bench):
     bench.close()
     raw = serial.Serial(port, wire.BAUD, timeout=0.2)
     raw.write(wire.frame(100, "MOVE", 60.0, 5.0, 74.0))  # ~2.5 s of motion, no heartbeat
-    time.sleep(1.5)
+    mega.wait_sim(1.5)
     x1 = mega.where()[0]
-    time.sleep(0.5)
+    mega.wait_sim(0.5)
     x2 = mega.where()[0]
     lines = raw.read(4096).decode()
     raw.close()
@@ -196,10 +224,10 @@ def test_estop_pin_mid_move_stops_within_one_sample_period(mega, bench):
 
     worker = threading.Thread(target=move)
     worker.start()
-    time.sleep(1.0)
+    mega.wait_sim(1.0)
     mega.send("estop 1")
     at_press = mega.where()
-    time.sleep(0.3)
+    mega.wait_sim(0.3)
     after = mega.where()
     worker.join(timeout=5)
     assert not worker.is_alive() and errors and "estop_pin" in str(errors[0])
@@ -227,12 +255,12 @@ def test_host_estop_bypasses_the_command_in_flight(mega, bench):
 
     worker = threading.Thread(target=move)
     worker.start()
-    time.sleep(0.8)
+    mega.wait_sim(0.8)
     bench.estop()  # from another thread, while move_to waits for its reply
     worker.join(timeout=5)
     assert errors and "host_estop" in str(errors[0])
     first = mega.where()
-    time.sleep(0.3)
+    mega.wait_sim(0.3)
     assert mega.where() == first
 
 
@@ -246,9 +274,9 @@ def test_garbage_truncated_and_bad_checksum_lines_give_errors_and_no_motion(mega
     raw.write(good[: len(good) // 2].encode() + b"\n")  # truncated
     raw.write(good[:-2].encode() + b"00\n")  # wrong checksum
     raw.write(good.replace("30", "39").encode() + b"\n")  # a corrupted digit
-    time.sleep(0.3)
+    mega.wait_sim(0.3)
     raw.write(b"N8 " + b"A" * 120 + b"\n")  # overflow
-    time.sleep(0.5)
+    mega.wait_sim(0.5)
     lines = raw.read(4096).decode().splitlines()
     raw.close()
     errors = [line for line in lines if line.startswith("error:")]
@@ -264,12 +292,11 @@ def test_garbage_truncated_and_bad_checksum_lines_give_errors_and_no_motion(mega
 
 def test_a_port_that_disappears_mid_probe_gives_a_clear_error_and_recovers(mega, bench):
     bench.move_to(5.0, 5.0, 71.5)
-    killer = threading.Timer(0.5, lambda: bench._serial.close())  # the cable is pulled
-    killer.start()
+    killer = when_below(mega, 71.3, bench._serial.close)  # the cable is pulled mid-probe
     with pytest.raises(DeviceDisconnectedError, match="went away"):
         bench.probe(ProbeSettings(seek_feed_mm_s=0.5))
-    killer.cancel()
-    time.sleep(1.0)  # the firmware stops on the lost heartbeat
+    killer.join()
+    mega.wait_sim(1.0)  # the firmware stops on the lost heartbeat (500 ms)
     bench.reconnect()
     alarm = bench.alarm()
     assert alarm is not None and alarm.code == "heartbeat"
@@ -277,6 +304,22 @@ def test_a_port_that_disappears_mid_probe_gives_a_clear_error_and_recovers(mega,
     bench.move_to(5.0, 5.0, 71.5)  # the position is kept
     trace = bench.probe()
     assert trace.stop_reason == StopReason.THRESHOLD
+
+
+def test_reconnecting_before_the_heartbeat_runs_out_stops_the_orphaned_probe(mega, bench):
+    bench._command("SET", "heartbeat_ms", 5000, timeout_s=2.0)  # outlives the reconnect
+    bench.move_to(5.0, 5.0, 71.5)
+    killer = when_below(mega, 71.4, bench._serial.close)
+    with pytest.raises(DeviceDisconnectedError):
+        bench.probe(ProbeSettings(seek_feed_mm_s=0.5))
+    killer.join()
+    bench.reconnect()  # at once: this connection's traffic would keep the old probe alive
+    alarm = bench.alarm()
+    assert alarm is not None and alarm.code == "host_estop"
+    stopped = mega.where()
+    mega.wait_sim(0.5)
+    assert mega.where() == stopped
+    assert stopped[2] > 70.0  # it never reached the surface
 
 
 def test_cli_probe_on_the_serial_bench(built):
@@ -316,11 +359,11 @@ def test_cli_probe_on_the_serial_bench(built):
 
 def test_a_limit_switch_outside_homing_latches_hard_limit_and_loses_position(mega, bench):
     mega.send("limit y 1")  # a switch opens (or its wire breaks) while idle
-    time.sleep(0.2)
+    mega.wait_sim(0.2)
     alarm = bench.alarm()
     assert alarm is not None and alarm.code == "hard_limit"
     mega.send("limit y auto")
-    time.sleep(0.1)
+    mega.wait_sim(0.1)
     bench.unlock()
     assert not bench.homed
     with pytest.raises(Exception, match="home"):
@@ -347,11 +390,11 @@ def test_an_estop_byte_followed_by_unlock_in_one_write_is_still_reported(mega, b
     bench.close()
     raw = serial.Serial(port, wire.BAUD, timeout=0.2)
     raw.write(wire.frame(200, "MOVE", 60.0, 5.0, 74.0))
-    time.sleep(0.4)
+    mega.wait_sim(0.4)
     raw.write(wire.ESTOP + wire.frame(201, "UNLOCK"))
-    time.sleep(0.5)
+    mega.wait_sim(0.5)
     first = mega.where()
-    time.sleep(0.3)
+    mega.wait_sim(0.3)
     lines = raw.read(4096).decode()
     raw.close()
     assert "ALARM:4 host_estop" in lines

@@ -35,6 +35,8 @@ log = logging.getLogger(__name__)
 
 HEARTBEAT_PERIOD_S = 0.1
 SOFT_MARGIN_MM = 0.5
+_MOVING_STATES = frozenset({"Run", "Hold", "Home", "Probe"})
+
 _REASONS = {
     "threshold": StopReason.THRESHOLD,
     "depth_limit": StopReason.DEPTH_LIMIT,
@@ -157,9 +159,27 @@ class SerialBench:
             raise ProtocolError(f"bench settings lack {', '.join(sorted(missing))}")
 
     def reconnect(self) -> None:
-        """Close and reopen the port (after it went away); the bench keeps its alarm state."""
+        """Close and reopen the port (after it went away); the bench keeps its alarm state.
+
+        A motion still running from before the loss (the firmware's heartbeat had not yet
+        run out, and this connection's traffic would keep it alive) has lost its owner: it
+        is E-stopped, so the bench is left with a latched alarm rather than moving.
+        """
         self.close()
         self._connect()
+        status = self._status
+        if status is not None and status.state in _MOVING_STATES:
+            log.warning(
+                "the bench on %s was still in %s from the lost connection: E-stopping it",
+                self.port,
+                status.state,
+            )
+            self.estop()
+            deadline = time.monotonic() + 2.0
+            while self._refresh_status().state in _MOVING_STATES:
+                if time.monotonic() > deadline:
+                    raise BenchError(f"the bench on {self.port} did not stop after an E-stop")
+                time.sleep(0.02)
 
     def close(self) -> None:
         """Stop the reader thread and close the port."""
