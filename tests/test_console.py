@@ -8,8 +8,8 @@ import urllib.request
 import numpy as np
 import pytest
 
-from app.console.meshes import sample_meshes, workspace_edges
 from app.console.server import MM, ExposedBindWarning, start_console
+from hardware.sim.meshes import sample_meshes, workspace_edges
 from hardware.sim.scene import load_scene
 
 

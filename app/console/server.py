@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import viser
 
-from app.console.meshes import sample_meshes, workspace_edges
+from hardware.sim.meshes import sample_meshes, workspace_edges
 from hardware.sim.scene import Scene
 
 log = logging.getLogger(__name__)

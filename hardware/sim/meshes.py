@@ -1,4 +1,4 @@
-"""Triangle meshes (trimesh) of a scene's samples, in the stage frame, millimetres."""
+"""Triangle meshes (trimesh) of a scene's samples and the stage, in the stage frame, mm."""
 
 from __future__ import annotations
 
