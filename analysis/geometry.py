@@ -276,3 +276,14 @@ def voxel_decimate(cloud: Cloud, voxel_mm: float) -> Cloud:
         kept = np.sort(np.unique(key, return_index=True)[1])
     colors = cloud.colors[kept] if cloud.colors is not None else None
     return Cloud(np.take(cloud.points_mm, kept, axis=0), cloud.pixels[kept], colors)
+
+
+def deproject_pixel(intrinsics: CameraIntrinsics, u: float, v: float, z_mm: float) -> np.ndarray:
+    """Camera-frame point (3,) mm of subpixel (u, v) at depth ``z_mm`` (as
+    ``rs2_deproject_pixel_to_point``, for the models in ``DISTORTION_MODELS``)."""
+    if intrinsics.model not in DISTORTION_MODELS:
+        raise ValueError(f"distortion model {intrinsics.model!r} is not supported")
+    x = np.array([(u - intrinsics.ppx) / intrinsics.fx], dtype=np.float32)
+    y = np.array([(v - intrinsics.ppy) / intrinsics.fy], dtype=np.float32)
+    x, y = _undistort(x, y, intrinsics.model, intrinsics.coeffs)
+    return np.array([float(x[0]) * z_mm, float(y[0]) * z_mm, z_mm])

@@ -9,6 +9,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Annotated, Literal
 
+import numpy as np
 import tyro
 
 from app.benches import build_bench
@@ -56,6 +57,7 @@ def probe(
     bench_file: Path | None = None,
     json_output: Annotated[bool, tyro.conf.arg(name="json")] = False,
     plot: Path | None = None,
+    calibration: Path | None = None,
 ) -> None:
     """Palpate one point (a sample's centre, or --x/--y in mm) and print its features.
 
@@ -72,6 +74,7 @@ def probe(
         bench_file: TOML bench file (bench, probe settings, console).
         json_output: Print one JSON object instead of a summary.
         plot: Save force-displacement and both spectrograms to this PNG.
+        calibration: Camera calibration file (from `delineate calibrate`).
     """
     from app.probing import probe_once, resolve_target, result_summary
 
@@ -79,6 +82,7 @@ def probe(
     settings = _probe_settings(_config(bench_file), force_threshold_n, feed_mm_s)
     device = build_bench(bench_config)
     try:
+        _attach_pose(device, calibration)
         tx, ty, sample_name = resolve_target(device, sample, x, y)
         result = probe_once(device, tx, ty, settings, sample=sample_name)
     finally:
@@ -110,6 +114,7 @@ def serve(
     host: str = "127.0.0.1",
     port: int = 8080,
     bench_file: Path | None = None,
+    calibration: Path | None = None,
 ) -> None:
     """Start the browser console on the simulated bench and print its URL.
 
@@ -118,14 +123,24 @@ def serve(
         host: Interface to listen on. Anything but loopback is reachable by others.
         port: TCP port (0 picks a free one).
         bench_file: TOML bench file.
+        calibration: Camera calibration file (default: the scene's nominal camera pose).
     """
+    from app.calibration import resolve_pose
     from app.console.server import start_console
 
     config = _config(bench_file)
     if bench_file is not None and isinstance(config.bench, SimBenchConfig) and scene == "materials":
         scene = config.bench.scene
-    console = start_console(load_scene(scene), host=host, port=port)
+    the_scene = load_scene(scene)
+    _, pose_source = resolve_pose(
+        calibration,
+        camera_serial=the_scene.camera.serial,
+        nominal=the_scene.camera.camera_to_stage(),
+        simulated=True,
+    )
+    console = start_console(the_scene, host=host, port=port)
     print(f"delineate console: {console.url}  (scene {scene}; Ctrl-C to stop)", flush=True)
+    print(f"  camera pose: {pose_source}", flush=True)
     try:
         while True:
             time.sleep(1.0)
@@ -198,6 +213,7 @@ def scan(
     force_threshold_n: float | None = None,
     feed_mm_s: float | None = None,
     json_output: Annotated[bool, tyro.conf.arg(name="json")] = False,
+    calibration: Path | None = None,
 ) -> None:
     """Run a probe plan headless (raster, spokes or polyline), recording a session.
 
@@ -225,6 +241,7 @@ def scan(
         force_threshold_n: Stop each descent at this force, N.
         feed_mm_s: Descent feed while recording, mm/s.
         json_output: Print the session path, probe count and exit status as JSON.
+        calibration: Camera calibration file; the session's keyframes use its pose.
     """
     from app.jobs import JobSpec
     from app.scan import resume_scan, start_scan
@@ -235,6 +252,7 @@ def scan(
     settings.validate(force_limit_n=4.5)
     device = build_bench(bench_config)
     try:
+        _attach_pose(device, calibration)
         if resume is not None:
             result = resume_scan(device, resume, progress=True)
         else:
@@ -291,6 +309,25 @@ def _probe_settings(
     return settings
 
 
+def _attach_pose(device, calibration: Path | None) -> str:
+    """Load ``calibration`` (or fall back) into ``device.stage_from_camera``; says how."""
+    from app.calibration import resolve_pose
+
+    if device.camera is None:
+        if calibration is not None:
+            raise BenchError("--calibration was given but this bench has no camera")
+        return "no camera"
+    simulated = device.kind == "sim"
+    pose, source = resolve_pose(
+        calibration,
+        camera_serial=getattr(device.camera, "serial", None),
+        nominal=getattr(device.camera, "stage_from_camera", None) if simulated else None,
+        simulated=simulated,
+    )
+    device.stage_from_camera = pose
+    return source
+
+
 def _bench_config(bench, port, scene, seed, bench_file):
     config = _config(bench_file)
     bench_config = config.bench
@@ -309,6 +346,100 @@ def _bench_config(bench, port, scene, seed, bench_file):
             seed=seed if seed else bench_config.seed,
         )
     return bench_config
+
+
+def calibrate(
+    out: Path,
+    bench: Literal["sim", "serial"] | None = None,
+    port: str | None = None,
+    scene: str = "calibration",
+    seed: int = 0,
+    grid: int | None = None,
+    spacing_mm: float = 10.0,
+    center_mm: tuple[float, float] | None = None,
+    frames: int = 10,
+    capture_height_mm: float = 45.0,
+    bench_file: Path | None = None,
+    json_output: Annotated[bool, tyro.conf.arg(name="json")] = False,
+) -> None:
+    """Hand-eye calibration camera -> stage from the tool's laser spot.
+
+    The tool touches off each grid point, lifts, and the camera finds the laser spot
+    there; the similarity transform is fitted by SVD with outlier rejection.
+
+    Args:
+        out: Calibration file to write (JSON).
+        bench: The simulated twin (default) or the real bench over serial.
+        port: Serial port of the real bench.
+        scene: Simulated scene (default: the stepped calibration target).
+        seed: Simulator seed.
+        grid: Use an N x N grid instead of the default 3 x 3 points on each step of the
+            calibration target (the paper's three Z levels).
+        spacing_mm: Grid spacing, mm.
+        center_mm: Grid centre (x, y), mm (default: the middle of the travel).
+        frames: Frames averaged per point.
+        capture_height_mm: Tool height above the touched surface while looking, mm.
+        bench_file: TOML bench file.
+        json_output: Print the statistics as one JSON object.
+    """
+    from app.calibration import CalibrationPlan, pose_errors, run_calibration
+
+    bench_config = _bench_config(bench, port, scene, seed, bench_file)
+    device = build_bench(bench_config)
+    try:
+        if device.camera is None:
+            raise BenchError("this bench has no camera to calibrate (is the RealSense plugged in?)")
+        kwargs = {"frames_per_point": frames, "capture_height_mm": capture_height_mm}
+        if grid is not None:
+            travel = getattr(device.motion, "params", None)
+            middle = center_mm or (
+                (travel.x.travel_mm / 2, travel.y.travel_mm / 2) if travel else (100.0, 100.0)
+            )
+            plan = CalibrationPlan.grid(middle, grid, spacing_mm, **kwargs)
+        else:
+            plan = CalibrationPlan(**kwargs)
+        if not device.motion.homed:
+            device.motion.home()
+
+        def show(progress) -> None:
+            if json_output:
+                return
+            bar = "#" * round(30 * progress.done / progress.total)
+            print(
+                f"\r  [{bar:<30}] {progress.done}/{progress.total}  {progress.message[:60]:<60}",
+                end="",
+                flush=True,
+            )
+
+        calibration, report = run_calibration(device.motion, device.camera, plan, progress=show)
+        if not json_output:
+            print()
+        path = calibration.save(out)
+        figures: dict[str, object] = {k: round(v, 4) for k, v in calibration.statistics.items()}
+        figures["n_points"] = report.n_points
+        figures["out"] = str(path)
+        figures["camera_serial"] = calibration.camera_serial
+        truth = getattr(device.camera, "stage_from_camera", None)
+        if device.kind == "sim" and truth is not None:
+            corners = np.array([c.stage_mm for c in calibration.correspondences], dtype=np.float64)
+            errors = pose_errors(calibration.stage_from_camera, truth, corners)
+            figures.update({k: round(v, 4) for k, v in errors.items()})
+    finally:
+        device.close()
+    if json_output:
+        print(json.dumps(figures))
+        return
+    print(
+        f"calibration written to {path}: mean error {figures['mean_error_mm']:.3f} ± "
+        f"{figures['std_error_mm']:.3f} mm over {report.n_points} points "
+        f"(leave-one-out {figures['loo_error_mm']:.3f} mm; the paper: 1.04 ± 0.45 mm)"
+    )
+    if "rotation_error_deg" in figures:
+        print(
+            f"  against the simulator's true pose: rotation {figures['rotation_error_deg']:.3f}°, "
+            f"translation {figures['translation_error_mm']:.3f} mm, largest error at the "
+            f"calibration points {figures['workspace_error_mm']:.3f} mm"
+        )
 
 
 def sessions(
@@ -472,6 +603,7 @@ COMMANDS = {
     "report": report,
     "serve": serve,
     "devices": devices,
+    "calibrate": calibrate,
 }
 
 

@@ -53,7 +53,8 @@ class SerialBenchConfig:
 
     kind: Literal["serial"] = "serial"
     port: str = "/dev/ttyACM0"
-    baud: int = 250_000
+    baud: int = 500_000
+    """The firmware's UART rate (``SERIAL_BAUD`` in firmware/src/config.h)."""
     camera_serial: str | None = None
     audio_device: str | None = None
 

@@ -101,7 +101,15 @@ def run_job(
 
     bus.subscribe(count, kinds=(ProbeCompleted,))
     bus.subscribe(_ProgressLine(plan.probe_count, progress))
-    worker = Worker(bench.motion, bench.audio, bus, model=model)
+    calibrated = bench.camera is not None and bench.stage_from_camera is not None
+    worker = Worker(
+        bench.motion,
+        bench.audio,
+        bus,
+        model=model,
+        camera=bench.camera if calibrated else None,
+        camera_to_stage=bench.stage_from_camera if calibrated else None,
+    )
     job = worker.submit(Job(id=job_id, spec=spec, start_index=start_index))
     try:
         while not job.done.wait(0.2):

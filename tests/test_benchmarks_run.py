@@ -66,3 +66,24 @@ def test_bench_scan_prints_one_json_line():
     assert figures["overhead_ms_median"] > 0
     assert figures["raster_exit_status"] == "completed"
     assert figures["raster25_wall_s"] > 0
+
+
+def test_bench_pointcloud_prints_one_json_line():
+    out = (
+        subprocess.run(
+            [sys.executable, str(BENCHMARKS / "bench_pointcloud.py"), "--quick"],
+            capture_output=True,
+            text=True,
+            check=True,
+            timeout=300,
+            cwd=BENCHMARKS.parents[1],
+        )
+        .stdout.strip()
+        .splitlines()
+    )
+    assert len(out) == 1
+    figures = json.loads(out[0])
+    assert figures["resolution"] == "640x480"
+    assert min(figures["ours_ms"], figures["rs_pointcloud_ms"], figures["open3d_ms"]) > 0
+    assert figures["max_disagreement_with_rs_mm"] < 1e-3  # the same points as librealsense
+    assert figures["sim_camera_fps"] > 0

@@ -28,7 +28,7 @@ def test_help_lists_the_subcommands_with_one_line_help():
 
 def test_scenes_lists_the_bundled_scenes():
     rows = json.loads(run("scenes", "--json").stdout)
-    assert [r["name"] for r in rows] == ["concentric", "materials", "porcine"]
+    assert [r["name"] for r in rows] == ["calibration", "concentric", "materials", "porcine"]
     materials = next(r for r in rows if r["name"] == "materials")
     assert set(materials["samples"]) == {"pla15", "pla5", "tpu", "porcine"}
 

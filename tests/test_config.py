@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import pytest
 
@@ -31,7 +32,7 @@ def test_a_full_file_loads(tmp_path):
 [bench]
 kind = "serial"
 port = "/dev/ttyACM1"
-baud = 250000
+baud = 115200
 
 [probe]
 force_threshold_n = 2
@@ -42,7 +43,7 @@ port = 9000
 """,
         )
     )
-    assert config.bench == SerialBenchConfig(port="/dev/ttyACM1")
+    assert config.bench == SerialBenchConfig(port="/dev/ttyACM1", baud=115200)
     assert config.probe.force_threshold_n == 2.0 and config.probe.feed_mm_s == 0.5
     assert config.console.port == 9000
 
@@ -63,3 +64,11 @@ def test_errors_name_the_field(tmp_path, text, message):
     with pytest.raises(ConfigError, match=r"bench\.toml") as info:
         load_config(write(tmp_path, text))
     assert message in str(info.value)
+
+
+def test_the_default_baud_is_the_firmwares():
+    from hardware.arduino.protocol import BAUD
+
+    assert SerialBenchConfig().baud == BAUD
+    config_h = (Path(__file__).resolve().parents[1] / "firmware/src/config.h").read_text()
+    assert f"#define SERIAL_BAUD {BAUD}UL" in config_h

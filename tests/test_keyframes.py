@@ -70,3 +70,19 @@ def test_a_job_keeps_a_keyframe_and_exports_it_as_a_stage_frame_cloud(tmp_path):
     centre = cloud.vertices.mean(axis=0)
     assert centre[:2] == pytest.approx([100.0, 100.0], abs=3.0)
     assert cloud.colors[:, 0].max() > 200  # colours travel with the points
+
+
+def test_a_session_recorded_without_a_camera_has_no_cloud_to_export(tmp_path):
+    bench = SimBench("materials", seed=0)
+    plan = raster(bench.scene.sample("tpu").center_xy_mm, 1, 1, 1.0)
+    session = Session.create(tmp_path / "s", {})
+    spec = JobSpec(plan=plan.to_dict())
+    job_id = session.add_job("scan", spec.to_dict())
+    bus = EventBus()
+    SessionWriter(session, bus)
+    worker = Worker(bench, bench.audio, bus)
+    assert worker.submit(Job(id=job_id, spec=spec)).wait(60) == JobState.COMPLETED
+    worker.shutdown()
+    session.close()
+    with pytest.raises(Exception, match="no camera keyframes"):
+        export_session(tmp_path / "s", "ply", tmp_path / "out")

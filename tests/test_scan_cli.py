@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from app.session import Session, SessionReader
@@ -147,10 +148,14 @@ def test_export_round_trips(finished_session, tmp_path):
     assert clip is not None and rate == int(clip.rate_hz)
     assert data.shape == clip.samples.shape and (data == clip.samples).all()
 
-    result = run(
-        "export", str(finished_session), "--to", "ply", "--out", str(tmp_path), check=False
-    )
-    assert result.returncode == 2 and "no camera keyframes" in result.stderr
+    # the simulated camera's keyframe, in the stage frame by the nominal pose
+    run("export", str(finished_session), "--to", "ply", "--out", str(tmp_path / "ply"))
+    import open3d as o3d
+
+    (ply,) = sorted((tmp_path / "ply").glob("*.ply"))
+    points = np.asarray(o3d.io.read_point_cloud(str(ply)).points)
+    assert len(points) > 10_000
+    assert -3.0 < np.median(points[:, 2]) < 15.0  # the table and the samples (and the tool)
 
 
 @pytest.mark.parametrize(

@@ -14,10 +14,10 @@ from hardware.sim.world import World
 
 
 def test_bundled_scenes_are_the_documented_ones():
-    assert bundled_scene_names() == ["concentric", "materials", "porcine"]
+    assert bundled_scene_names() == ["calibration", "concentric", "materials", "porcine"]
 
 
-@pytest.mark.parametrize("name", ["materials", "concentric", "porcine"])
+@pytest.mark.parametrize("name", ["materials", "concentric", "porcine", "calibration"])
 def test_bundled_scene_loads_with_samples_mics_camera(name):
     scene = load_scene(name)
     assert scene.name == name
@@ -152,7 +152,9 @@ def test_invalid_toml_names_the_file(tmp_path):
 
 
 def test_unknown_bundled_name_lists_the_bundled_scenes():
-    with pytest.raises(SceneError, match="bundled scenes: concentric, materials, porcine"):
+    with pytest.raises(
+        SceneError, match="bundled scenes: calibration, concentric, materials, porcine"
+    ):
         load_scene("nope")
 
 

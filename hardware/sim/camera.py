@@ -56,14 +56,19 @@ class SimCameraParams:
     """A jump in depth between neighbouring pixels above this makes a discontinuity, mm."""
     min_depth_mm: float = 170.0
     max_depth_mm: float = 3000.0
+    correlated_share: float = 0.8
+    """Share of the depth noise variance that is spatially correlated (the stereo
+    matcher's window couples neighbouring pixels), the rest independent per pixel."""
+    correlation_px: int = 8
+    """Size of the correlated noise's cells, pixels."""
     color_noise: float = 1.5
     """Sensor noise on each color channel, counts (SD)."""
     ambient: float = 0.35
     """Share of the light that is ambient (the rest is Lambertian from above)."""
     laser: bool = True
-    laser_spot_mm: float = 1.5
+    laser_spot_mm: float = 2.5
     """Radius of the laser spot on the surface (1/e² of its Gaussian), mm."""
-    laser_peak: float = 0.85
+    laser_peak: float = 0.9
     """Peak blend of the spot over the surface color (1.0 saturates its centre)."""
 
 
@@ -222,7 +227,7 @@ class SimCamera:
             self._draw_laser(np.asarray(tool_tip_mm, dtype=np.float64), depth, color)
         rng = np.random.default_rng((self.seed, frame_number))
         sigma = np.float32(self.scene.camera.depth_noise_mm / 400.0**2) * depth * depth
-        noisy = depth + sigma * rng.standard_normal(depth.shape[0], dtype=np.float32)
+        noisy = depth + sigma * self._unit_noise(rng, h, w)
         noisy = np.round(noisy / p.depth_unit_mm) * np.float32(p.depth_unit_mm)
         holes = static.shadow | (rng.random(depth.shape[0], dtype=np.float32) < p.dropout)
         holes |= ~np.isfinite(depth) | (depth < p.min_depth_mm) | (depth > p.max_depth_mm)
@@ -241,6 +246,32 @@ class SimCamera:
             frame_number=frame_number,
             serial=self.serial,
         )
+
+    def _unit_noise(self, rng: np.random.Generator, h: int, w: int) -> npt.NDArray[np.float32]:
+        """Unit-variance depth noise (H*W,): correlated cells (bilinear between cell
+        centres) plus independent pixels, in the configured shares."""
+        share = self.params.correlated_share
+        independent = rng.standard_normal(h * w, dtype=np.float32)
+        if share <= 0:
+            return independent
+        cell = self.params.correlation_px
+        coarse = rng.standard_normal((h // cell + 2, w // cell + 2), dtype=np.float32)
+        ys = (np.arange(h, dtype=np.float32) + 0.5) / cell
+        xs = (np.arange(w, dtype=np.float32) + 0.5) / cell
+        y0, x0 = ys.astype(np.int64), xs.astype(np.int64)
+        fy, fx = (ys - y0)[:, None], (xs - x0)[None, :]
+        smooth = (
+            coarse[y0][:, x0] * (1 - fy) * (1 - fx)
+            + coarse[y0 + 1][:, x0] * fy * (1 - fx)
+            + coarse[y0][:, x0 + 1] * (1 - fy) * fx
+            + coarse[y0 + 1][:, x0 + 1] * fy * fx
+        )
+        # bilinear blending lowers the variance; restore it to 1 on average
+        blend_variance = float(np.mean(((1 - fy) ** 2 + fy**2) * ((1 - fx) ** 2 + fx**2)))
+        smooth = smooth.ravel() / np.float32(math.sqrt(blend_variance))
+        return (
+            np.float32(math.sqrt(share)) * smooth + np.float32(math.sqrt(1 - share)) * independent
+        ).astype(np.float32)
 
     def _static_render(self) -> _Static:
         with self._lock:

@@ -1,0 +1,172 @@
+"""Hand-eye calibration on the simulated bench, the calibration file and its use."""
+
+from __future__ import annotations
+
+import json
+import logging
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from analysis.geometry import transform_points
+from app.calibration import (
+    CalibrationError,
+    CalibrationPlan,
+    load_calibration,
+    pose_errors,
+    resolve_pose,
+    run_calibration,
+)
+from hardware.sim.bench import SimBench
+from hardware.sim.camera import SimCamera
+from hardware.sim.scene import load_scene
+
+
+def _bench(camera_position=(70.0, 10.0, 350.0), look_at=(105.0, 110.0, 10.0), noise=0.7):
+    scene = load_scene("calibration")
+    camera = replace(
+        scene.camera, position_mm=camera_position, look_at_mm=look_at, depth_noise_mm=noise
+    )
+    scene = replace(scene, camera=camera)
+    bench = SimBench(scene, seed=3)
+    bench.home()
+    return bench, SimCamera(scene, tool=bench.position, clock=bench.clock, seed=3)
+
+
+@pytest.fixture(scope="module")
+def calibrated():
+    bench, camera = _bench()
+    progress = []
+    calibration, report = run_calibration(
+        bench, camera, CalibrationPlan(frames_per_point=4), progress=progress.append
+    )
+    return bench, camera, calibration, report, progress
+
+
+def test_the_recovered_pose_is_within_a_millimetre_and_half_a_degree(calibrated):
+    _, camera, calibration, report, progress = calibrated
+    stage = np.array([c.stage_mm for c in calibration.correspondences])
+    errors = pose_errors(calibration.stage_from_camera, camera.stage_from_camera, stage)
+    assert errors["rotation_error_deg"] < 0.5
+    assert errors["translation_error_mm"] < 1.0
+    assert errors["workspace_error_mm"] < 1.0
+    assert abs(errors["scale_error"]) < 0.005
+    heights = sorted({round(c.stage_mm[2], 1) for c in calibration.correspondences})
+    assert report.n_points == 27 and heights == [5.0, 20.0, 35.0]  # the three Z levels
+    assert [p.done for p in progress] == list(range(1, 28)) and progress[-1].total == 27
+    assert calibration.camera_serial == camera.serial
+
+
+def test_the_reported_error_is_the_error_the_depth_noise_makes(calibrated):
+    _, camera, calibration, report, _ = calibrated
+    truth = np.linalg.inv(camera.stage_from_camera)
+    stage = np.array([c.stage_mm for c in calibration.correspondences])
+    observed = np.array([c.camera_mm for c in calibration.correspondences])
+    true_camera = transform_points(truth, stage)
+    observation_error = np.linalg.norm(observed - true_camera, axis=1).mean()
+    # the fit absorbs a little of the noise, so its residual is a bit below the truth
+    assert 0.6 * observation_error < report.mean_error_mm < 1.1 * observation_error
+    assert report.loo_error_mm > report.mean_error_mm
+
+    bench, noisy = _bench(noise=3.0)
+    _, noisier = run_calibration(bench, noisy, CalibrationPlan(frames_per_point=4))
+    assert noisier.mean_error_mm > 2 * report.mean_error_mm
+
+
+def test_collinear_points_and_a_spot_never_found_are_specific_errors():
+    bench, camera = _bench()
+    line = CalibrationPlan(points_xy_mm=tuple((40.0, 80.0 + 10 * i) for i in range(6)))
+    with pytest.raises(CalibrationError, match="collinear"):
+        run_calibration(bench, camera, replace(line, frames_per_point=2))
+    dark = SimCamera(camera.scene, tool=bench.position, clock=bench.clock)
+    dark.params = replace(dark.params, laser=False)
+    with pytest.raises(CalibrationError, match="no laser spot"):
+        run_calibration(bench, dark, CalibrationPlan(frames_per_point=2))
+
+
+def test_a_depth_hole_at_the_spot_is_named():
+    bench, camera = _bench()
+    holey = SimCamera(camera.scene, tool=bench.position, clock=bench.clock)
+    holey.params = replace(holey.params, dropout=0.9)
+    with pytest.raises(CalibrationError, match="depth hole"):
+        run_calibration(bench, holey, CalibrationPlan(frames_per_point=2))
+
+
+def test_the_file_round_trips_and_refuses_another_camera(calibrated, tmp_path):
+    _, camera, calibration, _, _ = calibrated
+    path = calibration.save(tmp_path / "calibration.json")
+    loaded = load_calibration(path)
+    assert np.allclose(loaded.stage_from_camera, calibration.stage_from_camera)
+    assert loaded.intrinsics == camera.intrinsics
+    assert loaded.statistics == pytest.approx(calibration.statistics)
+    assert len(loaded.correspondences) == 27
+    loaded.check_camera(camera.serial)
+    with pytest.raises(CalibrationError, match="made for camera SIM-D435I-0001"):
+        loaded.check_camera("123456789012")
+    pose, source = resolve_pose(path, camera_serial=camera.serial, nominal=None, simulated=False)
+    assert pose is not None and np.allclose(pose, calibration.stage_from_camera)
+    assert "mean error" in source
+
+
+@pytest.mark.parametrize(
+    ("content", "message"),
+    [
+        ("{not json", "invalid JSON"),
+        ('{"format": "something-else"}', "not a delineate calibration"),
+        ('{"format": "delineate-calibration", "version": 99}', "version 99"),
+        ('{"format": "delineate-calibration", "version": 1}', "missing or malformed"),
+    ],
+)
+def test_a_corrupt_calibration_file_is_refused_clearly(tmp_path, content, message):
+    path = tmp_path / "calibration.json"
+    path.write_text(content)
+    with pytest.raises(CalibrationError, match=message):
+        load_calibration(path)
+
+
+def test_a_non_similarity_matrix_is_refused(calibrated, tmp_path):
+    path = calibrated[2].save(tmp_path / "c.json")
+    data = json.loads(path.read_text())
+    data["stage_from_camera"][0][0] *= 1.5  # shear: not a rotation and scale
+    path.write_text(json.dumps(data))
+    with pytest.raises(CalibrationError, match="not a similarity"):
+        load_calibration(path)
+
+
+def test_without_a_file_the_sim_uses_the_nominal_pose_and_hardware_warns(caplog):
+    nominal = load_scene("calibration").camera.camera_to_stage()
+    pose, source = resolve_pose(None, camera_serial=None, nominal=nominal, simulated=True)
+    assert pose is not None and np.allclose(pose, nominal) and "nominal" in source
+    with caplog.at_level(logging.WARNING):
+        pose, source = resolve_pose(None, camera_serial="1", nominal=None, simulated=False)
+    assert pose is None and "not registered" in caplog.text
+
+
+def test_cli_calibrate_prints_the_figures_and_writes_the_file(tmp_path):
+    out = tmp_path / "calibration.json"
+    exe = Path(sys.executable).with_name("delineate")
+    result = subprocess.run(
+        [str(exe), "calibrate", "--out", str(out), "--frames", "2", "--json"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert result.returncode == 0, result.stderr
+    figures = json.loads(result.stdout.strip().splitlines()[-1])
+    for key in ("mean_error_mm", "std_error_mm", "loo_error_mm", "n_points"):
+        assert key in figures
+    assert figures["n_points"] == 27
+    assert figures["rotation_error_deg"] < 0.5 and figures["translation_error_mm"] < 2.0
+    assert load_calibration(out).camera_serial == "SIM-D435I-0001"
+    other = tmp_path / "other.json"
+    data = json.loads(out.read_text())
+    data["camera_serial"] = "123456789012"
+    other.write_text(json.dumps(data))
+    refused = subprocess.run(
+        [str(exe), "probe", "--calibration", str(other)], capture_output=True, text=True
+    )
+    assert refused.returncode == 2 and "made for camera 123456789012" in refused.stderr
