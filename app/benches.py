@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from typing import Any
 
@@ -9,6 +10,8 @@ from app.config import BenchConfig, SerialBenchConfig, SimBenchConfig
 from hardware.interfaces import AudioInput, Camera, Motion
 from hardware.sim.bench import SimBench
 from hardware.sim.camera import SimCamera
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -46,5 +49,36 @@ def build_bench(config: BenchConfig) -> Bench:
     from hardware.arduino.driver import SerialBench
 
     serial = SerialBench(config.port, baud=config.baud)
-    # The microphones of the real bench arrive with the audio driver.
-    return Bench(motion=serial, audio=None, kind="serial")
+    try:
+        camera = _optional_device("camera", config.camera_serial, _open_camera)
+        audio = _optional_device("microphones", config.audio_device, _open_microphones)
+    except BaseException:
+        serial.close()
+        raise
+    return Bench(motion=serial, audio=audio, kind="serial", camera=camera)
+
+
+def _open_camera(serial: str | None) -> Camera:
+    from hardware.realsense import RealSenseCamera
+
+    return RealSenseCamera(serial=serial)
+
+
+def _open_microphones(device: str | None) -> AudioInput:
+    from hardware.audio import MicrophoneInput
+
+    return MicrophoneInput(device)
+
+
+def _optional_device(what: str, wanted: str | None, opener: Any) -> Any:
+    """Open a device: one the config names must be there; an unnamed one may be missing
+    (the bench runs force-only or without a cloud, and says so)."""
+    from hardware.errors import DeviceMissingError
+
+    try:
+        return opener(wanted)
+    except DeviceMissingError as error:
+        if wanted is not None:
+            raise
+        log.warning("no %s: %s (continuing without)", what, error)
+        return None

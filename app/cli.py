@@ -578,18 +578,47 @@ def report(
 
 
 def devices(json_output: Annotated[bool, tyro.conf.arg(name="json")] = False) -> None:
-    """List the devices a real bench could use (serial ports for now)."""
+    """List the devices a real bench could use: cameras, audio inputs and serial ports."""
     from hardware.arduino.driver import list_serial_ports
+    from hardware.audio import list_audio_inputs
+    from hardware.realsense import list_cameras
 
-    ports = list_serial_ports()
+    found: dict[str, list] = {"cameras": [], "audio_inputs": [], "serial": []}
+    problems: dict[str, str] = {}
+    for key, lister in (
+        ("cameras", list_cameras),
+        ("audio_inputs", list_audio_inputs),
+        ("serial", list_serial_ports),
+    ):
+        try:
+            found[key] = lister()
+        except (BenchError, OSError) as error:
+            problems[key] = str(error)
     if json_output:
-        print(json.dumps({"serial": ports}, indent=2))
+        print(json.dumps({**found, "problems": problems}, indent=2))
         return
-    if not ports:
+    if not found["cameras"]:
+        print(problems.get("cameras", "cameras: no RealSense found (it needs a USB 3 port)"))
+    for c in found["cameras"]:
         print(
-            "serial ports: none found (is the Mega plugged in? on Linux it shows as /dev/ttyACM*)"
+            f"camera  {c['serial']:<16} {c['name']}  firmware {c['firmware']}  USB {c['usb_type']}"
         )
-    for p in ports:
+    if not found["audio_inputs"]:
+        print(problems.get("audio_inputs", "audio inputs: none found"))
+    for a in found["audio_inputs"]:
+        print(
+            f"audio   {a['index']:<16} {a['name']} ({a['hostapi']}, "
+            f"{a['max_input_channels']} inputs, {a['default_samplerate_hz']:g} Hz)"
+        )
+    if not found["serial"]:
+        print(
+            problems.get(
+                "serial",
+                "serial ports: none found (is the Mega plugged in? on Linux it shows as "
+                "/dev/ttyACM*)",
+            )
+        )
+    for p in found["serial"]:
         print(f"serial  {p['device']:<16} {p['description']}  {p['hwid']}")
 
 

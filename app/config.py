@@ -56,7 +56,9 @@ class SerialBenchConfig:
     baud: int = 500_000
     """The firmware's UART rate (``SERIAL_BAUD`` in firmware/src/config.h)."""
     camera_serial: str | None = None
+    """RealSense serial (`delineate devices` lists them); unset: the only one, if any."""
     audio_device: str | None = None
+    """Audio input by (part of) its name; unset: the default input, if any."""
 
 
 BenchConfig = SimBenchConfig | SerialBenchConfig

@@ -89,8 +89,13 @@ def test_serial_bench_is_refused_with_a_clear_message(tmp_path):
     assert "/dev/ttyACM7" in result.stderr
 
 
-def test_devices_lists_serial_ports_as_json():
+def test_devices_lists_cameras_audio_inputs_and_serial_ports_as_json():
     listing = json.loads(run("devices", "--json").stdout)
-    assert isinstance(listing["serial"], list)
+    assert set(listing) == {"cameras", "audio_inputs", "serial", "problems"}
+    assert listing["cameras"] == []  # no RealSense on a test machine
     for port in listing["serial"]:
         assert set(port) == {"device", "description", "hwid"}
+    for device in listing["audio_inputs"]:
+        assert device["max_input_channels"] > 0
+    text = run("devices").stdout
+    assert "no RealSense found" in text
