@@ -221,9 +221,23 @@ class CloudProjector:
                     far[flat] = np.inf if inside else -np.inf
                     lo_z = np.maximum(lo_z, near)
                     hi_z = np.minimum(hi_z, far)
-        self._lo = lo_z.astype(np.float32)
-        self._hi = hi_z.astype(np.float32)
-        self._rays = np.ascontiguousarray(rays.T.astype(np.float32))  # (3, H*W)
+        # Only the pixels whose ray meets the box can ever give a point: keep their
+        # bounding rectangle, and work on that sub-image only.
+        h, w = self.shape
+        can = (lo_z <= hi_z).reshape(h, w)
+        rows, cols = np.flatnonzero(can.any(axis=1)), np.flatnonzero(can.any(axis=0))
+        if rows.size == 0:
+            self._window = (0, 0, 0, 0)
+        else:
+            self._window = (int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1)
+        v0, v1, u0, u1 = self._window
+
+        def window(a: npt.NDArray[np.float64]) -> npt.NDArray[np.float32]:
+            return np.ascontiguousarray(a.reshape(-1, h, w)[:, v0:v1, u0:u1], dtype=np.float32)
+
+        self._lo = window(lo_z)[0]
+        self._hi = window(hi_z)[0]
+        self._rays = window(rays.T)  # (3, h', w')
         self._origin = origin.astype(np.float32).reshape(3, 1)
         self._scratch = np.empty_like(self._rays)
         self._lock = threading.Lock()
@@ -237,13 +251,17 @@ class CloudProjector:
         ``color`` (H, W, 3) the points carry their RGB."""
         if depth_mm.shape != self.shape:
             raise ValueError(f"depth image is {depth_mm.shape}, the intrinsics say {self.shape}")
-        z = np.asarray(depth_mm, dtype=np.float32).reshape(-1)
-        mask = (z >= self._lo) & (z <= self._hi)
+        v0, v1, u0, u1 = self._window
+        z = np.asarray(depth_mm, dtype=np.float32)[v0:v1, u0:u1]
+        inside = (z >= self._lo) & (z <= self._hi)
         with self._lock:
             np.multiply(self._rays, z, out=self._scratch)
-            np.add(self._scratch, self._origin, out=self._scratch)
-            points = np.compress(mask, self._scratch, axis=1).T
-        cloud = Cloud(points, mask=mask)
+            flat = self._scratch.reshape(3, -1)
+            np.add(flat, self._origin, out=flat)
+            points = np.compress(inside.reshape(-1), flat, axis=1).T
+        mask = np.zeros(self.shape, dtype=bool)
+        mask[v0:v1, u0:u1] = inside
+        cloud = Cloud(points, mask=mask.reshape(-1))
         if color is not None:
             if color.shape[:2] != self.shape:
                 raise ValueError(f"color image is {color.shape}, the depth is {self.shape}")
