@@ -84,12 +84,14 @@ def main() -> None:
     z16 = [depth_mm_to_z16(d, 0.001) for d in depths]
     rs_frames = rs_depth_frames(z16, camera)
     pointcloud = rs.pointcloud()
-    rotation, translation = pose[:3, :3].astype(np.float32), pose[:3, 3].astype(np.float32)
+    # metres -> mm folded into the rotation: the transform is one matmul and one add
+    scaled_rotation_t = (1000.0 * pose[:3, :3]).T.astype(np.float32)
+    translation = pose[:3, 3].astype(np.float32)
 
     def rs_cloud(i: int) -> np.ndarray:
         vertices = pointcloud.calculate(rs_frames[i]).get_vertices()
         metres = np.asanyarray(vertices).view(np.float32).reshape(-1, 3)
-        return (metres * np.float32(1000.0)) @ rotation.T + translation
+        return metres @ scaled_rotation_t + translation
 
     rs_ms = median_ms(rs_cloud, n_frames, repeats)
 
