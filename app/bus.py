@@ -70,6 +70,37 @@ class KeyframeCaptured(Event):
 
 
 @dataclass(frozen=True)
+class CloudFrame(Event):
+    """A live, decimated point cloud (``job_id`` 0: not part of a job)."""
+
+    frame_number: int
+    points_mm: Any
+    """(N, 3) float32, stage frame, mm."""
+    colors: Any
+    """(N, 3) uint8 RGB."""
+    render_ms: float
+    """Host time spent turning the frame into this cloud (deprojection, crop,
+    decimation), ms."""
+
+
+@dataclass(frozen=True)
+class ToolMoved(Event):
+    """The tool tip's live position, stage frame, mm (``job_id`` 0)."""
+
+    x_mm: float
+    y_mm: float
+    z_mm: float
+
+
+@dataclass(frozen=True)
+class DeviceLost(Event):
+    """A device stopped answering; what it was and what to do (``job_id`` 0)."""
+
+    device: str
+    message: str
+
+
+@dataclass(frozen=True)
 class Progress(Event):
     done: int
     total: int | None

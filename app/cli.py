@@ -125,29 +125,51 @@ def serve(
         bench_file: TOML bench file.
         calibration: Camera calibration file (default: the scene's nominal camera pose).
     """
-    from app.calibration import resolve_pose
-    from app.console.server import start_console
+    from app.bus import EventBus
+    from app.console.server import show_live, start_console
+    from app.live import LiveFeed
+    from hardware.sim.camera import ToolShape
 
-    config = _config(bench_file)
-    if bench_file is not None and isinstance(config.bench, SimBenchConfig) and scene == "materials":
-        scene = config.bench.scene
-    the_scene = load_scene(scene)
-    _, pose_source = resolve_pose(
-        calibration,
-        camera_serial=the_scene.camera.serial,
-        nominal=the_scene.camera.camera_to_stage(),
-        simulated=True,
-    )
-    console = start_console(the_scene, host=host, port=port)
-    print(f"delineate console: {console.url}  (scene {scene}; Ctrl-C to stop)", flush=True)
-    print(f"  camera pose: {pose_source}", flush=True)
+    bench_config = _bench_config(None, None, scene, 0, bench_file)
+    if isinstance(bench_config, SimBenchConfig):
+        bench_config = replace(bench_config, realtime=True)  # watched: run at the bench's pace
+        scene = bench_config.scene
+    device = build_bench(bench_config)
     try:
-        while True:
-            time.sleep(1.0)
-    except KeyboardInterrupt:
-        pass
+        pose_source = _attach_pose(device, calibration)
+        the_scene = load_scene(scene)
+        console = start_console(the_scene, host=host, port=port)
+        feed = None
+        if device.camera is not None and device.stage_from_camera is not None:
+            bus = EventBus()
+            travel = the_scene.stage.travel_mm
+            show_live(
+                console,
+                bus,
+                device.stage_from_camera,
+                device.camera.intrinsics,
+                tool_mesh=ToolShape().mesh(),
+            )
+            feed = LiveFeed(
+                device.camera,
+                device.stage_from_camera,
+                bus,
+                tool=device.motion.position,
+                crop_box_mm=((-20.0, -20.0, -5.0), (travel[0] + 20, travel[1] + 20, travel[2])),
+            ).start()
+        print(f"delineate console: {console.url}  (scene {scene}; Ctrl-C to stop)", flush=True)
+        print(f"  camera pose: {pose_source}", flush=True)
+        try:
+            while True:
+                time.sleep(1.0)
+        except KeyboardInterrupt:
+            pass
+        finally:
+            if feed is not None:
+                feed.stop()
+            console.stop()
     finally:
-        console.stop()
+        device.close()
 
 
 def _plan_from_args(

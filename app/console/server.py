@@ -1,5 +1,5 @@
-"""The viser server: the scene in the stage frame (this first version: samples,
-stage axes and workspace).
+"""The viser server: the scene in the stage frame (samples, stage axes, workspace, and
+with a camera the calibrated frustum, the live point cloud and the tool).
 
 Display units: viser's viewer is metric, so stage-frame millimetres are shown as
 metres (``MM``); the ``/stage`` frame is the stage frame (origin at the homed corner).
@@ -8,11 +8,17 @@ metres (``MM``); the ``/stage`` frame is the stage frame (origin at the homed co
 from __future__ import annotations
 
 import logging
+import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
+import trimesh
 import viser
+import viser.transforms as vtf
 
+from app.bus import CloudFrame, DeviceLost, EventBus, ToolMoved
+from hardware.interfaces import CameraIntrinsics
 from hardware.sim.meshes import sample_meshes, workspace_edges
 from hardware.sim.scene import Scene
 
@@ -126,3 +132,73 @@ def _draw_scene(console: Console) -> None:
             f"**{scene.name}**: {scene.description}\n\n"
             + "\n".join(f"- `{s.name}`: {scene.materials[s.material].label}" for s in scene.samples)
         )
+
+
+def show_live(
+    console: Console,
+    bus: EventBus,
+    stage_from_camera: np.ndarray,
+    intrinsics: CameraIntrinsics,
+    *,
+    tool_mesh: trimesh.Trimesh | None = None,
+) -> Callable[[], None]:
+    """Show the camera frustum, the live cloud and the tool; follow the bus's
+    ``CloudFrame``, ``ToolMoved`` and ``DeviceLost`` events. Returns an unsubscribe."""
+    server, nodes = console.server, console.nodes
+    pose = np.asarray(stage_from_camera, dtype=np.float64)
+    scale = float(np.cbrt(np.linalg.det(pose[:3, :3])))
+    rotation = vtf.SO3.from_matrix(pose[:3, :3] / scale)
+    nodes["/stage/camera"] = server.scene.add_camera_frustum(
+        "/stage/camera",
+        fov=2.0 * math.atan(intrinsics.height / 2.0 / intrinsics.fy),
+        aspect=intrinsics.width / intrinsics.height,
+        scale=30.0 * MM,
+        thickness=1.5,
+        thickness_units="screen",
+        color=(90, 90, 110),
+        wxyz=rotation.wxyz,
+        position=pose[:3, 3] * MM,
+    )
+    if tool_mesh is not None:
+        mesh = tool_mesh.copy()
+        mesh.apply_scale(MM)
+        nodes["/stage/tool"] = server.scene.add_mesh_simple(
+            "/stage/tool",
+            vertices=np.asarray(mesh.vertices, dtype=np.float32),
+            faces=np.asarray(mesh.faces, dtype=np.uint32),
+            color=(176, 178, 184),
+        )
+    with server.gui.add_folder("Live"):
+        status = server.gui.add_markdown("waiting for the camera…")
+    nodes["gui/live"] = status
+
+    def on_event(event: object) -> None:
+        if isinstance(event, CloudFrame):
+            points = np.ascontiguousarray(event.points_mm, dtype=np.float32) * np.float32(MM)
+            handle = nodes.get("/stage/cloud")
+            if handle is None:
+                nodes["/stage/cloud"] = server.scene.add_point_cloud(
+                    "/stage/cloud",
+                    points=points,
+                    colors=event.colors,
+                    point_size=1.5 * MM,
+                    point_shape="square",
+                    precision="float16",
+                )
+            else:
+                handle.points = points  # type: ignore[attr-defined]
+                handle.colors = event.colors  # type: ignore[attr-defined]
+            status.content = (
+                f"frame {event.frame_number}: {len(points):,} points, "
+                f"cloud made in {event.render_ms:.1f} ms"
+            )
+        elif isinstance(event, ToolMoved):
+            handle = nodes.get("/stage/tool")
+            if handle is not None:
+                handle.position = (event.x_mm * MM, event.y_mm * MM, event.z_mm * MM)  # type: ignore[attr-defined]
+        elif isinstance(event, DeviceLost):
+            status.content = f"**{event.device} lost**: {event.message}"
+            for client in server.get_clients().values():
+                client.add_notification(f"The {event.device} stopped", event.message, color="red")
+
+    return bus.subscribe(on_event, kinds=(CloudFrame, ToolMoved, DeviceLost))
