@@ -126,7 +126,9 @@ def serve(
         calibration: Camera calibration file (default: the scene's nominal camera pose).
     """
     from app.bus import EventBus
+    from app.console.roles import OperatorGate, estop_panel, new_token
     from app.console.server import show_live, start_console
+    from app.jobs import Worker
     from app.live import LiveFeed
     from hardware.sim.camera import ToolShape
 
@@ -139,9 +141,12 @@ def serve(
         pose_source = _attach_pose(device, calibration)
         the_scene = load_scene(scene)
         console = start_console(the_scene, host=host, port=port)
+        bus = EventBus()
+        worker = Worker(device.motion, device.audio, bus)
+        token = new_token()
+        OperatorGate(console.server, token, estop_panel(worker.estop))
         feed = None
         if device.camera is not None and device.stage_from_camera is not None:
-            bus = EventBus()
             travel = the_scene.stage.travel_mm
             show_live(
                 console,
@@ -158,6 +163,7 @@ def serve(
                 crop_box_mm=((-20.0, -20.0, -5.0), (travel[0] + 20, travel[1] + 20, travel[2])),
             ).start()
         print(f"delineate console: {console.url}  (scene {scene}; Ctrl-C to stop)", flush=True)
+        print(f"  operator token: {token}  (observers need none)", flush=True)
         print(f"  camera pose: {pose_source}", flush=True)
         try:
             while True:
@@ -167,6 +173,7 @@ def serve(
         finally:
             if feed is not None:
                 feed.stop()
+            worker.shutdown(timeout=2.0)
             console.stop()
     finally:
         device.close()
