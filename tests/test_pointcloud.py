@@ -14,19 +14,11 @@ from analysis.geometry import (
     voxel_decimate,
 )
 from hardware.interfaces import CameraIntrinsics
+from hardware.realsense_software import _rs_intrinsics
 from hardware.sim.scene import load_scene
 
 D435I_COLOR = CameraIntrinsics(640, 480, 612.4, 610.6, 318.7, 241.2)
 DISTORTED = (0.12, -0.07, 0.0015, -0.0021, 0.02)
-
-
-def _rs_intrinsics(k: CameraIntrinsics) -> rs.intrinsics:
-    out = rs.intrinsics()
-    out.width, out.height = k.width, k.height
-    out.fx, out.fy, out.ppx, out.ppy = k.fx, k.fy, k.ppx, k.ppy
-    out.model = getattr(rs.distortion, k.model)
-    out.coeffs = list(k.coeffs)
-    return out
 
 
 @pytest.mark.parametrize(

@@ -168,6 +168,7 @@ class SimCamera:
         )
         self.stage_from_camera = camera.camera_to_stage()
         """The true 4x4 pose (what calibration should recover), mm."""
+        self._camera_from_stage = np.linalg.inv(self.stage_from_camera)
         self._lock = threading.Lock()
         self._static: _Static | None = None
         self._last: tuple[tuple[int, tuple[float, float, float] | None], RgbdFrame] | None = None
@@ -339,7 +340,7 @@ class SimCamera:
     def _pixel_box(self, corners_stage: npt.NDArray[np.float64]) -> tuple[int, int, int, int]:
         """Pixel rectangle (u0, u1, v0, v1) covering stage-frame points; empty if behind."""
         k = self._intrinsics
-        inverse = np.linalg.inv(self.stage_from_camera)
+        inverse = self._camera_from_stage
         cam = corners_stage @ inverse[:3, :3].T + inverse[:3, 3]
         if np.any(cam[:, 2] <= 1.0):
             return 0, k.width, 0, k.height  # straddles the camera plane: cast everything
@@ -405,7 +406,7 @@ class SimCamera:
         if spot is None:
             return
         k = self._intrinsics
-        inverse = np.linalg.inv(self.stage_from_camera)
+        inverse = self._camera_from_stage
         cam = inverse[:3, :3] @ spot + inverse[:3, 3]
         if cam[2] <= 0:
             return
