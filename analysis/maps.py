@@ -106,3 +106,103 @@ def boundary_error_mm(
     if not distances:
         raise ValueError("no estimated boundary points to compare")
     return float(np.mean(distances)), float(np.max(distances))
+
+
+class MapError(ValueError):
+    """A probability map cannot be made from these probes (too few, all on a line)."""
+
+
+@dataclass(frozen=True)
+class GridMap:
+    """Values on a regular XY grid in the stage frame.
+
+    ``x_mm`` (W,) and ``y_mm`` (H,) are the grid lines, mm; ``values`` is (H, W) with NaN
+    where the probes say nothing (outside their hull or the spokes' reach).
+    """
+
+    x_mm: npt.NDArray[np.float64]
+    y_mm: npt.NDArray[np.float64]
+    values: npt.NDArray[np.float64]
+
+    @property
+    def step_mm(self) -> float:
+        """Grid spacing, mm."""
+        return float(self.x_mm[1] - self.x_mm[0]) if self.x_mm.size > 1 else 0.0
+
+
+def _grid_axes(
+    lo: npt.NDArray[np.float64], hi: npt.NDArray[np.float64], step_mm: float
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    if not np.isfinite(step_mm) or step_mm <= 0:
+        raise MapError(f"the map's grid step must be a positive number of mm, got {step_mm}")
+    counts = np.floor((hi - lo) / step_mm).astype(int) + 1
+    if counts.prod() > 4_000_000:
+        raise MapError(
+            f"a {counts[0]} x {counts[1]} grid is too fine; use a step above {step_mm} mm"
+        )
+    return lo[0] + step_mm * np.arange(counts[0]), lo[1] + step_mm * np.arange(counts[1])
+
+
+def interpolated_map(
+    points_xy_mm: npt.ArrayLike, values: npt.ArrayLike, *, step_mm: float = 0.5
+) -> GridMap:
+    """Piecewise-linear interpolation of probe values (N,) at ``points_xy_mm`` (N, 2) over
+    their Delaunay triangulation; NaN outside the probes' convex hull.
+
+    Needs at least three probes not on one line.
+    """
+    from scipy.interpolate import LinearNDInterpolator
+    from scipy.spatial import QhullError
+
+    points = np.asarray(points_xy_mm, dtype=np.float64).reshape(-1, 2)
+    value = np.asarray(values, dtype=np.float64).reshape(-1)
+    if points.shape[0] != value.shape[0]:
+        raise MapError(f"{points.shape[0]} probe positions but {value.shape[0]} values")
+    if points.shape[0] < 3:
+        raise MapError(f"a map needs at least 3 probes, got {points.shape[0]}")
+    spread = points - points.mean(axis=0)
+    if np.linalg.matrix_rank(spread, tol=1e-6) < 2:
+        raise MapError("the probes lie on one line: a map needs an area")
+    x, y = _grid_axes(points.min(axis=0), points.max(axis=0), step_mm)
+    try:
+        interpolator = LinearNDInterpolator(points, value)
+    except QhullError as error:
+        raise MapError(f"the probes cannot be triangulated: {error}") from None
+    gx, gy = np.meshgrid(x, y)
+    return GridMap(x, y, np.asarray(interpolator(gx, gy), dtype=np.float64))
+
+
+def radial_grid_map(
+    center_xy_mm: tuple[float, float], spokes: Sequence[Spoke], *, step_mm: float = 0.5
+) -> GridMap:
+    """``radial_map`` on a grid covering the spokes; NaN beyond the longest spoke's reach
+    in each direction (the paper's probability map)."""
+    reach = max(float(s.radii_mm.max()) for s in spokes if s.radii_mm.size)
+    center = np.asarray(center_xy_mm, dtype=np.float64)
+    x, y = _grid_axes(center - reach, center + reach, step_mm)
+    gx, gy = np.meshgrid(x, y)
+    flat = np.stack([gx.ravel(), gy.ravel()], axis=1)
+    values = np.asarray(radial_map(center_xy_mm, spokes, flat), dtype=np.float64)
+    order = np.argsort([s.angle_deg % 360 for s in spokes])
+    angles = np.array([spokes[i].angle_deg % 360 for i in order])
+    ends = np.array([float(spokes[i].radii_mm.max()) for i in order])
+    d = flat - center
+    theta = np.degrees(np.arctan2(d[:, 1], d[:, 0])) % 360
+    limit = np.interp(theta, angles, ends, period=360.0)
+    values[np.hypot(d[:, 0], d[:, 1]) > limit + 1e-9] = np.nan
+    return GridMap(x, y, values.reshape(gx.shape))
+
+
+def level_lines(grid: GridMap, level: float = 0.5) -> list[npt.NDArray[np.float64]]:
+    """Where ``grid`` crosses ``level``: polylines (K, 2) in mm (closed ones repeat their
+    first point), longest first. Empty when the level is never crossed."""
+    import contourpy
+
+    if grid.x_mm.size < 2 or grid.y_mm.size < 2:
+        return []
+    z = np.ma.masked_invalid(grid.values)
+    generator = contourpy.contour_generator(grid.x_mm, grid.y_mm, z)
+    lines = [np.asarray(line, dtype=np.float64) for line in generator.lines(level)]
+    lines = [line for line in lines if line.shape[0] >= 2]
+    lengths = [float(np.linalg.norm(np.diff(line, axis=0), axis=1).sum()) for line in lines]
+    return [lines[i] for i in np.argsort(lengths)[::-1]]

@@ -10,6 +10,7 @@ from app.config import BenchConfig, SerialBenchConfig, SimBenchConfig
 from hardware.interfaces import AudioInput, Camera, Motion
 from hardware.sim.bench import SimBench
 from hardware.sim.camera import SimCamera
+from hardware.sim.clock import SimClock
 
 log = logging.getLogger(__name__)
 
@@ -42,7 +43,8 @@ class Bench:
 def build_bench(config: BenchConfig) -> Bench:
     """The bench for ``config``: the simulated twin or the firmware over serial."""
     if isinstance(config, SimBenchConfig):
-        sim = SimBench(config.scene, seed=config.seed, realtime=config.realtime)
+        clock = SimClock(realtime=config.realtime, speed=config.speed)
+        sim = SimBench(config.scene, seed=config.seed, clock=clock)
         camera = SimCamera(sim.scene, tool=sim.position, clock=sim.clock, seed=config.seed)
         return Bench(motion=sim, audio=sim.audio, kind="sim", scene=sim.scene.name, camera=camera)
     assert isinstance(config, SerialBenchConfig)

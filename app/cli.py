@@ -113,68 +113,91 @@ def serve(
     scene: str = "materials",
     host: str = "127.0.0.1",
     port: int = 8080,
+    bench: Literal["sim", "serial"] | None = None,
+    serial_port: str | None = None,
     bench_file: Path | None = None,
     calibration: Path | None = None,
+    model: Path | None = None,
+    session: Path | None = None,
+    speed: float = 1.0,
 ) -> None:
-    """Start the browser console on the simulated bench and print its URL.
+    """Start the browser console (on the simulated bench by default) and print its URL.
 
     Args:
-        scene: Bundled scene name or path to a scene file.
+        scene: Bundled scene name or path to a scene file (simulated bench).
         host: Interface to listen on. Anything but loopback is reachable by others.
-        port: TCP port (0 picks a free one).
+        port: TCP port of the console (0 picks a free one).
+        bench: The simulated twin (default) or the real bench over serial.
+        serial_port: Serial port of the real bench (default: the bench file's).
         bench_file: TOML bench file.
-        calibration: Camera calibration file (default: the scene's nominal camera pose).
+        calibration: Camera calibration file (default: the scene's nominal camera pose
+            on the simulated bench; required for the camera view of a real bench).
+        model: Trained model to colour probes with (default on the simulated bench: one
+            trained on the scene's materials at start-up).
+        session: Session directory to record into (default: a new one).
+        speed: Simulated bench only: run this many times faster than the real bench.
     """
-    from app.bus import EventBus
-    from app.console.roles import OperatorGate, estop_panel, new_token
-    from app.console.server import show_live, start_console
-    from app.jobs import Worker
-    from app.live import LiveFeed
-    from hardware.sim.camera import ToolShape
+    from analysis.models import load
+    from app.console.app import open_console
+    from app.scan import workspace_of
+    from app.session import new_session_dir
 
-    bench_config = _bench_config(None, None, scene, 0, bench_file)
+    bench_config = _bench_config(bench, serial_port, scene, 0, bench_file)
     if isinstance(bench_config, SimBenchConfig):
-        bench_config = replace(bench_config, realtime=True)  # watched: run at the bench's pace
+        # watched: run at the bench's pace (or ``speed`` times it)
+        bench_config = replace(bench_config, realtime=True, speed=speed)
         scene = bench_config.scene
+    elif speed != 1.0:
+        raise ValueError("--speed is for the simulated bench")
     device = build_bench(bench_config)
     try:
         pose_source = _attach_pose(device, calibration)
-        the_scene = load_scene(scene)
-        console = start_console(the_scene, host=host, port=port)
-        bus = EventBus()
-        worker = Worker(device.motion, device.audio, bus)
-        token = new_token()
-        OperatorGate(console.server, token, estop_panel(worker.estop))
-        feed = None
-        if device.camera is not None and device.stage_from_camera is not None:
-            travel = the_scene.stage.travel_mm
-            show_live(
-                console,
-                bus,
-                device.stage_from_camera,
-                device.camera.intrinsics,
-                tool_mesh=ToolShape().mesh(),
-            )
-            feed = LiveFeed(
-                device.camera,
-                device.stage_from_camera,
-                bus,
-                tool=device.motion.position,
-                crop_box_mm=((-20.0, -20.0, -5.0), (travel[0] + 20, travel[1] + 20, travel[2])),
-            ).start()
-        print(f"delineate console: {console.url}  (scene {scene}; Ctrl-C to stop)", flush=True)
-        print(f"  operator token: {token}  (observers need none)", flush=True)
+        the_model, model_source = None, "none: probes are shown uncoloured"
+        if model is not None:
+            the_model, model_source = load(model), str(model)
+        elif device.kind == "sim":
+            from app.sim_model import train_scene_model
+
+            print("training a classifier on the simulated scene's materials…", flush=True)
+            the_model = train_scene_model(scene)
+            model_source = f"trained on the simulator ({', '.join(the_model.classes)})"
+        the_scene, travel = None, None
+        if device.kind == "sim":
+            the_scene = load_scene(scene)
+        else:
+            workspace = workspace_of(device)
+            z_travel = float(getattr(device.motion, "settings", {}).get("travel_z", 80.0))
+            travel = (workspace.x_mm[1], workspace.y_mm[1], z_travel)
+        meta = {
+            "bench": device.kind,
+            "scene": device.scene,
+            "model": str(model) if model else None,
+            "calibration": pose_source,
+        }
+        app = open_console(
+            device,
+            the_scene,
+            session or new_session_dir(),
+            meta=meta,
+            model=the_model,
+            model_path=str(model) if model else None,
+            host=host,
+            port=port,
+            travel_mm=travel,
+        )
+        where = f"scene {scene}" if device.kind == "sim" else f"serial bench {bench_config}"
+        print(f"delineate console: {app.url}  ({where}; Ctrl-C to stop)", flush=True)
+        print(f"  operator token: {app.token}  (observers need none)", flush=True)
         print(f"  camera pose: {pose_source}", flush=True)
+        print(f"  classifier: {model_source}", flush=True)
+        print(f"  session: {app.session.directory}", flush=True)
         try:
             while True:
                 time.sleep(1.0)
         except KeyboardInterrupt:
             pass
         finally:
-            if feed is not None:
-                feed.stop()
-            worker.shutdown(timeout=2.0)
-            console.stop()
+            app.close()
     finally:
         device.close()
 

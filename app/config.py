@@ -45,6 +45,12 @@ class SimBenchConfig:
     """Seed of every random process in the simulator; same seed, same bytes."""
     realtime: bool = False
     """Run at wall-clock pace (for watching) instead of as fast as possible."""
+    speed: float = 1.0
+    """In real time, how many times faster than the real bench (1: its own pace)."""
+
+    def __post_init__(self) -> None:
+        if not (self.speed > 0 and self.speed <= 100):
+            raise ValueError(f"bench.speed must be in (0, 100], got {self.speed}")
 
 
 @dataclass(frozen=True)

@@ -21,6 +21,7 @@ from typing import Any
 from analysis.features import audio_window, probe_features
 from analysis.planning import MotionModel, Plan
 from app.bus import (
+    Event,
     EventBus,
     JobStateChanged,
     KeyframeCaptured,
@@ -48,7 +49,18 @@ class JobState(str, enum.Enum):
     INTERRUPTED = "interrupted"
 
 
+JOB_KINDS = ("scan", "home", "calibrate")
+
 FINAL_STATES = {JobState.COMPLETED, JobState.CANCELLED, JobState.FAILED, JobState.INTERRUPTED}
+
+
+@dataclass(frozen=True)
+class CalibrationFinished(Event):
+    """A ``calibrate`` job's result: ``calibration`` is an ``app.calibration.Calibration``
+    and ``report`` its ``FitReport``."""
+
+    calibration: Any
+    report: Any
 
 
 @dataclass(frozen=True)
@@ -56,7 +68,8 @@ class JobSpec:
     """Everything needed to run (or resume) a scan job; JSON-serialisable via ``to_dict``."""
 
     plan: dict[str, Any]
-    """``Plan.to_dict()``."""
+    """``Plan.to_dict()`` (for ``home``: empty; for ``calibrate``: ``CalibrationPlan``
+    fields, empty for the defaults)."""
     probe: ProbeSettings = field(default_factory=ProbeSettings)
     model: str | None = None
     """Path of a trained model to classify each probe with (or ``None``)."""
@@ -65,10 +78,18 @@ class JobSpec:
     travel_clearance_mm: float = 5.0
     """Between probes the tool travels this far above the highest contact seen so far
     (never above the safe height; the first probe starts from the safe height)."""
+    kind: str = "scan"
+    """``scan`` (probe the plan's targets), ``home`` (clear a latched alarm and home) or
+    ``calibrate`` (the camera -> stage calibration on the calibration target)."""
+
+    def __post_init__(self) -> None:
+        if self.kind not in JOB_KINDS:
+            raise ValueError(f"unknown job kind {self.kind!r}; one of {', '.join(JOB_KINDS)}")
 
     def to_dict(self) -> dict[str, Any]:
         """Plain data for the session store."""
         return {
+            "kind": self.kind,
             "plan": self.plan,
             "probe": asdict(self.probe),
             "model": self.model,
@@ -85,6 +106,7 @@ class JobSpec:
             model=data.get("model"),
             label=data.get("label"),
             travel_clearance_mm=float(data.get("travel_clearance_mm", 5.0)),
+            kind=str(data.get("kind", "scan")),
         )
 
 
@@ -214,6 +236,9 @@ class Worker:
             self._publish_state(job, JobState.RUNNING, "resumed")
 
     def _execute(self, job: Job) -> None:
+        if job.spec.kind != "scan":
+            self._execute_task(job)
+            return
         plan = Plan.from_dict(job.spec.plan)
         total = plan.probe_count
         self._publish_state(job, JobState.RUNNING, f"from target {job.start_index}")
@@ -271,6 +296,71 @@ class Worker:
                 log.warning("could not retract after job %d: %s", job.id, error)
             self._estopped.clear()
             self._publish_state(job, final, message)
+
+    def _execute_task(self, job: Job) -> None:
+        """A ``home`` or ``calibrate`` job: one action, the same states and exit record."""
+        self._publish_state(job, JobState.RUNNING)
+        final, message = JobState.COMPLETED, ""
+        try:
+            if job.spec.kind == "home":
+                if self.motion.alarm() is not None:
+                    self.motion.unlock()
+                self.motion.home()
+                message = "homed"
+            else:
+                message = self._calibrate(job)
+        except JobCancelled:
+            final = JobState.FAILED if self._estopped.is_set() else JobState.CANCELLED
+            message = "E-stop" if self._estopped.is_set() else "cancelled"
+        except BenchError as error:
+            final = JobState.FAILED
+            message = "E-stop" if self._estopped.is_set() else f"{type(error).__name__}: {error}"
+        except Exception as error:
+            log.exception("job %d (%s) failed", job.id, job.spec.kind)
+            final, message = JobState.FAILED, f"{type(error).__name__}: {error}"
+        finally:
+            try:
+                if job.spec.kind == "calibrate" and self.motion.alarm() is None:
+                    self.motion.retract()
+            except Exception as error:
+                log.warning("could not retract after job %d: %s", job.id, error)
+            self._estopped.clear()
+            self._publish_state(job, final, message)
+
+    def _calibrate(self, job: Job) -> str:
+        from app.calibration import (
+            CalibrationError,
+            CalibrationPlan,
+            CalibrationProgress,
+            run_calibration,
+        )
+
+        if self.camera is None:
+            raise BenchError("calibration needs a camera, and this bench has none")
+        if not self.motion.homed:
+            self.motion.home()
+        plan = CalibrationPlan(**job.spec.plan) if job.spec.plan else CalibrationPlan()
+        started = time.monotonic()
+
+        def progress(update: CalibrationProgress) -> None:
+            elapsed = time.monotonic() - started
+            eta = elapsed / update.done * (update.total - update.done) if update.done else None
+            self.bus.publish(Progress(self.clock(), job.id, update.done, update.total, eta))
+
+        try:
+            calibration, report = run_calibration(
+                self.motion, self.camera, plan, progress=progress, cancel=job._cancel
+            )
+        except CalibrationError:
+            if job._cancel.is_set():
+                raise JobCancelled() from None
+            raise
+        self.bus.publish(CalibrationFinished(self.clock(), job.id, calibration, report))
+        stats = calibration.statistics
+        return (
+            f"calibrated: {stats.get('mean_error_mm', float('nan')):.2f} mm mean error "
+            f"over {int(stats.get('n_points', 0))} points"
+        )
 
     def _probe_target(
         self, job: Job, index: int, target: tuple[float, float], highest_contact: float | None

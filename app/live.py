@@ -49,6 +49,7 @@ class LiveFeed:
         self.tool = tool
         self.voxel_mm = voxel_mm
         self.period_s = 1.0 / fps
+        self._crop_box_mm = crop_box_mm
         self.projector = CloudProjector(
             camera.intrinsics, stage_from_camera, crop_box_mm=crop_box_mm
         )
@@ -56,6 +57,12 @@ class LiveFeed:
         self.last_error: str | None = None
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="live-feed", daemon=True)
+
+    def set_pose(self, stage_from_camera: npt.NDArray[np.floating]) -> None:
+        """Use a new calibrated pose (4x4, mm) from the next frame on."""
+        self.projector = CloudProjector(
+            self.camera.intrinsics, stage_from_camera, crop_box_mm=self._crop_box_mm
+        )
 
     def start(self) -> LiveFeed:
         """Start the thread; returns ``self``."""

@@ -87,3 +87,35 @@ def test_bench_pointcloud_prints_one_json_line():
     assert min(figures["ours_ms"], figures["rs_pointcloud_ms"], figures["open3d_ms"]) > 0
     assert figures["max_disagreement_with_rs_mm"] < 1e-3  # the same points as librealsense
     assert figures["sim_camera_fps"] > 0
+
+
+def test_bench_console_prints_one_json_line():
+    out = (
+        subprocess.run(
+            [sys.executable, str(BENCHMARKS / "bench_console.py"), "--quick"],
+            capture_output=True,
+            text=True,
+            check=True,
+            timeout=300,
+            cwd=BENCHMARKS.parents[1],
+        )
+        .stdout.strip()
+        .splitlines()
+    )
+    assert len(out) == 1
+    figures = json.loads(out[0])
+    assert figures["goal_hz"] == 15 and figures["goal_delay_ms"] == 66
+    assert set(figures["meets_goal"]) == {"clients_1", "clients_10"}
+    assert figures["machine"]["cpu_count"] >= 1
+    for name in ("clients_1", "clients_10"):
+        phase = figures[name]
+        for key in (
+            "server_cpu_ms_per_frame",
+            "bytes_per_frame_per_client",
+            "frame_to_wire_ms_median",
+            "frame_to_wire_ms_p90",
+            "min_client_hz",
+        ):
+            assert phase[key] is not None and phase[key] > 0, (name, key)
+        assert phase["min_client_hz"] > 0
+        assert phase["frame_to_wire_ms_median"] <= phase["frame_to_wire_ms_p90"]

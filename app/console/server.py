@@ -37,7 +37,8 @@ class Console:
     """A running console and the handles of what it shows."""
 
     server: viser.ViserServer
-    scene: Scene
+    scene: Scene | None
+    travel_mm: tuple[float, float, float]
     nodes: dict[str, object] = field(default_factory=dict)
 
     @property
@@ -56,8 +57,20 @@ def _refuse_share_url(*_args: object, **_kwargs: object) -> None:
     log.warning("refused a request for a public share URL (the share tunnel is disabled)")
 
 
-def start_console(scene: Scene, *, host: str = "127.0.0.1", port: int = 8080) -> Console:
-    """Start viser on ``host:port`` and draw the scene. ``port=0`` picks a free one."""
+def start_console(
+    scene: Scene | None,
+    *,
+    host: str = "127.0.0.1",
+    port: int = 8080,
+    travel_mm: tuple[float, float, float] | None = None,
+) -> Console:
+    """Start viser on ``host:port`` and draw the stage (and the simulated ``scene``'s
+    samples and microphones, if given). ``port=0`` picks a free one. Without a scene,
+    ``travel_mm`` (the real stage's X, Y, Z travel) sizes the workspace."""
+    if travel_mm is None:
+        if scene is None:
+            raise ValueError("a console without a scene needs the stage travel (travel_mm)")
+        travel_mm = scene.stage.travel_mm
     if host not in LOOPBACK:
         import warnings
 
@@ -70,7 +83,11 @@ def start_console(scene: Scene, *, host: str = "127.0.0.1", port: int = 8080) ->
     server = viser.ViserServer(host=host, port=port, label="delineate", verbose=False)
     # viser opens a public tunnel on any client's request; switch that off.
     server.request_share_url = _refuse_share_url  # type: ignore[method-assign]
-    console = Console(server=server, scene=scene)
+    console = Console(
+        server=server,
+        scene=scene,
+        travel_mm=tuple(float(t) for t in travel_mm),  # type: ignore[arg-type]
+    )
     _draw_scene(console)
     return console
 
@@ -84,7 +101,8 @@ def _draw_scene(console: Console) -> None:
         "/stage", show_axes=True, axes_length=40.0 * MM, axes_radius=0.8 * MM
     )
     root_scale = MM
-    edges = workspace_edges(scene.stage.travel_mm) * root_scale
+    travel = console.travel_mm
+    edges = workspace_edges(travel) * root_scale
     nodes["/stage/workspace"] = server.scene.add_line_segments(
         "/stage/workspace",
         points=edges,
@@ -92,6 +110,22 @@ def _draw_scene(console: Console) -> None:
         thickness=1.5,
         thickness_units="screen",
     )
+    cx = travel[0] / 2 * MM
+    cy = travel[1] / 2 * MM
+    server.initial_camera.look_at = (cx, cy, 0.0)
+    server.initial_camera.position = (cx, cy - 0.30, 0.25)
+    server.initial_camera.up = (0.0, 0.0, 1.0)
+    server.initial_camera.near = 0.005
+    nodes["/stage/table"] = server.scene.add_grid(
+        "/stage/table",
+        width=travel[0] * MM,
+        height=travel[1] * MM,
+        cell_size=10.0 * MM,
+        section_size=50.0 * MM,
+        position=(cx, cy, 0.0),
+    )
+    if scene is None:
+        return
     for sample in sample_meshes(scene):
         mesh = sample.mesh.copy()
         mesh.apply_scale(root_scale)
@@ -112,20 +146,6 @@ def _draw_scene(console: Console) -> None:
             position=np.asarray(mic.position_mm, dtype=np.float64) * root_scale,
         )
         nodes[f"{name}/label"] = server.scene.add_label(f"{name}/label", text=f"mic {mic.name}")
-    cx = scene.stage.travel_mm[0] / 2 * MM
-    cy = scene.stage.travel_mm[1] / 2 * MM
-    server.initial_camera.look_at = (cx, cy, 0.0)
-    server.initial_camera.position = (cx, cy - 0.30, 0.25)
-    server.initial_camera.up = (0.0, 0.0, 1.0)
-    server.initial_camera.near = 0.005
-    nodes["/stage/table"] = server.scene.add_grid(
-        "/stage/table",
-        width=scene.stage.travel_mm[0] * MM,
-        height=scene.stage.travel_mm[1] * MM,
-        cell_size=10.0 * MM,
-        section_size=50.0 * MM,
-        position=(cx, cy, 0.0),
-    )
 
     with server.gui.add_folder("Scene"):
         nodes["gui/scene"] = server.gui.add_markdown(

@@ -14,17 +14,24 @@ class SimClock:
     until the wall clock has caught up, so an observer sees the scan at its true pace.
     """
 
-    def __init__(self, *, realtime: bool = False, start_s: float = 0.0) -> None:
+    def __init__(self, *, realtime: bool = False, start_s: float = 0.0, speed: float = 1.0) -> None:
+        if not speed > 0:
+            raise ValueError(f"the simulated clock's speed must be > 0, got {speed}")
         self.realtime = realtime
+        self.speed = speed
+        """In real time, simulated seconds per wall second (1: the bench's own pace)."""
         self._lock = threading.Lock()
         self._now = start_s
-        self._wall_origin = time.monotonic() - start_s
+        self._wall_origin = time.monotonic() - start_s / speed
+
+    def _wall_now(self) -> float:
+        return (time.monotonic() - self._wall_origin) * self.speed
 
     def now(self) -> float:
         """Current simulated host time, s."""
         with self._lock:
             if self.realtime:
-                self._now = max(self._now, time.monotonic() - self._wall_origin)
+                self._now = max(self._now, self._wall_now())
             return self._now
 
     def advance(self, dt_s: float) -> float:
@@ -35,7 +42,7 @@ class SimClock:
             target = self._now + dt_s
             self._now = target
         if self.realtime:
-            delay = target - (time.monotonic() - self._wall_origin)
+            delay = target - self._wall_now()
             if delay > 0:
-                time.sleep(delay)
+                time.sleep(delay / self.speed)
         return target

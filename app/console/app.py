@@ -1,0 +1,241 @@
+"""The whole console wired together: viser server, session, worker, live feed, the
+shared scan state, one view per browser and the operator's controls.
+
+``open_console`` is what ``delineate serve`` runs and what the browser tests drive, so
+the tests exercise the same wiring as the lab does.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from app.benches import Bench
+from app.bus import CloudFrame, EventBus, JobStateChanged
+from app.console.control import Controller
+from app.console.operator import LatestCloud, OperatorPanel
+from app.console.roles import OperatorGate, new_token
+from app.console.scan_state import ProbeMark, ScanState
+from app.console.server import Console, show_live, start_console
+from app.console.views import ClientView, ViewRefresher
+from app.jobs import CalibrationFinished, SessionWriter, Worker
+from app.live import LiveFeed
+from app.scan import workspace_of
+from app.session import Session, SessionReader
+from hardware.interfaces import AudioClip
+from hardware.sim.scene import Scene
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class ConsoleApp:
+    """A running console and what it owns; ``close()`` stops it all (not the bench)."""
+
+    console: Console
+    bus: EventBus
+    worker: Worker
+    session: Session
+    state: ScanState
+    controller: Controller
+    gate: OperatorGate
+    views: ViewRefresher
+    token: str
+    feed: LiveFeed | None = None
+    panels: dict[int, OperatorPanel] = field(default_factory=dict)
+    _closers: list[Any] = field(default_factory=list)
+
+    @property
+    def url(self) -> str:
+        return self.console.url
+
+    def close(self) -> None:
+        """Stop the feed, the worker (after its probe), the views and the server; close
+        the session. Everything recorded stays on disk."""
+        if self.feed is not None:
+            self.feed.stop()
+        self.worker.shutdown(timeout=5.0)
+        self.views.stop()
+        for close in self._closers:
+            close()
+        self.console.stop()
+        self.session.close()
+
+
+def what_to_do(message: str) -> str:
+    """The advice shown with a failed job's message."""
+    text = message.lower()
+    if "e-stop" in text or "estop" in text:
+        return "Check the sample and the tool, then press Home to clear the alarm."
+    if "force limit" in text or "force_limit" in text:
+        return "The force limit tripped: lift the tool clear, check the sample, then press Home."
+    if "limit" in text:
+        return "A limit tripped: check the stage is clear, then press Home."
+    if "heartbeat" in text or "disconnect" in text or "port" in text:
+        return "The bench stopped answering: check the USB cable and power, then press Home."
+    return "Everything recorded so far is kept in the session. Fix the cause and run again."
+
+
+def open_console(
+    bench: Bench,
+    scene: Scene | None,
+    session_dir: Path,
+    *,
+    meta: dict[str, Any] | None = None,
+    model: Any = None,
+    model_path: str | None = None,
+    host: str = "127.0.0.1",
+    port: int = 8080,
+    token: str | None = None,
+    live: bool = True,
+    travel_mm: tuple[float, float, float] | None = None,
+) -> ConsoleApp:
+    """Start the console for ``bench``; ``scene`` draws the simulated samples (``None``
+    for a real bench, whose stage travel ``travel_mm`` is drawn instead)."""
+    console = start_console(scene, host=host, port=port, travel_mm=travel_mm)
+    bus = EventBus()
+    session = Session.create(session_dir, meta or {"bench": bench.kind, "scene": bench.scene})
+    writer = SessionWriter(session, bus)
+    classes = tuple(model.classes) if model is not None else ()
+    state = ScanState(classes=classes)
+    bus.subscribe(state.apply, priority=100)
+    calibrated = bench.camera is not None and bench.stage_from_camera is not None
+    worker = Worker(
+        bench.motion,
+        bench.audio,
+        bus,
+        model=model,
+        camera=bench.camera if bench.camera is not None else None,
+        camera_to_stage=bench.stage_from_camera if calibrated else None,
+    )
+    motion = bench.motion
+    force_limit = float(
+        getattr(motion, "force_limit_n", None)
+        or getattr(motion, "settings", {}).get("force_limit", 4.5)
+    )
+    controller = Controller(
+        worker,
+        session,
+        state,
+        workspace=workspace_of(bench),
+        force_limit_n=force_limit,
+        model_path=model_path,
+        has_camera=bench.camera is not None,
+    )
+    cloud = LatestCloud()
+    views = ViewRefresher(state)
+    reader_lock = _ClipLoader(session_dir)
+    token = token or new_token()
+    app_panels: dict[int, OperatorPanel] = {}
+
+    def build_operator(client: Any) -> list[Any]:
+        panel = OperatorPanel(client, controller, cloud)
+        app_panels[client.client_id] = panel
+
+        class _Remove:
+            def remove(self) -> None:
+                app_panels.pop(client.client_id, None)
+                panel.remove()
+
+        return [_Remove()]
+
+    gate = OperatorGate(console.server, token, build_operator)
+    server = console.server
+
+    @server.on_client_connect
+    def _(client: Any) -> None:
+        view = ClientView(client, state, load_clip=reader_lock)
+        views.add(client.client_id, view)
+
+    @server.on_client_disconnect
+    def _(client: Any) -> None:
+        views.remove(client.client_id)
+
+    def on_cloud(event: Any) -> None:
+        cloud.update(event.points_mm)
+
+    def on_job(event: Any) -> None:
+        if event.state != "failed":
+            return
+        advice = what_to_do(event.message)
+        for client in server.get_clients().values():
+            client.add_notification(
+                f"Job {event.job_id} stopped", f"{event.message}. {advice}", color="red"
+            )
+
+    app = ConsoleApp(
+        console=console,
+        bus=bus,
+        worker=worker,
+        session=session,
+        state=state,
+        controller=controller,
+        gate=gate,
+        views=views,
+        token=token,
+        panels=app_panels,
+    )
+    app._closers.append(writer.close)
+    app._closers.append(reader_lock.close)
+    app._closers.append(bus.subscribe(on_cloud, kinds=(CloudFrame,)))
+    app._closers.append(bus.subscribe(on_job, kinds=(JobStateChanged,)))
+
+    if bench.camera is not None and bench.stage_from_camera is not None:
+        tool_mesh = None
+        if bench.kind == "sim":
+            from hardware.sim.camera import ToolShape
+
+            tool_mesh = ToolShape().mesh()
+        show_live(
+            console, bus, bench.stage_from_camera, bench.camera.intrinsics, tool_mesh=tool_mesh
+        )
+        if live:
+            travel = travel_mm or (scene.stage.travel_mm if scene is not None else (200, 200, 80))
+            app.feed = LiveFeed(
+                bench.camera,
+                bench.stage_from_camera,
+                bus,
+                tool=bench.motion.position,
+                crop_box_mm=((-20.0, -20.0, -5.0), (travel[0] + 20, travel[1] + 20, travel[2])),
+            ).start()
+
+    def on_calibrated(event: Any) -> None:
+        path = session.directory / f"calibration-job{event.job_id}.json"
+        event.calibration.save(path)
+        bench.stage_from_camera = np.asarray(event.calibration.stage_from_camera)
+        if app.feed is not None:
+            app.feed.set_pose(bench.stage_from_camera)
+        log.info("calibration saved to %s", path)
+        for client in server.get_clients().values():
+            client.add_notification(
+                "Calibrated",
+                f"{event.report.mean_error_mm:.2f} mm mean error; saved to {path.name} "
+                "in the session (use it with --calibration next time)",
+                color="green",
+            )
+
+    app._closers.append(bus.subscribe(on_calibrated, kinds=(CalibrationFinished,)))
+    return app
+
+
+class _ClipLoader:
+    """Reads a stored probe's audio from the session (for a clicked older probe)."""
+
+    def __init__(self, directory: Path) -> None:
+        self.directory = directory
+        self._reader: SessionReader | None = None
+
+    def __call__(self, mark: ProbeMark) -> AudioClip | None:
+        if mark.probe_id is None:
+            return None
+        if self._reader is None:
+            self._reader = SessionReader(self.directory)
+        return self._reader.clip(mark.probe_id)
+
+    def close(self) -> None:
+        if self._reader is not None:
+            self._reader.close()

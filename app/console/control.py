@@ -1,0 +1,238 @@
+"""What the operator's controls do, without viser: turn a drawing and parameters into
+a validated plan, and plans into jobs stored in the session and queued on the worker.
+
+Every value arrives from a browser and is checked here, on the server, whatever the
+browser's own limits said; a refusal is a ``ControlError`` (or the plan's own
+``PlanError``) that says why and changes nothing.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from analysis.planning import MotionModel, Plan, PlanError, Workspace, build_plan
+from app.console.drawing import Drawing, DrawingError
+from app.console.scan_state import ACTIVE_STATES, ScanState
+from app.jobs import Job, JobSpec, Worker
+from app.session import Session
+from hardware.interfaces import ProbeSettings
+
+PLAN_KINDS = ("spokes", "raster", "polyline", "single")
+
+
+class ControlError(ValueError):
+    """An operator request that was refused, and why."""
+
+
+@dataclass(frozen=True)
+class PlanParameters:
+    """The plan parameters the operator sets (mm unless named otherwise)."""
+
+    n_spokes: int = 8
+    spoke_step_mm: float = 2.0
+    margin_mm: float = 3.0
+    raster_step_mm: float = 2.0
+    spacing_mm: float = 2.0
+    offset_mm: float = 0.0
+
+    def checked(self) -> PlanParameters:
+        """Itself, or a ``ControlError`` naming the first value out of range."""
+        ranges: dict[str, tuple[float, float]] = {
+            "n_spokes": (2, 64),
+            "spoke_step_mm": (0.1, 50.0),
+            "margin_mm": (0.0, 50.0),
+            "raster_step_mm": (0.1, 50.0),
+            "spacing_mm": (0.1, 50.0),
+            "offset_mm": (0.0, 20.0),
+        }
+        for name, (lo, hi) in ranges.items():
+            value = getattr(self, name)
+            if not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ControlError(f"{name} must be a number, got {value!r}")
+            if not lo <= value <= hi:
+                raise ControlError(f"{name} must be between {lo:g} and {hi:g}, got {value:g}")
+        if int(self.n_spokes) != self.n_spokes:
+            raise ControlError(f"n_spokes must be a whole number, got {self.n_spokes}")
+        return self
+
+
+def plan_from_drawing(
+    kind: str, drawing: Drawing, params: PlanParameters, workspace: Workspace
+) -> Plan:
+    """The plan of ``kind`` over what was drawn; validated against ``workspace``."""
+    if kind not in PLAN_KINDS:
+        raise ControlError(f"unknown plan kind {kind!r}; one of {', '.join(PLAN_KINDS)}")
+    params = params.checked()
+    try:
+        if kind == "single":
+            if not drawing.vertices:
+                raise ControlError("click the point to probe first")
+            x, y, _ = drawing.vertices[-1]
+            plan = build_plan("raster", center_xy_mm=(x, y), n=1, m=1, step_mm=1.0)
+        elif kind == "polyline":
+            plan = build_plan(
+                "polyline",
+                vertices_xy_mm=drawing.line_xy_mm(),
+                spacing_mm=params.spacing_mm,
+                offset_mm=params.offset_mm,
+            )
+        elif kind == "spokes":
+            plan = build_plan(
+                "spokes",
+                roi_xy_mm=drawing.roi_xy_mm(),
+                n_spokes=int(params.n_spokes),
+                step_mm=params.spoke_step_mm,
+                margin_mm=params.margin_mm,
+            )
+        else:
+            roi = drawing.roi_xy_mm()
+            lo, hi = roi.min(axis=0), roi.max(axis=0)
+            counts = np.floor((hi - lo) / params.raster_step_mm).astype(int) + 1
+            if counts.prod() > 5000:
+                raise ControlError(
+                    f"a {counts[0]} x {counts[1]} raster is {counts.prod()} probes; "
+                    "use a larger step or a smaller ROI"
+                )
+            plan = build_plan(
+                "raster",
+                center_xy_mm=tuple((lo + hi) / 2),
+                n=int(counts[0]),
+                m=int(counts[1]),
+                step_mm=params.raster_step_mm,
+            )
+    except DrawingError as error:
+        raise ControlError(str(error)) from None
+    plan.validate(workspace)
+    return plan
+
+
+def describe_plan(plan: Plan, motion_model: MotionModel) -> str:
+    """One line for the preview: probe count, estimated time and travel."""
+    seconds = plan.estimated_duration_s(motion_model)
+    minutes, rest = divmod(int(round(seconds)), 60)
+    eta = f"{minutes} min {rest:02d} s" if minutes else f"{rest} s"
+    travel = plan.travel_mm()
+    return f"{plan.kind}: **{plan.probe_count} probes**, about {eta}, {travel:.0f} mm of travel"
+
+
+def probe_settings(
+    base: ProbeSettings,
+    *,
+    depth_limit_mm: float,
+    force_threshold_n: float,
+    feed_mm_s: float,
+    force_limit_n: float,
+) -> ProbeSettings:
+    """``base`` with the operator's values, validated against the bench's force limit."""
+    try:
+        settings = replace(
+            base,
+            depth_limit_mm=float(depth_limit_mm),
+            force_threshold_n=float(force_threshold_n),
+            feed_mm_s=float(feed_mm_s),
+        )
+        settings.validate(force_limit_n=force_limit_n)
+    except (TypeError, ValueError) as error:
+        raise ControlError(str(error)) from None
+    return settings
+
+
+class Controller:
+    """Dispatches the operator's requests to the worker, recording jobs in the session."""
+
+    def __init__(
+        self,
+        worker: Worker,
+        session: Session,
+        state: ScanState,
+        *,
+        workspace: Workspace,
+        force_limit_n: float,
+        motion_model: MotionModel | None = None,
+        model_path: str | None = None,
+        has_camera: bool = False,
+    ) -> None:
+        self.worker = worker
+        self.session = session
+        self.state = state
+        self.workspace = workspace
+        self.force_limit_n = force_limit_n
+        self.motion_model = motion_model or MotionModel()
+        self.model_path = model_path
+        self.has_camera = has_camera
+
+    def _submit(self, spec: JobSpec, plan: Plan | None, z_mm: float = 0.0) -> int:
+        job_id = self.session.add_job(spec.kind, spec.to_dict())
+        self.state.job_planned(job_id, spec.kind, plan, z_mm=z_mm)
+        self.worker.submit(Job(id=job_id, spec=spec))
+        return job_id
+
+    def run_scan(
+        self, plan: Plan, probe: ProbeSettings, *, label: str | None = None, z_mm: float = 0.0
+    ) -> int:
+        """Queue ``plan`` as a scan job; returns its id."""
+        plan.validate(self.workspace)
+        probe.validate(force_limit_n=self.force_limit_n)
+        if label is not None:
+            label = label.strip() or None
+            if label is not None and (len(label) > 64 or not label.replace("_", "").isalnum()):
+                raise ControlError("a label is up to 64 letters, digits or underscores")
+        spec = JobSpec(plan=plan.to_dict(), probe=probe, model=self.model_path, label=label)
+        return self._submit(spec, plan, z_mm)
+
+    def home(self) -> int:
+        """Queue a home job (it clears a latched alarm first)."""
+        return self._submit(JobSpec(plan={}, kind="home"), None)
+
+    def calibrate(self) -> int:
+        """Queue the camera calibration (needs the calibration target on the bench)."""
+        if not self.has_camera:
+            raise ControlError("this bench has no camera to calibrate")
+        return self._submit(JobSpec(plan={}, kind="calibrate"), None)
+
+    def _active(self) -> int:
+        current = self.state.current_job()
+        if current is None or current.state not in ACTIVE_STATES:
+            raise ControlError("no job is running")
+        return current.id
+
+    def pause(self) -> int:
+        job_id = self._active()
+        self.worker.pause(job_id)
+        return job_id
+
+    def resume(self) -> int:
+        job_id = self._active()
+        self.worker.resume(job_id)
+        return job_id
+
+    def cancel(self) -> int:
+        """Cancel the running job and every queued one."""
+        job_id = self._active()
+        _, jobs = self.state.snapshot()
+        for view in jobs.values():
+            if view.state in ACTIVE_STATES:
+                self.worker.cancel(view.id)
+        return job_id
+
+    def estop(self) -> None:
+        """Stop the bench now (does not wait behind the queue)."""
+        self.worker.estop()
+
+    def describe(self, plan: Plan) -> str:
+        return describe_plan(plan, self.motion_model)
+
+
+__all__ = [
+    "PLAN_KINDS",
+    "ControlError",
+    "Controller",
+    "PlanError",
+    "PlanParameters",
+    "describe_plan",
+    "plan_from_drawing",
+    "probe_settings",
+]

@@ -1,0 +1,483 @@
+"""One browser's view of a scan, drawn from a ``ScanState`` into that client's own
+scene and GUI: planned targets, probes coloured by the probability of the class the
+viewer picked (with a colour bar), the probability map as a surface on the sample,
+the boundary as a 3D line, the scan's status and progress, and a panel with the
+force-displacement curve, both spectrograms, features and probabilities of the latest
+or a clicked probe.
+
+Everything here is display: a viewer's choices (colour class, selected probe) change
+only what that viewer sees. Views are redrawn by ``ViewRefresher``'s thread, never by
+the worker's, so a slow browser cannot hold up the bench.
+"""
+
+from __future__ import annotations
+
+import html
+import logging
+import threading
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import trimesh
+import trimesh.visual
+import viser
+import viser.uplot as uplot
+
+from app.console.scan_state import JobView, ProbabilityMap, ProbeMark, ScanState
+from hardware.interfaces import AudioClip
+
+log = logging.getLogger(__name__)
+MM = 0.001
+UNCLASSIFIED_RGB = (150, 150, 150)
+PLANNED_RGB = (235, 235, 235)
+MARKER_RADIUS_MM = 0.45
+
+
+def _colormap_lut() -> npt.NDArray[np.uint8]:
+    import matplotlib
+
+    cmap = matplotlib.colormaps["coolwarm"]
+    return (np.asarray(cmap(np.linspace(0.0, 1.0, 256)))[:, :3] * 255).round().astype(np.uint8)
+
+
+LUT = _colormap_lut()
+"""(256, 3) RGB: probability 0 (blue) through 0.5 (grey) to 1 (red)."""
+
+
+def probability_rgb(p: npt.ArrayLike) -> npt.NDArray[np.uint8]:
+    """Colours (N, 3) for probabilities (N,) in [0, 1] (clipped; NaN becomes grey)."""
+    values = np.asarray(p, dtype=np.float64).reshape(-1)
+    index = np.clip(np.nan_to_num(values, nan=0.5) * 255, 0, 255).round().astype(int)
+    out = LUT[index].copy()
+    out[~np.isfinite(values)] = UNCLASSIFIED_RGB
+    return out
+
+
+def colour_bar_html(class_name: str) -> str:
+    """A horizontal colour bar for P(``class_name``) from 0 to 1."""
+    stops = ", ".join(
+        f"rgb({r},{g},{b}) {i / 8 * 100:.0f}%" for i, (r, g, b) in enumerate(LUT[::32])
+    )
+    name = html.escape(class_name)
+    return (
+        f'<div style="font-size:0.8em">P({name})</div>'
+        f'<div style="height:12px;border-radius:3px;background:linear-gradient(to right,{stops})">'
+        "</div>"
+        '<div style="display:flex;justify-content:space-between;font-size:0.75em">'
+        "<span>0</span><span>0.5</span><span>1</span></div>"
+    )
+
+
+def map_mesh(pmap: ProbabilityMap, lift_mm: float = 0.3) -> trimesh.Trimesh | None:
+    """The probability map as a surface mesh (metres, vertex colours) over the probed
+    area, ``lift_mm`` above the probed surface; ``None`` when it has no cells."""
+    grid = pmap.grid
+    h, w = grid.values.shape
+    if h < 2 or w < 2:
+        return None
+    gx, gy = np.meshgrid(grid.x_mm, grid.y_mm)
+    z = pmap.surface_z_mm + lift_mm
+    vertices = np.column_stack([gx.ravel(), gy.ravel(), z.ravel()]) * MM
+    finite = np.isfinite(grid.values)
+    cell = finite[:-1, :-1] & finite[1:, :-1] & finite[:-1, 1:] & finite[1:, 1:]
+    rows, cols = np.nonzero(cell)
+    if rows.size == 0:
+        return None
+    a = rows * w + cols
+    b, c, d = a + 1, a + w, a + w + 1
+    faces = np.concatenate([np.column_stack([a, b, d]), np.column_stack([a, d, c])])
+    colours = np.column_stack(
+        [probability_rgb(grid.values.ravel()), np.full(h * w, 210, dtype=np.uint8)]
+    )
+    mesh = trimesh.Trimesh(vertices=vertices, faces=faces, process=False)
+    mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=colours)
+    mesh.remove_unreferenced_vertices()
+    return mesh
+
+
+def spectrogram_image(clip: AudioClip, height_px: int = 64) -> npt.NDArray[np.uint8]:
+    """Both channels' spectrograms stacked (left on top), as an RGB image: 0 to 8 kHz
+    from the bottom, log power, each channel scaled to its own range."""
+    from scipy.signal import spectrogram
+
+    rows = []
+    for k in range(clip.samples.shape[1]):
+        f, _t, sxx = spectrogram(
+            clip.samples[:, k].astype(np.float64), fs=clip.rate_hz, nperseg=512, noverlap=384
+        )
+        band = sxx[f <= 8000.0]
+        db = 10.0 * np.log10(band + 1e-12)
+        lo, hi = np.percentile(db, 5), db.max()
+        scaled = np.clip((db - lo) / max(hi - lo, 1e-6), 0.0, 1.0)[::-1]
+        index = (scaled * 255).astype(int)
+        picture = _viridis()[index]
+        rows.append(_resize_rows(picture, height_px))
+        rows.append(np.full((2, picture.shape[1], 3), 255, dtype=np.uint8))
+    return np.concatenate(rows[:-1], axis=0)
+
+
+def _viridis() -> npt.NDArray[np.uint8]:
+    import matplotlib
+
+    cmap = matplotlib.colormaps["viridis"]
+    return (np.asarray(cmap(np.linspace(0.0, 1.0, 256)))[:, :3] * 255).round().astype(np.uint8)
+
+
+def _resize_rows(image: npt.NDArray[np.uint8], height: int) -> npt.NDArray[np.uint8]:
+    rows = np.linspace(0, image.shape[0] - 1, height).round().astype(int)
+    width = min(image.shape[1], 320)
+    cols = np.linspace(0, image.shape[1] - 1, width).round().astype(int)
+    return image[rows][:, cols]
+
+
+def _icosphere() -> tuple[npt.NDArray[np.float32], npt.NDArray[np.uint32]]:
+    sphere = trimesh.creation.icosphere(subdivisions=1, radius=MARKER_RADIUS_MM * MM)
+    return np.asarray(sphere.vertices, np.float32), np.asarray(sphere.faces, np.uint32)
+
+
+ClipLoader = Callable[[ProbeMark], AudioClip | None]
+
+
+class ClientView:
+    """What one browser sees of the scan; ``refresh()`` redraws what changed."""
+
+    def __init__(
+        self,
+        client: viser.ClientHandle,
+        state: ScanState,
+        *,
+        load_clip: ClipLoader | None = None,
+        order: float = 10.0,
+    ) -> None:
+        self.client = client
+        self.state = state
+        self.load_clip = load_clip
+        self._lock = threading.Lock()
+        self._dirty = {"jobs", "probes", "progress"}
+        self._class: str | None = state.classes[0] if state.classes else None
+        self._selected: tuple[int, int] | None = None
+        self._shown_probes = -1
+        self._shown_map: tuple[Any, ...] | None = None
+        self._shown_panel: tuple[Any, ...] | None = None
+        self._marker = _icosphere()
+        self._probe_keys: list[tuple[int, int]] = []
+        self._handles: list[Any] = []
+        gui = client.gui
+        self._status_folder = gui.add_folder("Scan", order=order)
+        with self._status_folder:
+            self._status = gui.add_markdown("no job yet")
+            self._progress = gui.add_progress_bar(0.0, animated=False)
+            self._queue = gui.add_markdown("")
+            self._class_dropdown = gui.add_dropdown(
+                "Colour by", options=list(state.classes) or ["(no classifier)"]
+            )
+            self._colour_bar = gui.add_html(colour_bar_html(self._class or "class"))
+            self._show_map = gui.add_checkbox("Probability map", initial_value=True)
+        self._probe_folder = gui.add_folder("Probe", order=order + 1)
+        with self._probe_folder:
+            self._probe_title = gui.add_markdown("no probe yet: the latest one shows here")
+            self._curve = gui.add_uplot(
+                data=(np.zeros(1), np.zeros(1)),
+                series=(
+                    uplot.Series(label="indentation (mm)"),
+                    uplot.Series(label="force (N)", stroke="#c0392b", width=2),
+                ),
+                scales={"x": uplot.Scale(time=False, auto=True)},
+                title="force vs indentation",
+                aspect=1.6,
+            )
+            self._spectrogram = gui.add_image(
+                np.zeros((8, 8, 3), np.uint8), label="spectrograms (left, right; 0-8 kHz)"
+            )
+            self._details = gui.add_markdown("")
+        self._class_dropdown.on_update(self._class_changed)
+        self._show_map.on_update(lambda _event: self._mark_dirty("probes"))
+
+    # -- viewer choices ------------------------------------------------------------------
+
+    def _class_changed(self, _event: Any) -> None:
+        value = str(self._class_dropdown.value)
+        if value not in self.state.classes:  # a forged value: ignore it, show the truth
+            return
+        with self._lock:
+            self._class = value
+        self._colour_bar.content = colour_bar_html(value)
+        self._mark_dirty("probes")
+
+    def select(self, key: tuple[int, int] | None) -> None:
+        """Show probe ``key`` (job id, index) in the panel; ``None``: the latest."""
+        with self._lock:
+            self._selected = key
+        self._mark_dirty("panel")
+
+    def _mark_dirty(self, what: str) -> None:
+        with self._lock:
+            self._dirty.add(what)
+
+    def changed(self, what: str) -> None:
+        """The state changed (called from any thread; cheap)."""
+        self._mark_dirty(what)
+
+    # -- drawing -------------------------------------------------------------------------
+
+    def refresh(self) -> None:
+        """Redraw whatever changed since the last refresh (on the refresher's thread)."""
+        with self._lock:
+            dirty, self._dirty = self._dirty, set()
+            class_name = self._class
+        if not dirty:
+            return
+        if self.state.classes and self._class_dropdown.options != self.state.classes:
+            self._class_dropdown.options = self.state.classes
+            if class_name is None:
+                class_name = self.state.classes[0]
+                with self._lock:
+                    self._class = class_name
+                self._colour_bar.content = colour_bar_html(class_name)
+        probes, jobs = self.state.snapshot()
+        if dirty & {"jobs", "progress"}:
+            self._draw_status(jobs)
+        if dirty & {"jobs", "probes"}:
+            self._draw_plan(jobs)
+        if dirty & {"probes"}:
+            self._draw_probes(probes, jobs, class_name)
+            self._draw_map(class_name)
+        if dirty & {"probes", "panel"}:
+            self._draw_panel(probes)
+
+    def _draw_status(self, jobs: dict[int, JobView]) -> None:
+        current = self.state.current_job()
+        if current is None:
+            return
+        total = current.total or 0
+        eta = f", about {current.eta_s:.0f} s left" if current.eta_s else ""
+        noun = {"scan": "scan", "home": "homing", "calibrate": "calibration"}[current.kind]
+        line = f"**job {current.id}** ({noun}): {current.state}"
+        if current.kind != "home" and total:
+            line += f" · {current.done}/{total} done{eta}"
+        if current.message:
+            line += f"\n\n{html.escape(current.message)}"
+        self._status.content = line
+        self._progress.value = 100.0 * current.done / total if total else 0.0
+        self._progress.animated = current.state == "running"
+        waiting = [v for v in jobs.values() if v.state == "queued"]
+        self._queue.content = (
+            "queued: " + ", ".join(f"job {v.id} ({v.kind})" for v in waiting) if waiting else ""
+        )
+
+    def _draw_plan(self, jobs: dict[int, JobView]) -> None:
+        scene = self.client.scene
+        current = self.state.current_job()
+        if current is None or current.plan is None or current.kind != "scan":
+            return
+        targets = np.asarray(current.plan.targets, dtype=np.float64)
+        z = self.state.plan_height(current.id)
+        points = np.column_stack([targets, np.full(len(targets), z)]) * MM
+        scene.add_point_cloud(
+            "/stage/plan",
+            points=points.astype(np.float32),
+            colors=PLANNED_RGB,
+            point_size=0.6 * MM,
+            point_shape="circle",
+            precision="float32",
+        )
+
+    def _draw_probes(
+        self, probes: list[ProbeMark], jobs: dict[int, JobView], class_name: str | None
+    ) -> None:
+        scene = self.client.scene
+        if not probes:
+            return
+        positions = (np.array([(m.x_mm, m.y_mm, m.z_mm) for m in probes]) * MM).astype(np.float32)
+        values = np.array(
+            [
+                (m.probabilities or {}).get(class_name, np.nan) if class_name else np.nan
+                for m in probes
+            ]
+        )
+        colours = probability_rgb(values)
+        keys = [m.key for m in probes]
+        with self.client.atomic():
+            if len(keys) != len(self._probe_keys):
+                handle = scene.add_batched_meshes_simple(
+                    "/stage/probes",
+                    vertices=self._marker[0],
+                    faces=self._marker[1],
+                    batched_wxyzs=np.tile([1.0, 0.0, 0.0, 0.0], (len(keys), 1)),
+                    batched_positions=positions,
+                    batched_colors=colours,
+                    lod="off",
+                )
+                self._probes_handle = handle
+
+                @handle.on_click
+                def _(event: Any) -> None:
+                    index = event.instance_index
+                    if index is not None and 0 <= index < len(self._probe_keys):
+                        self.select(self._probe_keys[index])
+
+                self._probe_keys = keys
+            else:
+                self._probes_handle.batched_positions = positions
+                self._probes_handle.batched_colors = colours
+                self._probe_keys = keys
+
+    def _draw_map(self, class_name: str | None) -> None:
+        scene = self.client.scene
+        pmap = self.state.probability_map(class_name) if class_name else None
+        shown = (id(pmap), bool(self._show_map.value))
+        if shown == self._shown_map:
+            return
+        self._shown_map = shown
+        if pmap is None or not self._show_map.value:
+            scene.add_line_segments("/stage/boundary", points=np.zeros((0, 2, 3)), colors=(0, 0, 0))
+            scene.add_frame("/stage/map", show_axes=False)
+            return
+        mesh = map_mesh(pmap)
+        if mesh is not None:
+            scene.add_mesh_trimesh("/stage/map", mesh)
+        segments = [
+            np.stack([line[:-1], line[1:]], axis=1) for line in pmap.boundary_mm if len(line) > 1
+        ]
+        if segments:
+            points = np.concatenate(segments) * MM + np.array([0.0, 0.0, 0.6 * MM])
+            scene.add_line_segments(
+                "/stage/boundary",
+                points=points.astype(np.float32),
+                colors=(20, 20, 20),
+                thickness=3.0,
+                thickness_units="screen",
+            )
+        else:
+            scene.add_line_segments("/stage/boundary", points=np.zeros((0, 2, 3)), colors=(0, 0, 0))
+
+    def _draw_panel(self, probes: list[ProbeMark]) -> None:
+        with self._lock:
+            selected = self._selected
+        mark = None
+        if selected is not None:
+            mark = next((m for m in probes if m.key == selected), None)
+        if mark is None and probes:
+            mark = probes[-1]
+        if mark is None:
+            return
+        shown = (mark.key, mark.predicted, tuple(sorted((mark.probabilities or {}).items())))
+        if shown == self._shown_panel:
+            return
+        self._shown_panel = shown
+        which = "clicked" if selected is not None and mark.key == selected else "latest"
+        self._probe_title.content = (
+            f"**{which} probe**: job {mark.job_id}, target {mark.index} at "
+            f"({mark.x_mm:.2f}, {mark.y_mm:.2f}) mm, stopped by {mark.stop_reason}"
+        )
+        trace = mark.trace
+        if trace.contact_index is not None:
+            start, stop = trace.contact_index, max(trace.stop_index, trace.contact_index + 1)
+            z0 = float(trace.tool_z_mm[start])
+            depth = (z0 - trace.tool_z_mm[start : stop + 1]).astype(np.float64)
+            force = trace.force_n[start : stop + 1].astype(np.float64)
+            self._curve.data = (depth, force)
+        else:
+            self._curve.data = (np.zeros(1), np.zeros(1))
+        clip = self._clip_of(mark)
+        if clip is not None and clip.samples.shape[0] >= 1024:
+            self._spectrogram.image = spectrogram_image(clip)
+        else:
+            self._spectrogram.image = np.full((8, 8, 3), 255, np.uint8)
+        self._details.content = _details_markdown(mark)
+
+    def _clip_of(self, mark: ProbeMark) -> AudioClip | None:
+        latest = self.state.latest_clip
+        if latest is not None and latest[0] == mark.key:
+            return latest[1]
+        if self.load_clip is None:
+            return None
+        try:
+            return self.load_clip(mark)
+        except Exception as error:  # a missing blob is shown, not raised
+            log.warning("could not load the audio of probe %s: %s", mark.key, error)
+            return None
+
+    def close(self) -> None:
+        """Remove this view's GUI (the client's scene goes with the client)."""
+        for handle in (self._status_folder, self._probe_folder):
+            try:
+                handle.remove()
+            except Exception:
+                pass
+
+
+def _details_markdown(mark: ProbeMark) -> str:
+    lines = []
+    if mark.probabilities:
+        ranked = sorted(mark.probabilities.items(), key=lambda kv: -kv[1])
+        lines.append("| class | probability |\n|---|---|")
+        lines += [
+            f"| {'**' + c + '**' if c == mark.predicted else c} | {p:.3f} |" for c, p in ranked
+        ]
+        lines.append("")
+    elif mark.features:
+        lines.append("not classified (no model loaded)\n")
+    else:
+        lines.append("no features: the probe made no usable contact\n")
+    force = {k: v for k, v in mark.features.items() if not k.startswith("mfcc")}
+    if force:
+        lines.append("| feature | value |\n|---|---|")
+        lines += [f"| {k} | {v:.4g} |" for k, v in sorted(force.items())]
+        mfcc = len(mark.features) - len(force)
+        if mfcc:
+            lines.append(f"\nplus {mfcc} MFCC means (both microphones)")
+    return "\n".join(lines)
+
+
+class ViewRefresher:
+    """Redraws every client's view a few times a second on its own thread."""
+
+    def __init__(self, state: ScanState, period_s: float = 0.2) -> None:
+        self.state = state
+        self.period_s = period_s
+        self._views: dict[int, ClientView] = {}
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._unsubscribe = state.subscribe(self._changed)
+        self._thread = threading.Thread(target=self._run, name="console-views", daemon=True)
+        self._thread.start()
+
+    def add(self, client_id: int, view: ClientView) -> None:
+        with self._lock:
+            self._views[client_id] = view
+
+    def remove(self, client_id: int) -> ClientView | None:
+        with self._lock:
+            return self._views.pop(client_id, None)
+
+    def view(self, client_id: int) -> ClientView | None:
+        with self._lock:
+            return self._views.get(client_id)
+
+    def _changed(self, what: str) -> None:
+        with self._lock:
+            views = list(self._views.values())
+        for view in views:
+            view.changed(what)
+
+    def refresh_now(self) -> None:
+        """Redraw every view now (the thread does this every ``period_s``)."""
+        with self._lock:
+            views = list(self._views.items())
+        for client_id, view in views:
+            try:
+                view.refresh()
+            except Exception:
+                log.exception("redrawing the view of client %d failed", client_id)
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.period_s):
+            self.refresh_now()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._unsubscribe()
+        self._thread.join(timeout=2.0)

@@ -1,0 +1,483 @@
+"""The console streaming the live cloud to 1 and to 10 browser-like observers.
+
+Set-up: ``start_console(load_scene("concentric"), port=0)`` with ``show_live`` (frustum,
+tool mesh, live cloud). Frames of the simulated D435i on ``concentric``, with the tool
+moving through the picture, are rendered and turned into ``CloudFrame`` and
+``ToolMoved`` events by ``LiveFeed.step`` beforehand (1.5 mm voxels, the feed's
+default; the crop is the stage's travel box). Rendering and the cloud's own making are
+therefore not in the server's figures. The events are then published on the console's
+bus at 15 Hz. The observers are raw websocket clients (``tests/viser_wire.py``, headers
+decoded, arrays skipped) in a separate process, so the server process's CPU time is
+its own.
+
+Figures for each client count (``clients_1``, ``clients_10``):
+
+* ``server_cpu_ms_per_frame``: the server process's CPU time (``time.process_time``,
+  every thread) over the streaming window, divided by the frames published, in ms.
+  It covers the bus callback, viser's casts and copies, per-client serialisation and
+  the sends. ``server_idle_cpu_ms_per_s`` is the same process with the clients
+  connected and nothing published, in ms per second.
+* ``bytes_per_frame_per_client``: websocket bytes one client receives per frame
+  (the cloud, its colours, the status text and the tool's pose), mean over clients.
+* ``frame_to_wire_ms_median`` / ``_p90``: from just before ``bus.publish`` of a frame to
+  the moment a client has the whole websocket message holding that frame's points,
+  in ms, pooled over clients. The frame is recognised by its number in the Live
+  status markdown. A loopback client's receive time is an upper bound on when the
+  message left the server. ``frame_to_encoded_ms_*`` is the lower bound: viser's own
+  stamp (``timestampSec``), taken when it has encoded the window and before the send.
+  Both clocks are ``CLOCK_MONOTONIC`` (``time.perf_counter`` on Linux), so the
+  processes can be compared.
+* ``min_client_hz``: the slowest client's rate of frames received, in Hz. A frame counts
+  when its points reached the client (viser drops stale frames for a client that lags).
+  ``median_client_hz`` is the median client.
+
+``breakdown`` says where the server's time goes, measured in this process without a
+network. For the same frames decimated at 1, 1.5, 2 and 3 mm it gives the points, the
+bytes of one client's messages, ``publish_ms`` (the bus callback: the mm→m scale,
+viser's float16 cast, compare and copies, and queueing) and ``encode_ms_per_client``
+(viser's per-client window encoding: placeholders, msgpack, zstd, the join).
+
+Anchor: the goal figures. The goal is 15 Hz to every client, and a frame on the
+wire within one frame period (66 ms). ``meets_goal`` holds for a client count when
+``min_client_hz >= 0.95 * 15`` and ``frame_to_wire_ms_p90 <= 66``. Prints one JSON
+line.
+
+    .venv/bin/python tests/benchmarks/bench_console.py [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import json
+import os
+import platform
+import re
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import viser
+
+TESTS = Path(__file__).resolve().parents[1]
+if str(TESTS) not in sys.path:
+    sys.path.insert(0, str(TESTS))
+
+from viser_wire import ViserWireClient, WireFrame, WireMessage  # noqa: E402
+
+GOAL_HZ = 15.0
+GOAL_DELAY_MS = 66.0
+CLOUD = "/stage/cloud"
+STATUS = re.compile(r"^frame (\d+):")
+"""The Live markdown's text for a frame (``show_live``): ``frame N: ...``."""
+
+Record = tuple[float, int, float, int, int, int]
+"""One websocket frame at an observer: (receive perf_counter s, bytes, server stamp s,
+cloud points bytes, cloud colours bytes, status frame number or -1)."""
+
+
+# -- the observers (a separate process) -------------------------------------------------
+
+
+def observe(port: int, n_clients: int) -> None:
+    """Connect ``n_clients`` observers to ``port``; print ``ready`` once all have the
+    replayed scene, record every frame until a line arrives on stdin, then print one
+    JSON object: each client's records (``Record``) and this process's CPU time (s)."""
+    records: list[list[Record]] = [[] for _ in range(n_clients)]
+
+    def recorder(index: int):
+        def on_frame(frame: WireFrame, messages: list[WireMessage]) -> None:
+            points = colors = 0
+            status = -1
+            for message in messages:
+                data = message.data
+                if message.type == "SceneNodeUpdateMessage" and data.get("name") == CLOUD:
+                    updates = data.get("updates", {})
+                    if "points" in updates:
+                        points += message.buffer_nbytes(updates["points"])
+                    if "colors" in updates:
+                        colors += message.buffer_nbytes(updates["colors"])
+                elif message.type == "GuiUpdateMessage":  # markdown text is "_markdown"
+                    for value in data.get("updates", {}).values():
+                        match = STATUS.match(value) if isinstance(value, str) else None
+                        if match:
+                            status = int(match.group(1))
+            records[index].append(
+                (
+                    frame.received_perf_s,
+                    frame.nbytes,
+                    frame.server_perf_s or 0.0,
+                    points,
+                    colors,
+                    status,
+                )
+            )
+
+        return on_frame
+
+    clients = [
+        ViserWireClient(port, decode="headers", keep_messages=False, on_frame=recorder(i))
+        for i in range(n_clients)
+    ]
+    for client in clients:
+        client.wait_replay_done(timeout_s=30.0)
+    print("ready", flush=True)
+    cpu_start = time.process_time()
+    sys.stdin.readline()
+    cpu_s = time.process_time() - cpu_start
+    for client in clients:
+        client.close()
+    errors = [repr(c.error) for c in clients if c.error is not None]
+    print(json.dumps({"records": records, "cpu_s": cpu_s, "errors": errors}))
+
+
+# -- the server side ----------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class Frames:
+    """Pre-made live events: one (cloud, tool) pair per distinct camera frame."""
+
+    clouds: list[Any]
+    tools: list[Any]
+    render_ms: float
+    """Median time ``LiveFeed.step`` spent making a cloud (deprojection, crop and
+    decimation), ms."""
+
+
+class _Replay:
+    """A camera that hands out pre-rendered frames in turn (``Camera``), and the tool
+    position each was rendered with."""
+
+    def __init__(self, frames: Sequence[Any], tips: Sequence[tuple[float, float, float]]):
+        self.frames, self.tips, self.index = list(frames), list(tips), -1
+        self.intrinsics = frames[0].intrinsics
+
+    def read_latest(self, max_age_s: float = 0.5) -> Any:
+        self.index = (self.index + 1) % len(self.frames)
+        return self.frames[self.index]
+
+    def tool(self) -> Any:
+        from hardware.interfaces import StagePosition
+
+        return StagePosition(*self.tips[self.index])
+
+
+def make_frames(camera: Any, box: Any, n: int, voxel_mm: float) -> Frames:
+    """``n`` frames of ``camera`` with the tool moving, as ``LiveFeed`` events."""
+    from app.bus import CloudFrame, EventBus, ToolMoved
+    from app.live import LiveFeed
+
+    tips = [(60.0 + 80.0 * i / n, 80.0 + 40.0 * i / n, 40.0) for i in range(n)]
+    rendered = [camera.render(i, tips[i]) for i in range(n)]
+    replay = _Replay(rendered, tips)
+    bus = EventBus()
+    clouds: list[Any] = []
+    tools: list[Any] = []
+    bus.subscribe(clouds.append, kinds=(CloudFrame,))
+    bus.subscribe(tools.append, kinds=(ToolMoved,))
+    feed = LiveFeed(
+        replay, camera.stage_from_camera, bus, tool=replay.tool, crop_box_mm=box, voxel_mm=voxel_mm
+    )
+    for _ in range(n):
+        feed.step()
+    return Frames(clouds, tools, float(np.median([c.render_ms for c in clouds])))
+
+
+def start(scene: Any, camera: Any) -> tuple[Any, Any]:
+    """A console with the live view on a fresh bus: (console, bus)."""
+    from app.bus import EventBus
+    from app.console.server import show_live, start_console
+    from hardware.sim.camera import ToolShape
+
+    console = start_console(scene, port=0)
+    bus = EventBus()
+    show_live(
+        console, bus, camera.stage_from_camera, camera.intrinsics, tool_mesh=ToolShape().mesh()
+    )
+    return console, bus
+
+
+def publish(bus: Any, frames: Frames, number: int) -> None:
+    """Publish the events of frame ``number`` (cycling through the distinct frames)."""
+    k = number % len(frames.clouds)
+    time_s = number / GOAL_HZ
+    bus.publish(dataclasses.replace(frames.clouds[k], frame_number=number, time_s=time_s))
+    bus.publish(dataclasses.replace(frames.tools[k], time_s=time_s))
+
+
+def run_phase(
+    scene: Any, camera: Any, frames: Frames, n_clients: int, n_frames: int, warmup: int
+) -> dict[str, Any]:
+    """Stream ``n_frames`` (after ``warmup`` unmeasured ones) to ``n_clients`` observers."""
+    console, bus = start(scene, camera)
+    try:
+        publish(bus, frames, 0)  # the cloud exists before anyone connects
+        observer = subprocess.Popen(
+            [sys.executable, __file__, "--observe", str(console.server.get_port()), str(n_clients)],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        assert observer.stdin is not None and observer.stdout is not None
+        try:
+            if observer.stdout.readline().strip() != "ready":
+                raise RuntimeError("the observers did not connect")
+            deadline = time.monotonic() + 10.0
+            while len(console.server.get_clients()) < n_clients:
+                if time.monotonic() > deadline:
+                    raise RuntimeError("the server did not register every observer")
+                time.sleep(0.01)
+
+            idle_s = 0.5
+            cpu = time.process_time()
+            time.sleep(idle_s)
+            idle_cpu_ms_per_s = (time.process_time() - cpu) * 1e3 / idle_s
+
+            period = 1.0 / GOAL_HZ
+            published: dict[int, float] = {}
+            numbers = range(1, 1 + warmup + n_frames)
+            t0 = time.perf_counter() + period
+            cpu_start = wall_start = 0.0
+            for i, number in enumerate(numbers):
+                _sleep_until(t0 + i * period)
+                if number == 1 + warmup:  # the measured window starts
+                    cpu_start, wall_start = time.process_time(), time.perf_counter()
+                published[number] = time.perf_counter()
+                publish(bus, frames, number)
+            _sleep_until(t0 + len(numbers) * period)
+            cpu_end, wall_end = time.process_time(), time.perf_counter()
+            time.sleep(0.5)  # let the last frames drain
+            out, _ = observer.communicate("stop\n", timeout=60)
+        finally:
+            if observer.poll() is None:
+                observer.kill()
+                observer.wait()
+    finally:
+        console.stop()
+
+    report = json.loads(out.strip().splitlines()[-1])
+    if report["errors"]:
+        raise RuntimeError(f"observers failed: {report['errors']}")
+    measured = set(range(1 + warmup, 1 + warmup + n_frames))
+    duration_s = n_frames / GOAL_HZ
+    wire_ms: list[float] = []
+    encoded_ms: list[float] = []
+    rates: list[float] = []
+    bytes_per_frame: list[float] = []
+    split = delivered_total = 0
+    for records in report["records"]:
+        stats = _client_stats(records, published, measured)
+        wire_ms += stats["wire_ms"]
+        encoded_ms += stats["encoded_ms"]
+        rates.append(len(stats["wire_ms"]) / duration_s)
+        bytes_per_frame.append(stats["bytes_per_frame"])
+        split += stats["split"]
+        delivered_total += len(stats["wire_ms"])
+    points = [len(c.points_mm) for c in frames.clouds]
+    cpu_ms = (cpu_end - cpu_start) * 1e3
+    return {
+        "clients": n_clients,
+        "frames_published": n_frames,
+        "points_per_frame_median": int(np.median(points)),
+        "server_cpu_ms_per_frame": round(cpu_ms / n_frames, 2),
+        "server_cpu_share_of_one_core": round(cpu_ms / 1e3 / (wall_end - wall_start), 3),
+        "server_idle_cpu_ms_per_s": round(idle_cpu_ms_per_s, 1),
+        "bytes_per_frame_per_client": int(np.mean(bytes_per_frame)),
+        "frame_to_wire_ms_median": _pct(wire_ms, 50),
+        "frame_to_wire_ms_p90": _pct(wire_ms, 90),
+        "frame_to_wire_ms_max": _pct(wire_ms, 100),
+        "frame_to_encoded_ms_median": _pct(encoded_ms, 50),
+        "frame_to_encoded_ms_p90": _pct(encoded_ms, 90),
+        "min_client_hz": round(min(rates), 2),
+        "median_client_hz": round(float(np.median(rates)), 2),
+        "points_and_colours_in_separate_messages_share": round(split / max(1, delivered_total), 3),
+        "observer_process_cpu_ms_per_frame": round(report["cpu_s"] * 1e3 / n_frames, 2),
+    }
+
+
+def _client_stats(
+    records: list[Record], published: dict[int, float], measured: set[int]
+) -> dict[str, Any]:
+    """One client's deliveries. A frame's points are the latest points received at or
+    before its status text and after the previous frame's (viser sends a frame's
+    messages in the order they were queued: points, colours, status)."""
+    wire_ms: list[float] = []
+    encoded_ms: list[float] = []
+    segment_bytes: list[int] = []
+    pending: tuple[float, float, bool] | None = None  # (received, stamp, colours with it)
+    running_bytes = 0
+    split = 0
+    for received, nbytes, stamp, points, colors, status in records:
+        running_bytes += nbytes
+        if points:
+            pending = (received, stamp, colors > 0)
+        if status < 0:
+            continue
+        if status in measured:
+            segment_bytes.append(running_bytes)
+            if pending is not None:
+                wire_ms.append((pending[0] - published[status]) * 1e3)
+                encoded_ms.append((pending[1] - published[status]) * 1e3)
+                split += not pending[2]
+        running_bytes = 0
+        pending = None
+    return {
+        "wire_ms": wire_ms,
+        "encoded_ms": encoded_ms,
+        "bytes_per_frame": float(np.mean(segment_bytes)) if segment_bytes else 0.0,
+        "split": split,
+    }
+
+
+def breakdown(scene: Any, camera: Any, box: Any, n: int) -> list[dict[str, Any]]:
+    """Per voxel size: points, bytes of one client's messages per frame, the bus
+    callback's time and viser's per-client encoding time (median ms), with no client."""
+    import msgspec.msgpack
+    import zstandard
+    from viser import _messages
+    from viser.infra._infra import _append_aligned_buffers
+
+    rows = []
+    for voxel_mm in (1.0, 1.5, 2.0, 3.0):
+        frames = make_frames(camera, box, n, voxel_mm)
+        console, bus = start(scene, camera)
+        try:
+            publish(bus, frames, 0)
+            cloud = console.nodes[CLOUD]
+            status_uuid = console.nodes["gui/live"]._impl.uuid  # type: ignore[attr-defined]
+            publish_ms, encode_ms, sizes = [], [], []
+            zstd = zstandard.ZstdCompressor(level=1)
+            for number in range(1, 1 + n):
+                start_s = time.perf_counter()
+                publish(bus, frames, number)
+                publish_ms.append((time.perf_counter() - start_s) * 1e3)
+                # the window a client gets for this frame, as viser's producer encodes it
+                window = [
+                    _messages.SceneNodeUpdateMessage(CLOUD, {"points": cloud.points.copy()}),
+                    _messages.SceneNodeUpdateMessage(CLOUD, {"colors": cloud.colors.copy()}),
+                    _messages.GuiUpdateMessage(
+                        status_uuid, {"_markdown": f"frame {number}: 26,000 points"}
+                    ),
+                    _messages.SetPositionMessage("/stage/tool", (0.1, 0.1, 0.04)),
+                ]
+                start_s = time.perf_counter()
+                buffers: list[memoryview] = []
+                inner = msgspec.msgpack.encode(
+                    {
+                        "messages": tuple(m.as_serializable_dict(buffers) for m in window),
+                        "timestampSec": time.perf_counter(),
+                        "binaryBufferLengths": tuple(b.nbytes for b in buffers),
+                    }
+                )
+                compressed = zstd.compress(inner)
+                parts: list[bytes | memoryview] = [
+                    len(inner).to_bytes(8, "little"),
+                    len(compressed).to_bytes(8, "little"),
+                    compressed,
+                ]
+                _append_aligned_buffers(parts, buffers, 16 + len(compressed))
+                payload = b"".join(parts)
+                encode_ms.append((time.perf_counter() - start_s) * 1e3)
+                sizes.append(len(payload))
+        finally:
+            console.stop()
+        rows.append(
+            {
+                "voxel_mm": voxel_mm,
+                "points_median": int(np.median([len(c.points_mm) for c in frames.clouds])),
+                "bytes_per_frame": int(np.median(sizes)),
+                "publish_ms": round(float(np.median(publish_ms)), 3),
+                "encode_ms_per_client": round(float(np.median(encode_ms)), 3),
+                "cloud_making_ms": round(frames.render_ms, 2),
+            }
+        )
+    return rows
+
+
+def _window_s() -> float:
+    """viser's batching window: after sending, a client's producer waits this long
+    (s) for more messages unless ``server.flush()`` is called."""
+    from viser.infra._async_message_buffer import AsyncMessageBuffer
+
+    return float(AsyncMessageBuffer.__dataclass_fields__["window_duration_sec"].default)
+
+
+def _sleep_until(when_perf_s: float) -> None:
+    left = when_perf_s - time.perf_counter()
+    if left > 0:
+        time.sleep(left)
+
+
+def _pct(values: Sequence[float], q: float) -> float | None:
+    return round(float(np.percentile(values, q)), 2) if values else None
+
+
+def run(quick: bool) -> dict[str, Any]:
+    """The whole benchmark in this process (the observers in child processes)."""
+    from hardware.sim.camera import SimCamera
+    from hardware.sim.scene import load_scene
+
+    distinct, n_frames, warmup, n_breakdown = (15, 45, 8, 5) if quick else (45, 150, 15, 15)
+    scene = load_scene("concentric")
+    camera = SimCamera(scene, seed=1)
+    travel = scene.stage.travel_mm
+    box = ((0.0, 0.0, -5.0), (travel[0], travel[1], travel[2]))
+    frames = make_frames(camera, box, distinct, voxel_mm=1.5)
+    phases = {
+        f"clients_{n}": run_phase(scene, camera, frames, n, n_frames, warmup) for n in (1, 10)
+    }
+    meets = {
+        name: bool(
+            phase["min_client_hz"] >= 0.95 * GOAL_HZ
+            and phase["frame_to_wire_ms_p90"] is not None
+            and phase["frame_to_wire_ms_p90"] <= GOAL_DELAY_MS
+        )
+        for name, phase in phases.items()
+    }
+    return {
+        "benchmark": "bench_console",
+        "scene": "concentric",
+        "voxel_mm": 1.5,
+        "cloud_making_ms_median": round(frames.render_ms, 2),
+        **phases,
+        "viser_window_ms": round(_window_s() * 1e3, 2),
+        "goal_hz": int(GOAL_HZ),
+        "goal_delay_ms": int(GOAL_DELAY_MS),
+        "meets_goal": meets,
+        "breakdown": breakdown(scene, camera, box, n_breakdown),
+        "quick": quick,
+        "machine": {
+            "platform": platform.platform(),
+            "processor": platform.processor() or platform.machine(),
+            "cpu_count": os.cpu_count(),
+            "python": platform.python_version(),
+            "viser": viser.__version__,
+        },
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="fewer frames (3 s per phase)")
+    parser.add_argument(
+        "--observe", nargs=2, type=int, metavar=("PORT", "CLIENTS"), help=argparse.SUPPRESS
+    )
+    args = parser.parse_args()
+    if args.observe:
+        observe(*args.observe)
+        return
+    # viser prints its banner and "Server stopped" on stdout even with verbose=False:
+    # keep stdout for the one JSON line.
+    with contextlib.redirect_stdout(sys.stderr):
+        figures = run(args.quick)
+    print(json.dumps(figures))
+
+
+if __name__ == "__main__":
+    main()
