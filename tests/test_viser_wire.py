@@ -56,7 +56,7 @@ def test_headers_mode_leaves_the_arrays_undecoded(server: viser.ViserServer) -> 
 
 
 def test_a_forged_click_on_a_shared_button_fires_it(server: viser.ViserServer) -> None:
-    clicks: list[int] = []
+    clicks: list[int | None] = []
     fired = threading.Event()
     button = server.gui.add_button("Start", disabled=True)  # disabled only in the browser
 

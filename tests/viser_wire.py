@@ -25,8 +25,8 @@ What it does, checked against the installed viser (``viser/infra/_infra.py``,
   ``viser._messages``). numpy arrays inside it are placeholders
   ``{"__binary_index": i, "dtype": "<f2"}`` that point into the buffers. The arrays are
   flat: a (N, 3) point array arrives as 3N values. ``timestampSec`` is the server's
-  ``time.perf_counter()`` when it encoded the window. On Linux that clock is
-  ``CLOCK_MONOTONIC``, the same clock in every process on the host.
+  ``time.perf_counter()`` while it encoded the window (before msgpack and zstd). On
+  Linux that clock is ``CLOCK_MONOTONIC``, the same clock in every process on the host.
 * **Client to server:** plain msgpack of the message dict (``Message.as_serializable_dict()``
   with arrays inlined as bytes). That is what the browser's ``msgpack.encode`` sends and
   what ``Message.deserialize`` reads.
@@ -96,7 +96,7 @@ class WireFrame:
     received_perf_s: float
     """``time.perf_counter()`` when the client had the whole frame, s."""
     server_perf_s: float | None
-    """The server's ``time.perf_counter()`` when it encoded the frame (``timestampSec``),
+    """The server's ``time.perf_counter()`` while it encoded the frame (``timestampSec``),
     s; ``None`` with ``decode="none"``."""
     message_types: tuple[str, ...]
     """Wire type names of the messages in the frame, in order (empty with ``"none"``)."""

@@ -92,10 +92,12 @@ def open_console(
     port: int = 8080,
     token: str | None = None,
     live: bool = True,
+    live_fps: float = 15.0,
     travel_mm: tuple[float, float, float] | None = None,
 ) -> ConsoleApp:
     """Start the console for ``bench``; ``scene`` draws the simulated samples (``None``
-    for a real bench, whose stage travel ``travel_mm`` is drawn instead)."""
+    for a real bench, whose stage travel ``travel_mm`` is drawn instead). ``live_fps``
+    is the rate of the live cloud (the camera's rate by default)."""
     console = start_console(scene, host=host, port=port, travel_mm=travel_mm)
     bus = EventBus()
     session = Session.create(session_dir, meta or {"bench": bench.kind, "scene": bench.scene})
@@ -201,6 +203,7 @@ def open_console(
                 bus,
                 tool=bench.motion.position,
                 crop_box_mm=((-20.0, -20.0, -5.0), (travel[0] + 20, travel[1] + 20, travel[2])),
+                fps=live_fps,
             ).start()
 
     def on_calibrated(event: Any) -> None:

@@ -32,7 +32,10 @@ log = logging.getLogger(__name__)
 MM = 0.001
 UNCLASSIFIED_RGB = (150, 150, 150)
 PLANNED_RGB = (235, 235, 235)
-MARKER_RADIUS_MM = 0.45
+MARKER_RADIUS_MM = 0.6
+LIFT_MM = 1.5
+"""Probes, map and boundary are drawn this far above the probed surface, so the live
+cloud's depth noise (about 1 mm at the camera's distance) does not hide them."""
 
 
 def _colormap_lut() -> npt.NDArray[np.uint8]:
@@ -70,7 +73,7 @@ def colour_bar_html(class_name: str) -> str:
     )
 
 
-def map_mesh(pmap: ProbabilityMap, lift_mm: float = 0.3) -> trimesh.Trimesh | None:
+def map_mesh(pmap: ProbabilityMap, lift_mm: float = LIFT_MM) -> trimesh.Trimesh | None:
     """The probability map as a surface mesh (metres, vertex colours) over the probed
     area, ``lift_mm`` above the probed surface; ``None`` when it has no cells."""
     grid = pmap.grid
@@ -89,7 +92,7 @@ def map_mesh(pmap: ProbabilityMap, lift_mm: float = 0.3) -> trimesh.Trimesh | No
     b, c, d = a + 1, a + w, a + w + 1
     faces = np.concatenate([np.column_stack([a, b, d]), np.column_stack([a, d, c])])
     colours = np.column_stack(
-        [probability_rgb(grid.values.ravel()), np.full(h * w, 210, dtype=np.uint8)]
+        [probability_rgb(grid.values.ravel()), np.full(h * w, 255, dtype=np.uint8)]
     )
     mesh = trimesh.Trimesh(vertices=vertices, faces=faces, process=False)
     mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=colours)
@@ -113,8 +116,9 @@ def spectrogram_image(clip: AudioClip, height_px: int = 64) -> npt.NDArray[np.ui
         scaled = np.clip((db - lo) / max(hi - lo, 1e-6), 0.0, 1.0)[::-1]
         index = (scaled * 255).astype(int)
         picture = _viridis()[index]
-        rows.append(_resize_rows(picture, height_px))
-        rows.append(np.full((2, picture.shape[1], 3), 255, dtype=np.uint8))
+        resized = _resize_rows(picture, height_px)
+        rows.append(resized)
+        rows.append(np.full((2, resized.shape[1], 3), 255, dtype=np.uint8))
     return np.concatenate(rows[:-1], axis=0)
 
 
@@ -274,7 +278,7 @@ class ClientView:
             return
         targets = np.asarray(current.plan.targets, dtype=np.float64)
         z = self.state.plan_height(current.id)
-        points = np.column_stack([targets, np.full(len(targets), z)]) * MM
+        points = np.column_stack([targets, np.full(len(targets), z + LIFT_MM)]) * MM
         scene.add_point_cloud(
             "/stage/plan",
             points=points.astype(np.float32),
@@ -290,7 +294,9 @@ class ClientView:
         scene = self.client.scene
         if not probes:
             return
-        positions = (np.array([(m.x_mm, m.y_mm, m.z_mm) for m in probes]) * MM).astype(np.float32)
+        positions = (
+            np.array([(m.x_mm, m.y_mm, m.z_mm + LIFT_MM + MARKER_RADIUS_MM) for m in probes]) * MM
+        ).astype(np.float32)
         values = np.array(
             [
                 (m.probabilities or {}).get(class_name, np.nan) if class_name else np.nan
@@ -342,7 +348,7 @@ class ClientView:
             np.stack([line[:-1], line[1:]], axis=1) for line in pmap.boundary_mm if len(line) > 1
         ]
         if segments:
-            points = np.concatenate(segments) * MM + np.array([0.0, 0.0, 0.6 * MM])
+            points = np.concatenate(segments) * MM + np.array([0.0, 0.0, (LIFT_MM + 0.3) * MM])
             scene.add_line_segments(
                 "/stage/boundary",
                 points=points.astype(np.float32),

@@ -24,12 +24,22 @@ Figures for each client count (``clients_1``, ``clients_10``):
   in ms, pooled over clients. The frame is recognised by its number in the Live
   status markdown. A loopback client's receive time is an upper bound on when the
   message left the server. ``frame_to_encoded_ms_*`` is the lower bound: viser's own
-  stamp (``timestampSec``), taken when it has encoded the window and before the send.
+  stamp (``timestampSec``), taken once it has turned the window's messages into dicts,
+  before msgpack, zstd and the send.
   Both clocks are ``CLOCK_MONOTONIC`` (``time.perf_counter`` on Linux), so the
   processes can be compared.
 * ``min_client_hz``: the slowest client's rate of frames received, in Hz. A frame counts
   when its points reached the client (viser drops stale frames for a client that lags).
   ``median_client_hz`` is the median client.
+
+Diagnostics: ``publish_late_ms_*`` is how late the publisher itself was against the
+15 Hz schedule. On a busy machine a late frame goes out right behind the next, and
+viser sends only the newer of the two. ``points_and_colours_in_separate_messages_share``
+is the share of frames whose points and colours reached a client in different
+websocket messages. ``show_live`` assigns them outside ``server.atomic()``, so a
+browser can draw one frame's points with the previous frame's colours.
+``observer_process_cpu_ms_per_frame`` is what the 1 or 10 observers cost their own
+process.
 
 ``breakdown`` says where the server's time goes, measured in this process without a
 network. For the same frames decimated at 1, 1.5, 2 and 3 mm it gives the points, the
@@ -57,7 +67,7 @@ import re
 import subprocess
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -90,7 +100,7 @@ def observe(port: int, n_clients: int) -> None:
     JSON object: each client's records (``Record``) and this process's CPU time (s)."""
     records: list[list[Record]] = [[] for _ in range(n_clients)]
 
-    def recorder(index: int):
+    def recorder(index: int) -> Callable[[WireFrame, list[WireMessage]], None]:
         def on_frame(frame: WireFrame, messages: list[WireMessage]) -> None:
             points = colors = 0
             status = -1
@@ -154,7 +164,7 @@ class _Replay:
     """A camera that hands out pre-rendered frames in turn (``Camera``), and the tool
     position each was rendered with."""
 
-    def __init__(self, frames: Sequence[Any], tips: Sequence[tuple[float, float, float]]):
+    def __init__(self, frames: Sequence[Any], tips: Sequence[tuple[float, float, float]]) -> None:
         self.frames, self.tips, self.index = list(frames), list(tips), -1
         self.intrinsics = frames[0].intrinsics
 
@@ -241,6 +251,7 @@ def run_phase(
 
             period = 1.0 / GOAL_HZ
             published: dict[int, float] = {}
+            late_ms: list[float] = []
             numbers = range(1, 1 + warmup + n_frames)
             t0 = time.perf_counter() + period
             cpu_start = wall_start = 0.0
@@ -249,6 +260,7 @@ def run_phase(
                 if number == 1 + warmup:  # the measured window starts
                     cpu_start, wall_start = time.process_time(), time.perf_counter()
                 published[number] = time.perf_counter()
+                late_ms.append((published[number] - (t0 + i * period)) * 1e3)
                 publish(bus, frames, number)
             _sleep_until(t0 + len(numbers) * period)
             cpu_end, wall_end = time.process_time(), time.perf_counter()
@@ -298,6 +310,8 @@ def run_phase(
         "median_client_hz": round(float(np.median(rates)), 2),
         "points_and_colours_in_separate_messages_share": round(split / max(1, delivered_total), 3),
         "observer_process_cpu_ms_per_frame": round(report["cpu_s"] * 1e3 / n_frames, 2),
+        "publish_late_ms_p90": _pct(late_ms[warmup:], 90),
+        "publish_late_ms_max": _pct(late_ms[warmup:], 100),
     }
 
 
