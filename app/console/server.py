@@ -196,22 +196,24 @@ def show_live(
         if isinstance(event, CloudFrame):
             points = np.ascontiguousarray(event.points_mm, dtype=np.float32) * np.float32(MM)
             handle = nodes.get("/stage/cloud")
-            if handle is None:
-                nodes["/stage/cloud"] = server.scene.add_point_cloud(
-                    "/stage/cloud",
-                    points=points,
-                    colors=event.colors,
-                    point_size=1.5 * MM,
-                    point_shape="square",
-                    precision="float16",
-                )
-            else:
-                handle.points = points  # type: ignore[attr-defined]
-                handle.colors = event.colors  # type: ignore[attr-defined]
+            with server.atomic():  # points and colours of one frame go out together
+                if handle is None:
+                    nodes["/stage/cloud"] = server.scene.add_point_cloud(
+                        "/stage/cloud",
+                        points=points,
+                        colors=event.colors,
+                        point_size=1.5 * MM,
+                        point_shape="square",
+                        precision="float16",
+                    )
+                else:
+                    handle.points = points  # type: ignore[attr-defined]
+                    handle.colors = event.colors  # type: ignore[attr-defined]
             status.content = (
                 f"frame {event.frame_number}: {len(points):,} points, "
                 f"cloud made in {event.render_ms:.1f} ms"
             )
+            server.flush()  # send now rather than in viser's next 1/60 s batch
         elif isinstance(event, ToolMoved):
             handle = nodes.get("/stage/tool")
             if handle is not None:

@@ -1,0 +1,303 @@
+"""The console's logic without a browser: picking, drawing, plans from drawings, the
+scan state fed by events, probability maps and the per-browser drawing helpers."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from analysis.maps import MapError, interpolated_map, level_lines, radial_grid_map, spokes_from_plan
+from analysis.planning import MotionModel, PlanError, Workspace, spokes
+from app.bus import JobStateChanged, ProbeClassified, ProbeCompleted, ProbeStarted, Progress
+from app.console.control import (
+    ControlError,
+    PlanParameters,
+    describe_plan,
+    plan_from_drawing,
+    probe_settings,
+)
+from app.console.drawing import Drawing, DrawingError
+from app.console.picking import PickError, pick, pick_cloud, screen_ray
+from app.console.scan_state import ScanState
+from app.console.views import colour_bar_html, map_mesh, probability_rgb, spectrogram_image
+from hardware.interfaces import AudioClip, ProbeSettings, ProbeTrace, StopReason
+
+# -- picking ------------------------------------------------------------------------------
+
+
+def test_a_click_picks_the_nearest_surface_point_along_the_ray():
+    rng = np.random.default_rng(0)
+    table = np.column_stack(
+        [rng.uniform(0, 200, 20000), rng.uniform(0, 200, 20000), np.zeros(20000)]
+    )
+    block = np.column_stack(
+        [rng.uniform(90, 110, 4000), rng.uniform(90, 110, 4000), np.full(4000, 20.0)]
+    )
+    cloud = np.vstack([table, block])
+    origin_m = (0.100, 0.050, 0.300)
+    target = np.array([100.0, 100.0, 20.0])
+    direction = target - np.array(origin_m) * 1000
+    hit = pick(origin_m, tuple(direction), cloud)
+    assert hit.source == "cloud"
+    assert np.linalg.norm(np.array(hit.xyz_mm) - target) < 1.5  # the block's top, not the table
+    # beside the block the same ray direction reaches the table
+    off = np.array([150.0, 150.0, 0.0]) - np.array(origin_m) * 1000
+    assert abs(pick(origin_m, tuple(off), cloud).xyz_mm[2]) < 1e-9
+
+
+def test_without_cloud_points_a_click_meets_the_plane_and_a_bad_ray_is_refused():
+    hit = pick((0.1, 0.1, 0.3), (0.0, 0.0, -1.0), None, plane_z_mm=5.0)
+    assert hit.source == "plane" and hit.xyz_mm == pytest.approx((100.0, 100.0, 5.0))
+    with pytest.raises(PickError, match="away"):
+        pick((0.1, 0.1, 0.3), (0.0, 0.0, 1.0), None)
+    with pytest.raises(PickError, match="finite"):
+        pick((0.1, 0.1, 0.3), (float("nan"), 0.0, -1.0), None)
+    with pytest.raises(PickError, match="3-vector"):
+        pick((0.1, 0.1), (0.0, 0.0, -1.0), None)  # type: ignore[arg-type]
+    assert pick_cloud(np.zeros(3), np.array([0.0, 0.0, 1.0]), np.zeros((0, 3))) is None
+
+
+def test_screen_ray_through_the_centre_looks_along_the_camera_axis():
+    # a camera looking straight down (+Z of the camera = -Z of the world)
+    wxyz = (0.0, 1.0, 0.0, 0.0)  # 180 degrees about X
+    origin, d = screen_ray((0.1, 0.1, 0.3), wxyz, math.radians(60), 1.5, (0.5, 0.5))
+    assert origin == pytest.approx([0.1, 0.1, 0.3])
+    assert d == pytest.approx([0.0, 0.0, -1.0], abs=1e-9)
+    _, right = screen_ray((0.1, 0.1, 0.3), wxyz, math.radians(60), 1.5, (1.0, 0.5))
+    assert right[0] > 0 and math.degrees(math.atan2(right[0], -right[2])) == pytest.approx(
+        math.degrees(math.atan(math.tan(math.radians(30)) * 1.5)), abs=1e-6
+    )
+
+
+# -- drawing ------------------------------------------------------------------------------
+
+
+def _square(drawing: Drawing, size: float = 10.0) -> None:
+    for x, y in ((0, 0), (size, 0), (size, size), (0, size)):
+        drawing.add((100 + x, 100 + y, 5.0))
+
+
+def test_polygon_close_undo_clear_and_refusals_change_nothing():
+    d = Drawing()
+    with pytest.raises(DrawingError, match="at least 3"):
+        d.close()
+    _square(d)
+    with pytest.raises(DrawingError, match="cross itself"):
+        d.add((110.0, 105.0, 5.0))  # a bow-tie
+    assert len(d.vertices) == 4
+    with pytest.raises(DrawingError, match="mm from the last"):
+        d.add((100.05, 110.0, 5.0))
+    d.close()
+    assert d.ready and d.roi_xy_mm().shape == (4, 2)
+    with pytest.raises(DrawingError, match="closed"):
+        d.add((90.0, 90.0, 5.0))
+    assert d.outline_mm().shape == (5, 3)  # closed: the first vertex repeated
+    d.undo()  # reopens
+    assert not d.closed and len(d.vertices) == 4
+    d.undo()
+    assert len(d.vertices) == 3
+    d.clear()
+    assert d.vertices == [] and not d.ready
+    with pytest.raises(DrawingError, match="nothing to undo"):
+        d.undo()
+    with pytest.raises(DrawingError, match="finite"):
+        d.add((float("inf"), 0.0, 0.0))
+    with pytest.raises(DrawingError, match="unknown drawing mode"):
+        d.set_mode("lasso")
+
+
+def test_a_tiny_polygon_or_thin_box_is_refused():
+    d = Drawing()
+    for point in ((100, 100, 0), (100.5, 100, 0), (100.5, 100.5, 0)):
+        d.add(point)
+    with pytest.raises(DrawingError, match="encloses"):
+        d.close()
+    d.set_box((100, 100, 0), (130, 100.4, 0))
+    with pytest.raises(DrawingError, match="thinner"):
+        d.roi_xy_mm()
+    d.set_box((100, 100, 0), (130, 120, 3))
+    assert d.roi_xy_mm().tolist() == [[100, 100], [130, 100], [130, 120], [100, 120]]
+    with pytest.raises(DrawingError, match="not a polyline"):
+        d.line_xy_mm()
+
+
+# -- plans from drawings ------------------------------------------------------------------
+
+
+def test_each_plan_kind_comes_from_the_drawing_and_is_validated():
+    workspace = Workspace()
+    d = Drawing()
+    _square(d)
+    d.close()
+    params = PlanParameters(n_spokes=6, spoke_step_mm=2.0, margin_mm=2.0, raster_step_mm=2.0)
+    radial = plan_from_drawing("spokes", d, params, workspace)
+    assert radial.kind == "spokes" and len(radial.params["spoke_angles_deg"]) == 6
+    grid = plan_from_drawing("raster", d, params, workspace)
+    assert grid.probe_count == 36  # 6 x 6 over the 10 mm square at 2 mm
+    assert grid.targets.min(axis=0).tolist() == [100.0, 100.0]
+    single = plan_from_drawing("single", d, params, workspace)
+    assert single.targets.tolist() == [[100.0, 110.0]]  # the last vertex
+    with pytest.raises(ControlError, match="not a polyline"):
+        plan_from_drawing("polyline", d, params, workspace)
+    line = Drawing(mode="polyline")
+    line.add((100, 100, 0))
+    line.add((110, 100, 0))
+    along = plan_from_drawing("polyline", line, PlanParameters(spacing_mm=2.0), workspace)
+    assert along.probe_count == 6
+    with pytest.raises(ControlError, match="close the polygon"):
+        plan_from_drawing("spokes", Drawing(), params, workspace)
+    with pytest.raises(ControlError, match="n_spokes must be between"):
+        plan_from_drawing("spokes", d, PlanParameters(n_spokes=500), workspace)
+    with pytest.raises(ControlError, match="must be a number"):
+        plan_from_drawing("spokes", d, PlanParameters(margin_mm=float("nan")), workspace)
+    with pytest.raises(ControlError, match="unknown plan kind"):
+        plan_from_drawing("zigzag", d, params, workspace)
+    small = Workspace(x_mm=(0.0, 105.0), y_mm=(0.0, 200.0))
+    with pytest.raises(PlanError, match="target"):
+        plan_from_drawing("raster", d, params, small)
+    text = describe_plan(grid, MotionModel())
+    assert "36 probes" in text and "about" in text
+
+
+def test_probe_settings_from_the_browser_are_checked_against_the_force_limit():
+    base = ProbeSettings()
+    ok = probe_settings(
+        base, depth_limit_mm=5, force_threshold_n=2.0, feed_mm_s=0.5, force_limit_n=4.5
+    )
+    assert (ok.depth_limit_mm, ok.force_threshold_n, ok.feed_mm_s) == (5.0, 2.0, 0.5)
+    with pytest.raises(ControlError, match="force limit"):
+        probe_settings(
+            base, depth_limit_mm=5, force_threshold_n=9.0, feed_mm_s=0.5, force_limit_n=4.5
+        )
+    with pytest.raises(ControlError, match="depth_limit"):
+        probe_settings(
+            base, depth_limit_mm=400, force_threshold_n=1, feed_mm_s=0.5, force_limit_n=4.5
+        )
+    with pytest.raises(ControlError):
+        probe_settings(
+            base, depth_limit_mm="x", force_threshold_n=1, feed_mm_s=0.5, force_limit_n=4.5
+        )  # type: ignore[arg-type]
+
+
+# -- scan state ---------------------------------------------------------------------------
+
+
+def _trace(x: float, y: float, z_contact: float = 10.0) -> ProbeTrace:
+    z = np.linspace(z_contact + 1, z_contact - 1, 50)
+    force = np.clip((z_contact - z) * 2.0, 0, None)
+    contact = int(np.argmax(force > 0.05))
+    return ProbeTrace(
+        x_mm=x,
+        y_mm=y,
+        time_s=np.linspace(0, 1, 50),
+        tool_z_mm=z,
+        force_n=force,
+        adc_counts=np.zeros(50, np.int32),
+        contact_index=contact,
+        stop_index=49,
+        stop_reason=StopReason.THRESHOLD,
+        settings=ProbeSettings(),
+    )
+
+
+def _feed_spokes(state: ScanState, job_id: int = 1):
+    roi = [
+        (100 + 10 * math.cos(a), 100 + 10 * math.sin(a))
+        for a in np.linspace(0, 2 * math.pi, 9)[:-1]
+    ]
+    plan = spokes(roi, n_spokes=8, step_mm=1.0, margin_mm=5.0)
+    state.job_planned(job_id, "scan", plan, z_mm=10.0)
+    state.apply(JobStateChanged(0.0, job_id, "running"))
+    for index, (x, y) in enumerate(plan.targets):
+        state.apply(ProbeStarted(0.0, job_id, index, float(x), float(y)))
+        trace = _trace(float(x), float(y))
+        state.apply(ProbeCompleted(0.0, job_id, index, float(x), float(y), trace, None, {"k": 1.0}))
+        inside = math.hypot(x - 100, y - 100) < 8.0
+        p = 0.95 if inside else 0.05
+        state.apply(
+            ProbeClassified(
+                0.0, job_id, index, {"tpu": p, "pla": 1 - p}, "tpu" if inside else "pla"
+            )
+        )
+        state.apply(Progress(0.0, job_id, index + 1, plan.probe_count, 1.0))
+    state.apply(JobStateChanged(0.0, job_id, "completed"))
+    return plan
+
+
+def test_scan_state_follows_the_events_and_notifies_listeners():
+    state = ScanState()
+    seen: list[str] = []
+    unsubscribe = state.subscribe(seen.append)
+    plan = _feed_spokes(state)
+    unsubscribe()
+    probes, jobs = state.snapshot()
+    assert len(probes) == plan.probe_count
+    assert (
+        jobs[1].state == "completed"
+        and jobs[1].done == plan.probe_count
+        and jobs[1].probing is None
+    )
+    assert state.classes == ("tpu", "pla")
+    assert all(m.probabilities is not None for m in probes)
+    assert probes[0].z_mm == pytest.approx(10.0, abs=0.1)
+    assert {"jobs", "probes", "progress"} <= set(seen)
+    assert state.plan_height(1) == pytest.approx(10.0, abs=0.1)
+
+
+def test_the_probability_map_of_a_spokes_scan_finds_the_true_boundary():
+    state = ScanState()
+    _feed_spokes(state)
+    pmap = state.probability_map("tpu")
+    assert pmap is not None and pmap.method == "radial"
+    assert pmap.boundary_mm, "no 0.5 level line"
+    line = pmap.boundary_mm[0]
+    radius = np.hypot(line[:, 0] - 100, line[:, 1] - 100)
+    assert np.all(np.abs(radius - 8.0) < 1.0)  # between the probes at 7.x and 8.x mm
+    assert np.allclose(line[:, 2], 10.0, atol=0.2)  # on the probed surface
+    assert state.probability_map("tpu") is pmap  # cached until another probe arrives
+    assert state.probability_map("nonexistent") is None
+
+
+def test_maps_need_an_area_and_level_lines_of_a_flat_map_are_empty():
+    with pytest.raises(MapError, match="at least 3"):
+        interpolated_map([[0, 0], [1, 1]], [0, 1])
+    with pytest.raises(MapError, match="one line"):
+        interpolated_map([[0, 0], [1, 1], [2, 2]], [0, 1, 0])
+    grid = interpolated_map([[0, 0], [10, 0], [0, 10], [10, 10]], [0.2, 0.2, 0.2, 0.2], step_mm=1.0)
+    assert level_lines(grid) == []
+    assert np.isfinite(grid.values).all()
+    spoke_list = spokes_from_plan([-1, 0, 0, 1, 1], [0, 1, 2, 1, 2], [0.0, 180.0], [1, 1, 0, 1, 0])
+    radial = radial_grid_map((0.0, 0.0), spoke_list, step_mm=0.25)
+    assert np.isnan(radial.values).any() and np.nanmax(radial.values) == pytest.approx(1.0)
+
+
+# -- drawing helpers of the views ---------------------------------------------------------
+
+
+def test_probability_colours_bar_and_map_mesh():
+    rgb = probability_rgb([0.0, 0.5, 1.0, float("nan")])
+    assert rgb[0, 2] > rgb[0, 0] and rgb[2, 0] > rgb[2, 2]  # blue for 0, red for 1
+    assert tuple(rgb[3]) == (150, 150, 150)
+    assert "P(tpu)" in colour_bar_html("tpu") and "&lt;b&gt;" in colour_bar_html("<b>")
+    state = ScanState()
+    _feed_spokes(state)
+    pmap = state.probability_map("tpu")
+    assert pmap is not None
+    mesh = map_mesh(pmap)
+    assert mesh is not None and len(mesh.faces) > 100
+    assert mesh.vertices[:, 2].min() > 0.010  # lifted above the 10 mm surface (metres)
+
+
+def test_spectrogram_image_stacks_both_microphones():
+    rate = 48000.0
+    t = np.arange(int(0.5 * rate)) / rate
+    samples = np.column_stack([np.sin(2 * np.pi * 1000 * t), np.sin(2 * np.pi * 4000 * t)]).astype(
+        np.float32
+    )
+    image = spectrogram_image(AudioClip(samples, rate, 0.0), height_px=64)
+    assert image.shape == (64 * 2 + 2, image.shape[1], 3) and image.dtype == np.uint8
+    # the brightest row of each half sits at its tone (1 kHz low in the top half)
+    top, bottom = image[:64].sum(axis=(1, 2)), image[66:].sum(axis=(1, 2))
+    assert np.argmax(top) > np.argmax(bottom)
