@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import threading
 
+import numpy as np
 import pytest
 
 from analysis.planning import PlanError, Workspace, raster
@@ -148,3 +149,68 @@ def test_a_stalled_axis_fails_the_job_cleanly(tmp_path):
     assert "StallError" in job.message and "X axis" in job.message
     assert len(SessionReader(session.directory).probes(job_id)) == 2
     assert SessionReader(session.directory).job(job_id)["state"] == "failed"
+
+
+def test_home_and_calibrate_are_jobs_with_states_progress_and_a_result(tmp_path):
+    from app.jobs import CalibrationFinished
+    from hardware.sim.camera import SimCamera
+
+    bench = SimBench("calibration", seed=3)
+    camera = SimCamera(bench.scene, tool=bench.position, clock=bench.clock, seed=3)
+    bus = EventBus()
+    events = []
+    bus.subscribe(events.append)
+    worker = Worker(bench, bench.audio, bus, camera=camera)
+    try:
+        bench.estop()
+        assert bench.alarm() is not None
+        home = worker.submit(Job(id=1, spec=JobSpec(plan={}, kind="home")))
+        assert home.wait(30) == JobState.COMPLETED
+        assert bench.alarm() is None and bench.homed  # the latched alarm was cleared
+        plan = {"frames_per_point": 2}
+        calibrate = worker.submit(Job(id=2, spec=JobSpec(plan=plan, kind="calibrate")))
+        assert calibrate.wait(120) == JobState.COMPLETED, calibrate.message
+        finished = [e for e in events if isinstance(e, CalibrationFinished)]
+        assert len(finished) == 1
+        pose = np.asarray(finished[0].calibration.stage_from_camera)
+        truth = camera.stage_from_camera
+        stage = np.array([[60.0, 100.0, 10.0, 1.0], [140.0, 120.0, 30.0, 1.0]])
+        seen = stage @ np.linalg.inv(truth).T  # where the camera sees these stage points
+        assert np.abs((seen @ pose.T - stage)[:, :3]).max() < 1.5  # mm, over the workspace
+        assert "mm mean error" in calibrate.message
+        steps = [e for e in events if isinstance(e, Progress) and e.job_id == 2]
+        assert steps[-1].done == steps[-1].total == 27
+        assert bench.position().z_mm == pytest.approx(bench.safe_z_mm, abs=0.5)
+    finally:
+        worker.shutdown()
+
+
+def test_a_calibration_without_a_camera_fails_and_a_job_kind_is_checked(tmp_path):
+    bench = SimBench("calibration", seed=3)
+    worker = Worker(bench, bench.audio, EventBus())
+    try:
+        job = worker.submit(Job(id=1, spec=JobSpec(plan={}, kind="calibrate")))
+        assert job.wait(30) == JobState.FAILED
+        assert "needs a camera" in job.message
+    finally:
+        worker.shutdown()
+    with pytest.raises(ValueError, match="unknown job kind"):
+        JobSpec(plan={}, kind="dance")
+    spec = JobSpec(plan={}, kind="home")
+    assert JobSpec.from_dict(spec.to_dict()) == spec
+    assert JobSpec.from_dict({"plan": {}, "probe": {}}).kind == "scan"  # older sessions
+
+
+def test_the_simulated_clock_can_run_faster_than_the_bench():
+    import time as _time
+
+    from hardware.sim.clock import SimClock
+
+    clock = SimClock(realtime=True, speed=20.0)
+    started = _time.monotonic()
+    clock.advance(2.0)
+    wall = _time.monotonic() - started
+    assert 0.05 < wall < 1.5  # 2 simulated seconds in about 0.1 s
+    assert clock.now() == pytest.approx(2.0, abs=0.5)
+    with pytest.raises(ValueError, match="speed"):
+        SimClock(realtime=True, speed=0.0)
