@@ -185,7 +185,7 @@ def serve(
             port=port,
             travel_mm=travel,
         )
-        where = f"scene {scene}" if device.kind == "sim" else f"serial bench {bench_config}"
+        where = f"scene {scene}" if device.kind == "sim" else f"serial bench on {bench_config.port}"
         print(f"delineate console: {app.url}  ({where}; Ctrl-C to stop)", flush=True)
         print(f"  operator token: {app.token}  (observers need none)", flush=True)
         print(f"  camera pose: {pose_source}", flush=True)

@@ -410,3 +410,93 @@ def test_changing_the_axis_scale_requires_homing_again(mega, bench):
     assert not bench.homed
     with pytest.raises(Exception, match="home"):
         bench.move_to(5.0, 5.0, 74.0)
+
+
+def test_the_console_runs_a_scan_on_the_serial_bench(mega, bench, tmp_path):
+    """The console over the real firmware: no samples drawn (it knows none), the stage's
+    own travel, a raster job through the same worker, an E-stop that fails the next job."""
+    from analysis.planning import raster
+    from app.benches import Bench
+    from app.console.app import open_console
+    from hardware.interfaces import ProbeSettings
+
+    device = Bench(motion=bench, audio=None, kind="serial")
+    app = open_console(device, None, tmp_path / "session", port=0, travel_mm=(200, 200, 80))
+    try:
+        assert not any(name.startswith("/stage/samples") for name in app.console.nodes)
+        assert app.controller.workspace.x_mm[1] == pytest.approx(bench.settings["travel_x"])
+        plan = raster((6.0, 6.0), n=2, m=1, step_mm=2.0)
+        settings = ProbeSettings(force_threshold_n=1.0, depth_limit_mm=3.0)
+        job = app.controller.run_scan(plan, settings)
+        deadline = time.monotonic() + 120
+        while (
+            app.state.jobs[job].state not in ("completed", "failed") and time.monotonic() < deadline
+        ):
+            time.sleep(0.2)
+        assert app.state.jobs[job].state == "completed", app.state.jobs[job]
+        probes, _ = app.state.snapshot()
+        assert len(probes) == 2
+        assert all(m.stop_reason == "threshold" for m in probes)
+        assert probes[0].z_mm == pytest.approx(70.0, abs=0.1)  # the harness's surface
+        assert probes[0].features["stiffness_n_per_mm"] == pytest.approx(5.0, rel=0.05)
+        app.controller.estop()
+        assert bench.alarm() is not None
+        home = app.controller.home()
+        deadline = time.monotonic() + 120
+        while (
+            app.state.jobs[home].state not in ("completed", "failed")
+            and time.monotonic() < deadline
+        ):
+            time.sleep(0.2)
+        assert app.state.jobs[home].state == "completed", app.state.jobs[home]
+        assert bench.alarm() is None
+    finally:
+        app.close()
+
+
+def test_serve_on_the_serial_bench_prints_the_url_and_token_and_stops_on_ctrl_c(built, tmp_path):
+    import signal
+    import sys
+
+    mega = start_mega(built)
+    exe = Path(sys.executable).with_name("delineate")
+    process = subprocess.Popen(
+        [
+            str(exe),
+            "serve",
+            "--bench",
+            "serial",
+            "--serial-port",
+            mega.port,
+            "--port",
+            "0",
+            "--session",
+            str(tmp_path / "session"),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert process.stdout is not None
+        lines = []
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not any("session:" in line for line in lines):
+            line = process.stdout.readline()
+            if not line:
+                break
+            lines.append(line)
+        text = "".join(lines)
+        assert "delineate console: http://127.0.0.1:" in text, text + (
+            process.stderr.read() if process.poll() is not None else ""
+        )
+        assert "operator token:" in text and "serial bench" in text
+        assert "classifier: none" in text
+        process.send_signal(signal.SIGINT)
+        assert process.wait(timeout=30) == 0
+        assert (tmp_path / "session").is_dir()
+    finally:
+        if process.poll() is None:
+            process.kill()
+        mega.process.kill()
+        mega.process.wait()
