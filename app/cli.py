@@ -185,7 +185,11 @@ def serve(
             port=port,
             travel_mm=travel,
         )
-        where = f"scene {scene}" if device.kind == "sim" else f"serial bench on {bench_config.port}"
+        where = (
+            f"serial bench on {bench_config.port}"
+            if isinstance(bench_config, SerialBenchConfig)
+            else f"scene {scene}"
+        )
         print(f"delineate console: {app.url}  ({where}; Ctrl-C to stop)", flush=True)
         print(f"  operator token: {app.token}  (observers need none)", flush=True)
         print(f"  camera pose: {pose_source}", flush=True)
