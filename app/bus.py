@@ -101,6 +101,21 @@ class DeviceLost(Event):
 
 
 @dataclass(frozen=True)
+class ForceSamples(Event):
+    """Force samples of the descent in progress, a few times a second (for display;
+    the stored trace comes with ``ProbeCompleted``)."""
+
+    index: int
+    """Target index of the probe they belong to."""
+    sample_time_s: Any
+    """(K,) host time of each sample, s."""
+    z_mm: Any
+    """(K,) tool height, mm."""
+    force_n: Any
+    """(K,) force, N."""
+
+
+@dataclass(frozen=True)
 class Progress(Event):
     done: int
     total: int | None

@@ -23,6 +23,7 @@ from analysis.planning import MotionModel, Plan
 from app.bus import (
     Event,
     EventBus,
+    ForceSamples,
     JobStateChanged,
     KeyframeCaptured,
     ProbeClassified,
@@ -32,7 +33,7 @@ from app.bus import (
 )
 from app.session import Session
 from hardware.errors import BenchError
-from hardware.interfaces import AudioInput, Motion, ProbeSettings, StopReason
+from hardware.interfaces import AudioInput, LiveForce, Motion, ProbeSettings, StopReason
 
 log = logging.getLogger(__name__)
 
@@ -163,6 +164,9 @@ class Worker:
         self._jobs: dict[int, Job] = {}
         self._current: Job | None = None
         self._estopped = threading.Event()
+        self._force = _ForceForwarder(bus, clock)
+        if isinstance(motion, LiveForce):
+            motion.set_force_listener(self._force)
         self._thread = threading.Thread(target=self._run, name="bench-worker", daemon=True)
         self._thread.start()
 
@@ -371,11 +375,15 @@ class Worker:
         if highest_contact is not None:
             travel = min(safe, highest_contact + job.spec.travel_clearance_mm)
         self.bus.publish(ProbeStarted(self.clock(), job.id, index, x, y))
+        self._force.start(job.id, index)
         here = self.motion.position()
         if travel > here.z_mm:
             self.motion.move_to(here.x_mm, here.y_mm, travel)
         self.motion.move_to(x, y, travel)
-        trace = self.motion.probe(replace(job.spec.probe, start_height_mm=None))
+        try:
+            trace = self.motion.probe(replace(job.spec.probe, start_height_mm=None))
+        finally:
+            self._force.flush()
         clip = None
         if self.audio is not None:
             t0, t1 = audio_window(trace)
@@ -416,6 +424,43 @@ class Worker:
             "contact_z_mm": contact_z,
             "stop_reason": trace.stop_reason.value,
         }
+
+
+class _ForceForwarder:
+    """Collects live force samples from the bench's thread and publishes them as
+    ``ForceSamples`` at most every ``period_s`` (and at the end of each descent)."""
+
+    def __init__(self, bus: EventBus, clock, period_s: float = 0.1) -> None:
+        self.bus = bus
+        self.clock = clock
+        self.period_s = period_s
+        self._lock = threading.Lock()
+        self._chunks: list[tuple[Any, Any, Any]] = []
+        self._job, self._index = 0, -1
+        self._last = 0.0
+
+    def start(self, job_id: int, index: int) -> None:
+        with self._lock:
+            self._job, self._index, self._chunks = job_id, index, []
+
+    def __call__(self, t: Any, z: Any, f: Any) -> None:
+        with self._lock:
+            self._chunks.append((t, z, f))
+            due = time.monotonic() - self._last >= self.period_s
+        if due:
+            self.flush()
+
+    def flush(self) -> None:
+        import numpy as np
+
+        with self._lock:
+            chunks, self._chunks = self._chunks, []
+            job, index = self._job, self._index
+            self._last = time.monotonic()
+        if not chunks:
+            return
+        t, z, f = (np.concatenate([c[k] for c in chunks]) for k in range(3))
+        self.bus.publish(ForceSamples(self.clock(), job, index, t, z, f))
 
 
 def _advance(steps, result):

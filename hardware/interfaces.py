@@ -15,6 +15,7 @@ Records are frozen dataclasses holding numpy arrays; treat the arrays as read-on
 from __future__ import annotations
 
 import enum
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Protocol, runtime_checkable
 
@@ -263,6 +264,22 @@ class Motion(Protocol):
 
     def unlock(self) -> None:
         """Clear a latched alarm (the stage must be re-homed if it lost position)."""
+        ...
+
+
+ForceListener = Callable[
+    [npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.float64]], None
+]
+"""Called with samples of a descent as they happen: host time (s), tool Z (mm), force
+(N), each shape (K,). It runs on the device's thread and must return quickly."""
+
+
+@runtime_checkable
+class LiveForce(Protocol):
+    """A motion device that can report force samples while it probes (both benches)."""
+
+    def set_force_listener(self, listener: ForceListener | None) -> None:
+        """Send every descent's samples to ``listener`` as they arrive (``None``: stop)."""
         ...
 
 

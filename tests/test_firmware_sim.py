@@ -439,6 +439,9 @@ def test_the_console_runs_a_scan_on_the_serial_bench(mega, bench, tmp_path):
         assert all(m.stop_reason == "threshold" for m in probes)
         assert probes[0].z_mm == pytest.approx(70.0, abs=0.1)  # the harness's surface
         assert probes[0].features["stiffness_n_per_mm"] == pytest.approx(5.0, rel=0.05)
+        live = app.state.live_force  # streamed while the firmware descended
+        assert live is not None and live[0] == (job, 1)
+        assert live[2].max() == pytest.approx(1.0, abs=0.15)  # up to the threshold
         app.controller.estop()
         assert bench.alarm() is not None
         home = app.controller.home()

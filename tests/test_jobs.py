@@ -214,3 +214,29 @@ def test_the_simulated_clock_can_run_faster_than_the_bench():
     assert clock.now() == pytest.approx(2.0, abs=0.5)
     with pytest.raises(ValueError, match="speed"):
         SimClock(realtime=True, speed=0.0)
+
+
+def test_the_worker_forwards_live_force_during_each_descent(tmp_path):
+    from app.bus import ForceSamples
+
+    from hardware.sim.clock import SimClock
+
+    bench = SimBench("materials", seed=0, clock=SimClock(realtime=True, speed=8.0))
+    bus = EventBus()
+    live, done = [], []
+    bus.subscribe(live.append, kinds=(ForceSamples,))
+    bus.subscribe(done.append, kinds=(ProbeCompleted,))
+    worker = Worker(bench, bench.audio, bus)
+    try:
+        centre = bench.scene.sample("tpu").center_xy_mm
+        plan = raster(centre, n=1, m=1, step_mm=1.0)
+        job = worker.submit(Job(id=1, spec=JobSpec(plan=plan.to_dict())))
+        assert job.wait(60) == JobState.COMPLETED, job.message
+    finally:
+        worker.shutdown()
+    assert len(live) >= 3  # several batches while the descent ran, not one at the end
+    forces = np.concatenate([e.force_n for e in live])
+    trace = done[0].trace
+    assert forces.size == trace.force_n.size
+    np.testing.assert_allclose(forces, trace.force_n)
+    assert all(e.index == 0 and e.job_id == 1 for e in live)

@@ -27,6 +27,7 @@ from analysis.maps import (
 from analysis.planning import Plan
 from app.bus import (
     Event,
+    ForceSamples,
     JobStateChanged,
     ProbeClassified,
     ProbeCompleted,
@@ -105,6 +106,9 @@ class ScanState:
     probes: list[ProbeMark] = field(default_factory=list)
     latest_clip: tuple[tuple[int, int], AudioClip] | None = None
     map_step_mm: float = 0.5
+    live_force: tuple[tuple[int, int], np.ndarray, np.ndarray] | None = None
+    """The descent in progress (or the last one): (job, index), time (s) from its
+    first sample and force (N), for the live force plot."""
     _lock: threading.RLock = field(default_factory=threading.RLock, repr=False)
     _listeners: list[Listener] = field(default_factory=list, repr=False)
     _maps: dict[tuple[int, str, int], ProbabilityMap | None] = field(
@@ -114,8 +118,8 @@ class ScanState:
     # -- feeding -------------------------------------------------------------------------
 
     def subscribe(self, listener: Listener) -> Callable[[], None]:
-        """Call ``listener(what)`` after each change; ``what`` is ``jobs``, ``probes``
-        or ``progress``. Returns an unsubscribe."""
+        """Call ``listener(what)`` after each change; ``what`` is ``jobs``, ``probes``,
+        ``progress`` or ``force``. Returns an unsubscribe."""
         with self._lock:
             self._listeners.append(listener)
 
@@ -156,6 +160,16 @@ class ScanState:
                 view = self.jobs.setdefault(event.job_id, JobView(event.job_id, "scan"))
                 view.done, view.total, view.eta_s = event.done, event.total, event.eta_s
                 what = "progress"
+            elif isinstance(event, ForceSamples):
+                key = (event.job_id, event.index)
+                t = np.asarray(event.sample_time_s, dtype=np.float64)
+                f = np.asarray(event.force_n, dtype=np.float64)
+                if self.live_force is None or self.live_force[0] != key:
+                    self.live_force = (key, t, f)
+                else:
+                    _, t0, f0 = self.live_force
+                    self.live_force = (key, np.concatenate([t0, t]), np.concatenate([f0, f]))
+                what = "force"
             elif isinstance(event, ProbeStarted):
                 view = self.jobs.setdefault(event.job_id, JobView(event.job_id, "scan"))
                 view.probing = (event.x_mm, event.y_mm)

@@ -159,7 +159,7 @@ class ClientView:
         self.state = state
         self.load_clip = load_clip
         self._lock = threading.Lock()
-        self._dirty = {"jobs", "probes", "progress"}
+        self._dirty = {"jobs", "probes", "progress", "force"}
         self._class: str | None = state.classes[0] if state.classes else None
         self._selected: tuple[int, int] | None = None
         self._shown_probes = -1
@@ -179,6 +179,16 @@ class ClientView:
             )
             self._colour_bar = gui.add_html(colour_bar_html(self._class or "class"))
             self._show_map = gui.add_checkbox("Probability map", initial_value=True)
+            self._live_force = gui.add_uplot(
+                data=(np.zeros(1), np.zeros(1)),
+                series=(
+                    uplot.Series(label="time (s)"),
+                    uplot.Series(label="force (N)", stroke="#2c7fb8", width=2),
+                ),
+                scales={"x": uplot.Scale(time=False, auto=True)},
+                title="live force",
+                aspect=2.0,
+            )
         self._probe_folder = gui.add_folder("Probe", order=order + 1)
         with self._probe_folder:
             self._probe_title = gui.add_markdown("no probe yet: the latest one shows here")
@@ -250,6 +260,8 @@ class ClientView:
             self._draw_map(class_name)
         if dirty & {"probes", "panel"}:
             self._draw_panel(probes)
+        if "force" in dirty:
+            self._draw_live_force()
 
     def _draw_status(self, jobs: dict[int, JobView]) -> None:
         current = self.state.current_job()
@@ -358,6 +370,14 @@ class ClientView:
             )
         else:
             scene.add_line_segments("/stage/boundary", points=np.zeros((0, 2, 3)), colors=(0, 0, 0))
+
+    def _draw_live_force(self) -> None:
+        live = self.state.live_force
+        if live is None or live[1].size == 0:
+            return
+        _, t, f = live
+        step = max(1, t.size // 1500)  # enough points for the plot's width
+        self._live_force.data = (t[::step] - t[0], f[::step])
 
     def _draw_panel(self, probes: list[ProbeMark]) -> None:
         with self._lock:

@@ -29,7 +29,14 @@ from hardware.errors import (
     OutOfWorkspaceError,
     ProtocolError,
 )
-from hardware.interfaces import AlarmState, ProbeSettings, ProbeTrace, StagePosition, StopReason
+from hardware.interfaces import (
+    AlarmState,
+    ForceListener,
+    ProbeSettings,
+    ProbeTrace,
+    StagePosition,
+    StopReason,
+)
 
 log = logging.getLogger(__name__)
 
@@ -95,6 +102,7 @@ class SerialBench:
         self._write_lock = threading.Lock()
         self._command_lock = threading.Lock()
         self._pending: _Pending | None = None
+        self._force_listener: ForceListener | None = None
         self._seq = 0
         self._status: wire.Status | None = None
         self._status_event = threading.Event()
@@ -245,6 +253,7 @@ class SerialBench:
         if isinstance(message, wire.Sample):
             if pending is not None:
                 pending.samples.append((received_s, message))
+                self._report_sample(pending, received_s, message)
             return
         if isinstance(message, wire.Status):
             self._status = message
@@ -504,6 +513,24 @@ class SerialBench:
         if not ends:
             raise ProtocolError("the bench ended PROBE without a [PRB ...] line")
         return _ProbeRun(samples, ends[0])
+
+    def set_force_listener(self, listener: ForceListener | None) -> None:
+        """Report each streamed descent sample to ``listener`` as it arrives."""
+        self._force_listener = listener
+
+    def _report_sample(self, pending: _Pending, received_s: float, sample: wire.Sample) -> None:
+        """Live force for the console, tared on the descent's first sample (the tool is
+        in the air then; the stored trace uses the firmware's own tare)."""
+        listener = self._force_listener
+        if listener is None:
+            return
+        try:
+            tare = pending.samples[0][1].adc
+            force = (sample.adc - tare) * float(self.settings["force_n_per_count"])
+            z = sample.z_steps / float(self.settings["steps_z"])
+            listener(np.array([received_s]), np.array([z]), np.array([force]))
+        except Exception:  # a display aid must never break the reader
+            log.exception("the force listener failed")
 
     def probe(self, settings: ProbeSettings | None = None) -> ProbeTrace:
         """Guarded probe at the current (x, y): seek, back off, recorded descent (as the sim)."""

@@ -19,7 +19,14 @@ import numpy as np
 import numpy.typing as npt
 
 from hardware.errors import AlarmError, DeviceDisconnectedError, NotHomedError, StallError
-from hardware.interfaces import AlarmState, ProbeSettings, ProbeTrace, StagePosition, StopReason
+from hardware.interfaces import (
+    AlarmState,
+    ForceListener,
+    ProbeSettings,
+    ProbeTrace,
+    StagePosition,
+    StopReason,
+)
 from hardware.sim.clock import SimClock
 from hardware.sim.contact import ContactPatch, calibrate, tip_offsets
 from hardware.sim.contact_audio import ContactSound, mixture_at, synthesize
@@ -83,6 +90,7 @@ class SimBench:
         self._homed = False
         self._alarm: AlarmState | None = None
         self._abort = threading.Event()
+        self._force_listener: ForceListener | None = None
         self._lock = threading.RLock()
         self._probes_done = 0
         self._operations = 0
@@ -200,18 +208,39 @@ class SimBench:
         self._alarm = None
         self._abort.clear()
 
-    def _pass_time(self, duration_s: float) -> float:
-        """Let time pass; returns how much did before an abort (all of it if none)."""
+    def set_force_listener(self, listener: ForceListener | None) -> None:
+        """Report each descent's samples to ``listener`` as simulated time passes."""
+        self._force_listener = listener
+
+    def _pass_time(
+        self,
+        duration_s: float,
+        samples: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    ) -> float:
+        """Let time pass; returns how much did before an abort (all of it if none).
+
+        ``samples`` (time s, tool Z mm, force N) of a descent go to the force listener
+        as their time comes (all at once when not in real time).
+        """
+        listener = self._force_listener if samples is not None else None
         if not self.clock.realtime:
             self.clock.advance(duration_s)
+            if listener is not None and samples is not None:
+                listener(*samples)
             return duration_s
-        passed = 0.0
+        passed, sent = 0.0, 0
+        start = self.clock.now()
         while passed < duration_s:
             if self._abort.is_set():
                 return passed
             step = min(0.05, duration_s - passed)
             self.clock.advance(step)
             passed += step
+            if listener is not None and samples is not None:
+                due = int(np.searchsorted(samples[0], start + passed, side="right"))
+                if due > sent:
+                    listener(samples[0][sent:due], samples[1][sent:due], samples[2][sent:due])
+                    sent = due
         return passed
 
     # -- probing -----------------------------------------------------------------------
@@ -554,7 +583,7 @@ class SimBench:
                 )
                 self.audio.add_sound(t0, audio)
 
-        passed = self._pass_time(duration)
+        passed = self._pass_time(duration, (time_s, tool_z, force))
         if passed < duration:
             keep = max(1, int(passed * SAMPLE_RATE_HZ))
             time_s, tool_z, force, adc = time_s[:keep], tool_z[:keep], force[:keep], adc[:keep]
