@@ -218,7 +218,6 @@ def test_the_simulated_clock_can_run_faster_than_the_bench():
 
 def test_the_worker_forwards_live_force_during_each_descent(tmp_path):
     from app.bus import ForceSamples
-
     from hardware.sim.clock import SimClock
 
     bench = SimBench("materials", seed=0, clock=SimClock(realtime=True, speed=8.0))
