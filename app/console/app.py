@@ -20,7 +20,7 @@ from app.console.control import Controller
 from app.console.operator import LatestCloud, OperatorPanel
 from app.console.roles import OperatorGate, new_token
 from app.console.scan_state import ProbeMark, ScanState
-from app.console.server import Console, show_live, start_console
+from app.console.server import Console, move_camera, show_live, start_console
 from app.console.views import ClientView, ViewRefresher
 from app.jobs import CalibrationFinished, SessionWriter, Worker
 from app.live import LiveFeed
@@ -212,6 +212,7 @@ def open_console(
         bench.stage_from_camera = np.asarray(event.calibration.stage_from_camera)
         if app.feed is not None:
             app.feed.set_pose(bench.stage_from_camera)
+        move_camera(console, bench.stage_from_camera)
         log.info("calibration saved to %s", path)
         for client in server.get_clients().values():
             client.add_notification(

@@ -154,6 +154,24 @@ def _draw_scene(console: Console) -> None:
         )
 
 
+def _frustum_pose(stage_from_camera: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(wxyz, position in metres) of a 4x4 similarity ``T_stage_from_camera`` (mm)."""
+    pose = np.asarray(stage_from_camera, dtype=np.float64)
+    scale = float(np.cbrt(np.linalg.det(pose[:3, :3])))
+    return vtf.SO3.from_matrix(pose[:3, :3] / scale).wxyz, pose[:3, 3] * MM
+
+
+def move_camera(console: Console, stage_from_camera: np.ndarray) -> None:
+    """Show the camera frustum at a new calibrated pose (4x4, mm)."""
+    handle = console.nodes.get("/stage/camera")
+    if handle is None:
+        return
+    wxyz, position = _frustum_pose(stage_from_camera)
+    with console.server.atomic():
+        handle.wxyz = wxyz  # type: ignore[attr-defined]
+        handle.position = position  # type: ignore[attr-defined]
+
+
 def show_live(
     console: Console,
     bus: EventBus,
@@ -165,9 +183,7 @@ def show_live(
     """Show the camera frustum, the live cloud and the tool; follow the bus's
     ``CloudFrame``, ``ToolMoved`` and ``DeviceLost`` events. Returns an unsubscribe."""
     server, nodes = console.server, console.nodes
-    pose = np.asarray(stage_from_camera, dtype=np.float64)
-    scale = float(np.cbrt(np.linalg.det(pose[:3, :3])))
-    rotation = vtf.SO3.from_matrix(pose[:3, :3] / scale)
+    rotation, position = _frustum_pose(stage_from_camera)
     nodes["/stage/camera"] = server.scene.add_camera_frustum(
         "/stage/camera",
         fov=2.0 * math.atan(intrinsics.height / 2.0 / intrinsics.fy),
@@ -176,8 +192,8 @@ def show_live(
         thickness=1.5,
         thickness_units="screen",
         color=(90, 90, 110),
-        wxyz=rotation.wxyz,
-        position=pose[:3, 3] * MM,
+        wxyz=rotation,
+        position=position,
     )
     if tool_mesh is not None:
         mesh = tool_mesh.copy()

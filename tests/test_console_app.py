@@ -1,0 +1,97 @@
+"""The console's wiring without a browser: jobs from the controller reach the worker and
+the session; a calibration job updates the pose everywhere it is used."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from app.benches import build_bench
+from app.config import SimBenchConfig
+from app.console.app import open_console, what_to_do
+from app.console.control import ControlError
+from app.session import SessionReader
+from hardware.sim.scene import load_scene
+
+
+def _wait_final(app, job_id: int, timeout_s: float = 120.0) -> str:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        state = app.state.jobs[job_id].state
+        if state in ("completed", "failed", "cancelled"):
+            return state
+        time.sleep(0.1)
+    raise AssertionError(f"job {job_id} did not end: {app.state.jobs[job_id]}")
+
+
+def test_a_calibration_job_saves_its_file_and_moves_the_camera_everywhere(tmp_path):
+    bench = build_bench(SimBenchConfig(scene="calibration", seed=3))
+    truth = np.asarray(bench.camera.stage_from_camera)  # type: ignore[attr-defined]
+    start = truth.copy()
+    start[:3, 3] += (4.0, -3.0, 5.0)  # a stale pose, millimetres off
+    bench.stage_from_camera = start
+    app = open_console(bench, load_scene("calibration"), tmp_path / "s", port=0, live_fps=2.0)
+    try:
+        frustum = app.console.nodes["/stage/camera"]
+        before = np.asarray(frustum.position).copy()  # type: ignore[attr-defined]
+        job = app.controller.calibrate()
+        assert _wait_final(app, job) == "completed", app.state.jobs[job].message
+        saved = tmp_path / "s" / f"calibration-job{job}.json"
+        assert saved.is_file()
+        assert np.abs(bench.stage_from_camera[:3, 3] - truth[:3, 3]).max() < 3.0
+        after = np.asarray(frustum.position)  # type: ignore[attr-defined]
+        assert np.linalg.norm(after - before) > 0.003  # metres: the frustum moved
+        assert app.feed is not None
+        assert np.allclose(app.feed.projector.stage_from_camera, bench.stage_from_camera)
+        reader = SessionReader(tmp_path / "s")
+        try:
+            jobs = reader.jobs()
+        finally:
+            reader.close()
+        assert [j["state"] for j in jobs] == ["completed"]
+        assert jobs[0]["spec"]["kind"] == "calibrate"
+    finally:
+        app.close()
+        bench.close()
+
+
+def test_pause_resume_cancel_need_a_running_job_and_cancel_takes_the_queue(tmp_path):
+    from analysis.planning import raster
+    from hardware.interfaces import ProbeSettings
+
+    bench = build_bench(SimBenchConfig(scene="materials", realtime=True, speed=10.0))
+    app = open_console(bench, load_scene("materials"), tmp_path / "s", port=0, live=False)
+    try:
+        with pytest.raises(ControlError, match="no job is running"):
+            app.controller.pause()
+        centre = bench.motion.scene.sample("tpu").center_xy_mm  # type: ignore[attr-defined]
+        plan = raster(centre, n=3, m=3, step_mm=2.0)
+        first = app.controller.run_scan(plan, ProbeSettings())
+        second = app.controller.run_scan(plan, ProbeSettings())
+        deadline = time.monotonic() + 60
+        while app.state.jobs[first].done < 1 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        app.controller.pause()
+        deadline = time.monotonic() + 30
+        while app.state.jobs[first].state != "paused" and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert app.state.jobs[first].state == "paused"
+        app.controller.resume()
+        app.controller.cancel()
+        assert _wait_final(app, first) == "cancelled"
+        assert _wait_final(app, second) == "cancelled"
+        assert app.state.jobs[first].done < plan.probe_count
+        with pytest.raises(ControlError, match="label"):
+            app.controller.run_scan(plan, ProbeSettings(), label="tpu; rm -rf")
+    finally:
+        app.close()
+        bench.close()
+
+
+def test_every_failure_says_what_to_do():
+    assert "Home" in what_to_do("E-stop")
+    assert "force limit" in what_to_do("BenchError: force limit tripped at target 3")
+    assert "USB" in what_to_do("DeviceDisconnectedError: the serial port disappeared")
+    assert "kept in the session" in what_to_do("ValueError: something else")
