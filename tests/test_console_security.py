@@ -561,8 +561,10 @@ def _state(rig: Rig) -> dict[str, Any]:
 
 
 def _client_tagged(app: ConsoleApp, tag: tuple[float, ...]) -> int | None:
+    """The id of the client whose camera is at ``tag`` (never 0: the operator came first)."""
     for client_id, client in app.console.server.get_clients().items():
         if all(abs(a - b) < 1e-9 for a, b in zip(client.camera.position, tag)):
+            assert client_id != 0
             return client_id
     return None
 
@@ -610,7 +612,9 @@ def rig(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Rig]:
         }
         operator.send_gui_update(old_login["field"], {"value": app.token})
         operator.click_button(old_login["button"])
-        operator_id = _wait(lambda: app.gate.roles.operator, 30, "the operator's login")
+        _wait(lambda: app.gate.roles.operator is not None, 30, "the operator's login")
+        operator_id = app.gate.roles.operator
+        assert operator_id is not None
         assert set(app.console.server.get_clients()) == {operator_id}
         panel = _wait(lambda: app.panels.get(operator_id), 30, "the operator's panel")
         operator.wait_for(lambda m: _label(m) == "Close polygon", timeout_s=30.0)
@@ -686,7 +690,7 @@ def attack(rig: Rig) -> Attack:
     app = rig.app
     targets = _targets(rig)
     connected = rig.attacker.run("connect", port=rig.port)
-    observer_id = _wait(lambda: _client_tagged(app, OBSERVER_TAG), 30, "the observer to register")
+    observer_id = _wait(lambda: _client_tagged(app, OBSERVER_TAG), 30, "the observer")
     _wait(lambda: app.views.view(observer_id), 30, "the observer's view")
     classes = connected["classes"]
     targets |= {"valid_class": classes[-1], "forged_class": "not-a-class"}
