@@ -8,11 +8,15 @@ in angle. It reproduces every probe value exactly and stays between its neighbou
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
+import shapely
+from shapely.geometry import LineString, MultiLineString, MultiPoint, MultiPolygon, Polygon
+from shapely.geometry.base import BaseGeometry
 
 
 @dataclass(frozen=True)
@@ -206,3 +210,337 @@ def level_lines(grid: GridMap, level: float = 0.5) -> list[npt.NDArray[np.float6
     lines = [line for line in lines if line.shape[0] >= 2]
     lengths = [float(np.linalg.norm(np.diff(line, axis=0), axis=1).sum()) for line in lines]
     return [lines[i] for i in np.argsort(lengths)[::-1]]
+
+
+# -- boundaries from any classified probes, and their error against the truth -------------------
+#
+# Frame and units: the stage frame, mm; areas in mm². A *domain* is the polygon the boundary is
+# sought in (the ROI, or the probes' convex hull when none is given). A class *region* is the
+# part of the domain where that class is the estimate: P(class) >= 0.5 for one class against
+# the rest, or where it is the most probable class (argmax) when several are compared. The
+# *boundary* is the border of the region inside the domain (the domain's own edge is not part
+# of it). The same definitions serve estimates and the ground truth, so the errors compare
+# like with like.
+
+ProbabilityRow = Mapping[str, float] | None
+"""One probe's classification: ``{class: probability}``, or ``None`` when it was not
+classified (no contact, no model); unclassified probes are left out of maps."""
+
+
+@dataclass(frozen=True)
+class EstimatedBoundary:
+    """A boundary estimated from classified probes.
+
+    ``domain`` is the polygon it was sought in (mm). ``regions`` maps each class to the
+    shapely geometry (Polygon or MultiPolygon, mm) where it is the estimate, clipped to the
+    domain; for a one-class boundary it holds that class only. ``lines`` are the boundary
+    polylines (K, 2) mm inside the domain, longest first. ``fields`` are the interpolated
+    probability grids per class (values everywhere on the domain's bounding box).
+    """
+
+    domain: BaseGeometry
+    regions: dict[str, BaseGeometry]
+    lines: list[npt.NDArray[np.float64]]
+    fields: dict[str, GridMap]
+
+
+@dataclass(frozen=True)
+class BoundaryErrors:
+    """How far an estimated boundary is from the true one.
+
+    ``mean_mm``: the average symmetric boundary distance, mm: every point of both
+    boundaries (sampled evenly along their length) is measured to the other boundary and
+    the distances are averaged (arc-length weighted). ``hausdorff_mm``: the largest of those
+    distances, mm. ``estimated_to_true_mm`` and ``true_to_estimated_mm`` are the two directed
+    means, mm. ``symmetric_difference_mm2``: area of the domain where the estimated and the
+    true region disagree, mm². ``estimated_length_mm`` and ``true_length_mm`` are the
+    boundaries' lengths. When exactly one boundary is empty the distances are ``inf``;
+    when both are, 0.
+    """
+
+    mean_mm: float
+    hausdorff_mm: float
+    estimated_to_true_mm: float
+    true_to_estimated_mm: float
+    symmetric_difference_mm2: float
+    estimated_length_mm: float
+    true_length_mm: float
+
+    def as_dict(self) -> dict[str, float]:
+        """The figures as a plain dict (JSON-ready; ``inf`` stays a float)."""
+        return dict(self.__dict__)
+
+
+def domain_polygon(
+    roi_xy_mm: npt.ArrayLike | None = None, points_xy_mm: npt.ArrayLike | None = None
+) -> Polygon:
+    """The domain a boundary is sought in: the ROI polygon ((K, 2) mm) when given, else the
+    convex hull of ``points_xy_mm`` ((N, 2) mm). ``MapError`` if it has no area."""
+    if roi_xy_mm is not None:
+        vertices = np.asarray(roi_xy_mm, dtype=np.float64).reshape(-1, 2)
+        polygon = Polygon(vertices) if vertices.shape[0] >= 3 else Polygon()
+        if not polygon.is_valid:
+            polygon = shapely.make_valid(polygon)  # a polygon the caller drew badly
+            polygon = max(
+                (g for g in getattr(polygon, "geoms", [polygon]) if isinstance(g, Polygon)),
+                key=lambda g: g.area,
+                default=Polygon(),
+            )
+    else:
+        points = np.asarray(points_xy_mm, dtype=np.float64).reshape(-1, 2)
+        hull = MultiPoint([tuple(p) for p in points]).convex_hull
+        polygon = hull if isinstance(hull, Polygon) else Polygon()
+    if polygon.is_empty or polygon.area <= 0:
+        raise MapError("the boundary's domain (ROI or the probes' hull) has no area")
+    return polygon
+
+
+def probability_field(
+    points_xy_mm: npt.ArrayLike,
+    values: npt.ArrayLike,
+    domain: BaseGeometry,
+    *,
+    step_mm: float = 0.25,
+) -> GridMap:
+    """Probe values (N,) at ``points_xy_mm`` (N, 2) interpolated onto a grid covering the
+    bounding box of ``domain`` (plus one step), mm.
+
+    Piecewise linear over the probes' Delaunay triangulation; outside their convex hull
+    (or when fewer than three probes span an area) each grid point takes the value of the
+    nearest probe, so the field has a value everywhere (no NaN).
+    """
+    from scipy.interpolate import LinearNDInterpolator, NearestNDInterpolator
+    from scipy.spatial import QhullError
+
+    points = np.asarray(points_xy_mm, dtype=np.float64).reshape(-1, 2)
+    value = np.asarray(values, dtype=np.float64).reshape(-1)
+    if points.shape[0] != value.shape[0]:
+        raise MapError(f"{points.shape[0]} probe positions but {value.shape[0]} values")
+    if points.shape[0] == 0:
+        raise MapError("a probability field needs at least one classified probe")
+    minx, miny, maxx, maxy = domain.bounds
+    lo = np.array([minx, miny]) - step_mm
+    hi = np.array([maxx, maxy]) + step_mm
+    x, y = _grid_axes(lo, hi + step_mm, step_mm)
+    gx, gy = np.meshgrid(x, y)
+    nearest = NearestNDInterpolator(points, value)(gx, gy)
+    field = np.asarray(nearest, dtype=np.float64)
+    spread = points - points.mean(axis=0)
+    if points.shape[0] >= 3 and np.linalg.matrix_rank(spread, tol=1e-6) == 2:
+        try:
+            linear = np.asarray(LinearNDInterpolator(points, value)(gx, gy), dtype=np.float64)
+            field = np.where(np.isfinite(linear), linear, field)
+        except QhullError:
+            pass  # degenerate triangulation: the nearest-probe field stands
+    return GridMap(x, y, field)
+
+
+def region_from_grid(grid: GridMap, domain: BaseGeometry, level: float = 0.5) -> BaseGeometry:
+    """Where ``grid`` is at or above ``level`` (linear between grid points), clipped to
+    ``domain``: a shapely (Multi)Polygon in mm, possibly empty. NaN cells count as below."""
+    import contourpy
+
+    if grid.x_mm.size < 2 or grid.y_mm.size < 2:
+        return Polygon()
+    z = np.ma.masked_invalid(grid.values)
+    finite = grid.values[np.isfinite(grid.values)]
+    if finite.size == 0 or float(finite.max()) < level:
+        return Polygon()
+    generator = contourpy.contour_generator(
+        grid.x_mm, grid.y_mm, z, fill_type=contourpy.FillType.OuterOffset
+    )
+    filled = generator.filled(level, float(finite.max()) + 1.0)
+    points_list, offsets_list = filled[0], filled[1]  # FillType.OuterOffset: 2 lists
+    polygons = []
+    for points, offsets in zip(points_list or [], offsets_list or []):
+        if points is None or offsets is None:
+            continue
+        points = np.asarray(points, dtype=np.float64)
+        offsets = np.asarray(offsets, dtype=np.int64)
+        rings = [points[offsets[i] : offsets[i + 1]] for i in range(len(offsets) - 1)]
+        rings = [r for r in rings if r.shape[0] >= 4]
+        if not rings:
+            continue
+        polygon = Polygon(rings[0], rings[1:])
+        if not polygon.is_valid:
+            polygon = shapely.make_valid(polygon)
+        polygons.append(polygon)
+    if not polygons:
+        return Polygon()
+    region = shapely.intersection(shapely.unary_union(polygons), domain)
+    return _areal(region)
+
+
+def _areal(geometry: BaseGeometry) -> BaseGeometry:
+    """Only the polygonal parts of ``geometry`` (intersections can leave lines and points)."""
+    if isinstance(geometry, (Polygon, MultiPolygon)):
+        return geometry
+    parts = [g for g in getattr(geometry, "geoms", []) if isinstance(g, (Polygon, MultiPolygon))]
+    return shapely.unary_union(parts) if parts else Polygon()
+
+
+def region_border(region: BaseGeometry, domain: BaseGeometry) -> list[npt.NDArray[np.float64]]:
+    """The border of ``region`` inside ``domain`` (the domain's own edge left out):
+    polylines (K, 2) mm, longest first."""
+    if region.is_empty:
+        return []
+    edge = domain.boundary.buffer(1e-7)
+    inside = shapely.difference(region.boundary, edge)
+    return _polylines(inside)
+
+
+def _polylines(geometry: BaseGeometry) -> list[npt.NDArray[np.float64]]:
+    merged = shapely.line_merge(geometry) if not geometry.is_empty else geometry
+    lines = [
+        np.asarray(g.coords, dtype=np.float64)
+        for g in getattr(merged, "geoms", [merged])
+        if isinstance(g, LineString) and not g.is_empty and g.length > 0
+    ]
+    return sorted(lines, key=lambda a: -float(np.linalg.norm(np.diff(a, axis=0), axis=1).sum()))
+
+
+def estimate_boundary(
+    points_xy_mm: npt.ArrayLike,
+    probabilities: Sequence[ProbabilityRow],
+    *,
+    class_name: str | None = None,
+    roi_xy_mm: npt.ArrayLike | None = None,
+    step_mm: float = 0.25,
+    level: float = 0.5,
+) -> EstimatedBoundary:
+    """The boundary implied by classified probes at ``points_xy_mm`` (N, 2) mm.
+
+    ``probabilities[i]`` is probe i's ``{class: p}`` (``None``: unclassified, left out).
+    With ``class_name`` the boundary is the ``level`` (0.5) line of P(class_name) on a grid
+    of ``step_mm``; without it, the borders between the argmax regions of all the classes
+    seen (the level 0 of P(c) − max over k≠c of P(k) for each class c; for two classes the
+    same as P = 0.5). Probabilities are interpolated linearly over the probes' Delaunay
+    triangulation (nearest probe outside their hull); see ``probability_field``. The
+    boundary is sought in the ROI polygon ((K, 2) mm) or, without one, in the probes' hull.
+    A class missing from a probe's row counts as probability 0 there.
+    """
+    points = np.asarray(points_xy_mm, dtype=np.float64).reshape(-1, 2)
+    if points.shape[0] != len(probabilities):
+        raise MapError(f"{points.shape[0]} probe positions but {len(probabilities)} rows")
+    keep = [i for i, row in enumerate(probabilities) if row]
+    if not keep:
+        raise MapError("no classified probes: nothing to find a boundary from")
+    rows = [probabilities[i] or {} for i in keep]
+    points = points[keep]
+    domain = domain_polygon(roi_xy_mm, points if roi_xy_mm is None else None)
+    classes = sorted({c for row in rows for c in row})
+    if class_name is not None:
+        value = np.array([float(row.get(class_name, 0.0)) for row in rows])
+        field = probability_field(points, value, domain, step_mm=step_mm)
+        region = region_from_grid(field, domain, level)
+        return EstimatedBoundary(
+            domain, {class_name: region}, region_border(region, domain), {class_name: field}
+        )
+    if len(classes) < 2:
+        raise MapError(f"only one class ({', '.join(classes)}) among the probes: no borders")
+    table = np.array([[float(row.get(c, 0.0)) for c in classes] for row in rows])
+    fields = {
+        c: probability_field(points, table[:, k], domain, step_mm=step_mm)
+        for k, c in enumerate(classes)
+    }
+    stack = np.stack([fields[c].values for c in classes])  # (C, H, W)
+    regions: dict[str, BaseGeometry] = {}
+    lines: list[npt.NDArray[np.float64]] = []
+    found: BaseGeometry = LineString()
+    template = fields[classes[0]]
+    for k, c in enumerate(classes):
+        others = np.delete(stack, k, axis=0).max(axis=0)
+        margin = GridMap(template.x_mm, template.y_mm, stack[k] - others)
+        regions[c] = region_from_grid(margin, domain, 0.0)
+        for line in region_border(regions[c], domain):
+            fresh = shapely.difference(LineString(line), found.buffer(step_mm * 1e-3))
+            new = _polylines(fresh)
+            lines.extend(new)
+            if new:
+                found = shapely.unary_union([found, *[LineString(n) for n in new]])
+    lines.sort(key=lambda a: -float(np.linalg.norm(np.diff(a, axis=0), axis=1).sum()))
+    return EstimatedBoundary(domain, regions, lines, fields)
+
+
+def _sample_lines(
+    lines: Sequence[npt.ArrayLike], spacing_mm: float
+) -> tuple[npt.NDArray[np.float64], float]:
+    """Points every ``spacing_mm`` (at most) along each polyline, and the total length."""
+    samples = []
+    total = 0.0
+    for line in lines:
+        coords = np.asarray(line, dtype=np.float64).reshape(-1, 2)
+        if coords.shape[0] < 2:
+            continue
+        geometry = LineString(coords)
+        length = float(geometry.length)
+        if length <= 0:
+            continue
+        total += length
+        count = max(2, math.ceil(length / spacing_mm) + 1)
+        at = shapely.line_interpolate_point(geometry, np.linspace(0.0, length, count))
+        samples.append(shapely.get_coordinates(at))
+    if not samples:
+        return np.zeros((0, 2)), 0.0
+    return np.concatenate(samples), total
+
+
+def boundary_errors(
+    estimated_lines: Sequence[npt.ArrayLike],
+    true_lines: Sequence[npt.ArrayLike],
+    *,
+    estimated_region: BaseGeometry | None = None,
+    true_region: BaseGeometry | None = None,
+    spacing_mm: float = 0.05,
+) -> BoundaryErrors:
+    """Mean and Hausdorff boundary distance (mm) between two sets of polylines ((K, 2)
+    mm), and the symmetric-difference area (mm²) of their regions when both are given
+    (else NaN). Distances are measured from points every ``spacing_mm`` along each
+    boundary to the other boundary's polylines (exact point-to-segment distances)."""
+    if not spacing_mm > 0:
+        raise MapError(f"the sampling spacing must be a positive number of mm, got {spacing_mm}")
+    e_points, e_length = _sample_lines(estimated_lines, spacing_mm)
+    t_points, t_length = _sample_lines(true_lines, spacing_mm)
+    area = math.nan
+    if estimated_region is not None and true_region is not None:
+        area = float(shapely.symmetric_difference(estimated_region, true_region).area)
+    if e_points.shape[0] == 0 or t_points.shape[0] == 0:
+        both_empty = e_points.shape[0] == 0 and t_points.shape[0] == 0
+        distance = 0.0 if both_empty else math.inf
+        return BoundaryErrors(distance, distance, distance, distance, area, e_length, t_length)
+    e_geometry = MultiLineString([np.asarray(line).reshape(-1, 2) for line in estimated_lines])
+    t_geometry = MultiLineString([np.asarray(line).reshape(-1, 2) for line in true_lines])
+    shapely.prepare(e_geometry)
+    shapely.prepare(t_geometry)
+    e_to_t = shapely.distance(shapely.points(e_points), t_geometry)
+    t_to_e = shapely.distance(shapely.points(t_points), e_geometry)
+    everything = np.concatenate([e_to_t, t_to_e])
+    return BoundaryErrors(
+        mean_mm=float(everything.mean()),
+        hausdorff_mm=float(everything.max()),
+        estimated_to_true_mm=float(e_to_t.mean()),
+        true_to_estimated_mm=float(t_to_e.mean()),
+        symmetric_difference_mm2=area,
+        estimated_length_mm=e_length,
+        true_length_mm=t_length,
+    )
+
+
+def region_errors(
+    estimated_region: BaseGeometry,
+    true_region: BaseGeometry,
+    domain: BaseGeometry,
+    *,
+    spacing_mm: float = 0.05,
+) -> BoundaryErrors:
+    """``boundary_errors`` between two regions (shapely geometries, mm) compared inside
+    ``domain``: both are clipped to it and their borders inside it are the boundaries."""
+    estimated = _areal(shapely.intersection(estimated_region, domain))
+    truth = _areal(shapely.intersection(true_region, domain))
+    return boundary_errors(
+        region_border(estimated, domain),
+        region_border(truth, domain),
+        estimated_region=estimated,
+        true_region=truth,
+        spacing_mm=spacing_mm,
+    )

@@ -17,7 +17,13 @@ Plan kinds (each builder validates its geometry and the workspace, raising
   of points straddling it at +/- an offset along the local normal.
 
 New kinds register with ``@register_plan("name")`` and are built by name with
-``build_plan(kind, **params)``.
+``build_plan(kind, **params)``. A kind whose targets are not fixed in advance (an adaptive
+plan, like ``active`` in ``analysis.active``) is a ``Plan`` subclass with its own
+``steps()``, registered with ``@register_plan_class("name")`` so that ``Plan.from_dict``
+rebuilds a saved plan of that kind as its class. Plan modules outside this package are
+found by ``load_plugins``: the modules named by the ``delineate.plans`` entry point group
+of any installed distribution, and those listed in the ``DELINEATE_PLUGINS`` environment
+variable (comma-separated module names); see docs/EXTENDING.md.
 
 The step protocol (what the worker runs)::
 
@@ -42,8 +48,11 @@ probed.
 from __future__ import annotations
 
 import copy
+import importlib
 import inspect
+import logging
 import math
+import os
 from collections.abc import Callable, Generator
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
@@ -221,7 +230,13 @@ class Plan:
             raise PlanError(f"plan: saved kind must be a non-empty string, got {kind!r}")
         if not isinstance(params, dict):
             raise PlanError(f"{kind}: saved params must be a dict, got {type(params).__name__}")
-        return cls(kind=kind, params=copy.deepcopy(params), targets=np.asarray(d["targets"]))
+        klass = plan_class(kind)
+        targets = np.asarray(d["targets"])
+        if klass is None:
+            if kind not in PLAN_BUILDERS and targets.size == 0:
+                raise PlanError(_unknown_kind_message(kind, "saved plan"))
+            klass = Plan  # a static plan: its targets say everything
+        return klass(kind=kind, params=copy.deepcopy(params), targets=targets)
 
 
 PlanBuilder = TypeVar("PlanBuilder", bound=Callable[..., Plan])
@@ -247,16 +262,133 @@ def register_plan(name: str) -> Callable[[PlanBuilder], PlanBuilder]:
 
 
 def build_plan(kind: str, **params: Any) -> Plan:
-    """Build a plan of a registered ``kind`` from keyword arguments of its builder."""
+    """Build a plan of a registered ``kind`` from keyword arguments of its builder
+    (plug-in kinds are loaded on first use, see ``load_plugins``)."""
     builder = PLAN_BUILDERS.get(kind)
     if builder is None:
-        known = ", ".join(sorted(PLAN_BUILDERS)) or "none"
-        raise PlanError(f"unknown plan kind {kind!r}; known kinds: {known}")
+        load_plugins()
+        builder = PLAN_BUILDERS.get(kind)
+    if builder is None:
+        raise PlanError(_unknown_kind_message(kind, "plan kind"))
     try:
         inspect.signature(builder).bind(**params)
     except TypeError as exc:
         raise PlanError(f"{kind}: {exc}") from None
     return builder(**params)
+
+
+PlanClass = TypeVar("PlanClass", bound=type[Plan])
+
+PLAN_CLASSES: dict[str, type[Plan]] = {}
+"""Plan subclasses by kind (adaptive plans); ``Plan.from_dict`` rebuilds saved plans of
+these kinds as their class. Add to it with ``register_plan_class``."""
+
+PLUGIN_GROUP = "delineate.plans"
+"""Entry point group naming modules that register plan kinds (or surrogates) on import."""
+
+PLUGIN_ENV = "DELINEATE_PLUGINS"
+"""Environment variable: comma-separated module names imported by ``load_plugins``."""
+
+BUILTIN_PLUGINS = ("analysis.active",)
+"""The project's own plug-in modules, loaded through the same door as a lab's."""
+
+PLUGIN_ERRORS: dict[str, str] = {}
+"""Plug-ins that failed to load: name -> error, shown when a kind is not found."""
+
+_loaded_plugins: set[str] = set()
+log = logging.getLogger(__name__)
+
+
+def register_plan_class(name: str) -> Callable[[PlanClass], PlanClass]:
+    """Decorator registering a ``Plan`` subclass for kind ``name`` (refuses a taken name).
+
+    ``Plan.from_dict`` then rebuilds a saved plan of that kind as the class, with the saved
+    ``kind``, ``params`` and ``targets``, so its own ``steps()`` (e.g. an adaptive search)
+    runs when the job is resumed. The builder is registered separately with
+    ``register_plan``.
+    """
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"a plan kind needs a non-empty string name, got {name!r}")
+
+    def decorate(klass: PlanClass) -> PlanClass:
+        if not (isinstance(klass, type) and issubclass(klass, Plan)):
+            raise ValueError(f"plan kind {name!r}: {klass!r} is not a Plan subclass")
+        if name in PLAN_CLASSES:
+            existing = PLAN_CLASSES[name]
+            raise ValueError(
+                f"plan class for kind {name!r} is already registered "
+                f"(by {existing.__module__}.{existing.__qualname__})"
+            )
+        PLAN_CLASSES[name] = klass
+        return klass
+
+    return decorate
+
+
+def plan_class(kind: str) -> type[Plan] | None:
+    """The registered class of ``kind`` (loading plug-ins if needed), or ``None`` for a
+    static kind whose targets are fixed (``Plan`` itself runs those)."""
+    klass = PLAN_CLASSES.get(kind)
+    if klass is None and kind not in PLAN_BUILDERS:
+        load_plugins()
+        klass = PLAN_CLASSES.get(kind)
+    return klass
+
+
+def load_plugins() -> list[str]:
+    """Import the plan plug-in modules not imported yet; returns the names just loaded.
+
+    In order: ``BUILTIN_PLUGINS``, every entry point of the ``delineate.plans`` group
+    (``[project.entry-points."delineate.plans"] name = "package.module"``), and the
+    modules in ``$DELINEATE_PLUGINS``. Importing a module runs its ``register_plan`` /
+    ``register_plan_class`` decorators. A plug-in that fails to import is logged and
+    recorded in ``PLUGIN_ERRORS``; it does not stop the others.
+    """
+    from importlib.metadata import entry_points
+
+    sources: list[tuple[str, Callable[[], object]]] = []
+    for module in BUILTIN_PLUGINS:
+        sources.append((module, lambda module=module: importlib.import_module(module)))
+    try:
+        found = list(entry_points(group=PLUGIN_GROUP))
+    except Exception as error:  # a broken installed distribution's metadata
+        PLUGIN_ERRORS["entry points"] = f"{type(error).__name__}: {error}"
+        found = []
+    for point in found:
+        sources.append((f"{point.name} = {point.value}", point.load))
+    for module in os.environ.get(PLUGIN_ENV, "").split(","):
+        module = module.strip()
+        if module:
+            sources.append((module, lambda module=module: importlib.import_module(module)))
+    loaded = []
+    for name, load in sources:
+        if name in _loaded_plugins:
+            continue
+        _loaded_plugins.add(name)
+        try:
+            load()
+        except Exception as error:
+            PLUGIN_ERRORS[name] = f"{type(error).__name__}: {error}"
+            log.warning("plan plug-in %s did not load: %s", name, error)
+            continue
+        loaded.append(name)
+    return loaded
+
+
+def _unknown_kind_message(kind: str, what: str) -> str:
+    known = ", ".join(sorted(set(PLAN_BUILDERS) | set(PLAN_CLASSES))) or "none"
+    message = f"unknown {what} {kind!r}; known kinds: {known}"
+    if what != "plan kind":
+        message = f"{what} of unknown kind {kind!r}; known kinds: {known}"
+    message += (
+        f" (plug-ins come from the {PLUGIN_GROUP!r} entry points or ${PLUGIN_ENV})"
+        if kind not in PLAN_BUILDERS
+        else ""
+    )
+    if PLUGIN_ERRORS:
+        failed = "; ".join(f"{k}: {v}" for k, v in sorted(PLUGIN_ERRORS.items()))
+        message += f"; plug-ins that failed to load: {failed}"
+    return message
 
 
 # -- validation helpers ---------------------------------------------------------------------

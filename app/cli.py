@@ -206,6 +206,38 @@ def serve(
         device.close()
 
 
+def review(
+    path: tyro.conf.Positional[Path],
+    host: str = "127.0.0.1",
+    port: int = 8080,
+    model: tuple[Path, ...] = (),
+) -> None:
+    """Review past sessions in the browser: scrub by probe or time, several reviewers.
+
+    Args:
+        path: A session directory, or a folder of sessions.
+        host: Interface to listen on. Anything but loopback is reachable by others.
+        port: TCP port (0 picks a free one).
+        model: Models offered for re-classifying (``.skops`` files next to the sessions
+            are offered too).
+    """
+    from app.console.review_app import open_review
+
+    app = open_review(path, host=host, port=port, models=list(model))
+    print(
+        f"delineate review: {app.url}  ({len(app.sessions)} session(s); Ctrl-C to stop)", flush=True
+    )
+    for session in app.sessions[:10]:
+        print(f"  {session}", flush=True)
+    try:
+        while True:
+            time.sleep(1.0)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        app.close()
+
+
 def _plan_from_args(
     bench,
     plan: str,
@@ -219,6 +251,7 @@ def _plan_from_args(
     margin_mm: float,
     spacing_mm: float,
     offset_mm: float,
+    active_options: dict | None = None,
 ):
     from analysis import planning
     from app.scan import workspace_of
@@ -242,11 +275,15 @@ def _plan_from_args(
         raise ValueError(f"a {plan} plan needs --vertices x1 y1 x2 y2 ... (mm)")
     if plan == "spokes":
         return planning.spokes(points, spokes, step_mm, margin_mm, workspace=workspace)
+    if plan == "active":
+        return planning.build_plan(
+            "active", roi_xy_mm=points, workspace=workspace, **(active_options or {})
+        )
     return planning.polyline(points, spacing_mm, offset_mm, workspace=workspace)
 
 
 def scan(
-    plan: Literal["raster", "spokes", "polyline"] = "raster",
+    plan: Literal["raster", "spokes", "polyline", "active"] = "raster",
     scene: str = "materials",
     sample: str | None = None,
     center: tuple[float, float] | None = None,
@@ -258,6 +295,10 @@ def scan(
     margin_mm: float = 2.0,
     spacing_mm: float = 1.0,
     offset_mm: float = 0.0,
+    class_name: str | None = None,
+    budget: int = 60,
+    tolerance_mm: float = 0.0,
+    travel_weight: float = 0.02,
     session: Path | None = None,
     resume: Path | None = None,
     model: Path | None = None,
@@ -271,10 +312,12 @@ def scan(
     json_output: Annotated[bool, tyro.conf.arg(name="json")] = False,
     calibration: Path | None = None,
 ) -> None:
-    """Run a probe plan headless (raster, spokes or polyline), recording a session.
+    """Run a probe plan headless (raster, spokes, polyline or active), recording a session.
 
     Args:
-        plan: raster (by --center or --sample), spokes (ROI --vertices), polyline (--vertices).
+        plan: raster (by --center or --sample), spokes (ROI --vertices), polyline
+            (--vertices), active (adaptive boundary search in the ROI --vertices; needs a
+            model: --model, or on the simulated bench one trained on the scene).
         scene: Bundled scene name or scene file (simulated bench).
         sample: Centre the raster on this sample of the scene.
         center: Raster centre X Y, mm.
@@ -286,6 +329,12 @@ def scan(
         margin_mm: How far spokes run past the ROI edge, mm.
         spacing_mm: Distance between polyline stations, mm.
         offset_mm: Probe +/- this far across the polyline at each station, mm.
+        class_name: Active: the class whose boundary is sought (default: the model's
+            last class in alphabetical order, said on stderr).
+        budget: Active: at most this many probes.
+        tolerance_mm: Active: stop early once the boundary uncertainty is at or below
+            this, mm (0: use the whole budget).
+        travel_weight: Active: score lost per second of stage move (0 ignores travel).
         session: Session directory (default: a new one in the per-user sessions folder).
         resume: Continue the interrupted job of this session instead of starting a new one.
         model: Trained model to classify each probe with.
@@ -312,6 +361,17 @@ def scan(
         if resume is not None:
             result = resume_scan(device, resume, progress=True)
         else:
+            session = session or new_session_dir()
+            active_options = None
+            if plan == "active":
+                model, class_name = _active_model(device, scene, model, class_name, session)
+                active_options = {
+                    "class_name": class_name,
+                    "budget": budget,
+                    "tolerance_mm": tolerance_mm,
+                    "seed": seed,
+                    "travel_weight_per_s": travel_weight,
+                }
             the_plan = _plan_from_args(
                 device,
                 plan,
@@ -325,6 +385,7 @@ def scan(
                 margin_mm,
                 spacing_mm,
                 offset_mm,
+                active_options,
             )
             spec = JobSpec(
                 plan=the_plan.to_dict(),
@@ -339,7 +400,7 @@ def scan(
                 "model": spec.model,
                 "label": label,
             }
-            result = start_scan(device, the_plan, spec, session or new_session_dir(), meta)
+            result = start_scan(device, the_plan, spec, session, meta)
     finally:
         device.close()
     if json_output:
@@ -351,6 +412,55 @@ def scan(
         )
     if result.state not in ("completed",):
         raise SystemExit(1)
+
+
+def _active_model(
+    device, scene: str, model: Path | None, class_name: str | None, session: Path
+) -> tuple[Path, str]:
+    """The model an active scan classifies with, and its class of interest.
+
+    With no ``--model`` on the simulated bench, a classifier is trained on the scene's
+    materials (as ``serve`` does) and saved in the session directory, so a resume finds
+    it; the real bench needs ``--model``."""
+    from analysis.models import load, save
+
+    if model is None:
+        if device.kind != "sim":
+            raise ValueError("an active scan needs a classifier: give --model FILE")
+        from app.sim_model import train_scene_model
+
+        print(
+            "delineate: no --model: training a classifier on the simulated scene's "
+            "materials for the active search…",
+            file=sys.stderr,
+            flush=True,
+        )
+        trained = train_scene_model(scene)
+        if session.exists() and (session / "session.sqlite").exists():
+            raise SessionError(f"{session} already holds a session: choose another")
+        model = save(trained, session / "active-model.skops")
+        print(
+            f"delineate: trained a {trained.kind} on {', '.join(trained.classes)}; "
+            f"saved as {model}",
+            file=sys.stderr,
+            flush=True,
+        )
+        classes = list(trained.classes)
+    else:
+        classes = list(load(model).classes)
+    if class_name is None:
+        class_name = classes[-1]
+        print(
+            f"delineate: no --class-name: seeking the boundary of {class_name!r} "
+            f"(classes: {', '.join(classes)})",
+            file=sys.stderr,
+            flush=True,
+        )
+    elif class_name not in classes:
+        raise ValueError(
+            f"--class-name {class_name!r} is not a class of the model ({', '.join(classes)})"
+        )
+    return model, class_name
 
 
 def _probe_settings(
@@ -687,6 +797,7 @@ COMMANDS = {
     "train": train,
     "report": report,
     "serve": serve,
+    "review": review,
     "devices": devices,
     "calibrate": calibrate,
 }

@@ -128,6 +128,9 @@ class Job:
     _pause: threading.Event = field(default_factory=threading.Event)
     _cancel: threading.Event = field(default_factory=threading.Event)
     probes_done: int = 0
+    replay_results: list[dict[str, Any]] | None = None
+    """On a resume: the recorded result of each finished target (index order), sent to
+    the plan instead of ``None`` so an adaptive plan rebuilds its state."""
 
     def wait(self, timeout: float | None = None) -> JobState:
         """Block until the job has ended; returns its final state."""
@@ -259,8 +262,14 @@ class Worker:
             steps = plan.steps()
             target = next(steps, None)
             index = 0
-            while target is not None and index < job.start_index:  # resume: skip done targets
-                target = _advance(steps, None)
+            replay = job.replay_results or []
+            if job.replay_results is not None and len(replay) < job.start_index:
+                raise ValueError(
+                    f"resume from target {job.start_index} needs {job.start_index} recorded "
+                    f"results, got {len(replay)}"
+                )
+            while target is not None and index < job.start_index:  # resume: replay done targets
+                target = _advance(steps, replay[index] if replay else None)
                 index += 1
             highest_contact: float | None = None
             while target is not None:
@@ -396,18 +405,20 @@ class Worker:
             StopReason.DEPTH_LIMIT,
         ):
             features = probe_features(trace, clip)
+        probabilities: dict[str, float] | None = None
+        if self.model is not None and features:
+            row = self.model.predict_proba([features])[0]
+            probabilities = {c: float(p) for c, p in zip(self.model.classes, row)}
         completed = ProbeCompleted(self.clock(), job.id, index, x, y, trace, clip, features)
         self.bus.publish(completed)  # the session writer stores it first
-        if self.model is not None and features:
-            probabilities = self.model.predict_proba([features])[0]
-            classes = list(self.model.classes)
+        if probabilities is not None:
             self.bus.publish(
                 ProbeClassified(
                     self.clock(),
                     job.id,
                     index,
-                    {c: float(p) for c, p in zip(classes, probabilities)},
-                    classes[int(probabilities.argmax())],
+                    probabilities,
+                    max(probabilities, key=probabilities.__getitem__),
                     probe_id=completed.probe_id[0] if completed.probe_id else None,
                 )
             )
@@ -420,7 +431,10 @@ class Worker:
             raise BenchError(f"force limit tripped at target {index} ({x:.2f}, {y:.2f}) mm")
         return {
             "index": index,
+            "x_mm": x,
+            "y_mm": y,
             "features": features,
+            "probabilities": probabilities,
             "contact_z_mm": contact_z,
             "stop_reason": trace.stop_reason.value,
         }

@@ -88,8 +88,13 @@ def run_job(
     start_index: int = 0,
     progress: bool = True,
     model: Any = None,
+    replay_results: list[dict[str, Any]] | None = None,
 ) -> ScanResult:
-    """Run one stored job to its end on ``bench``, recording into ``session``."""
+    """Run one stored job to its end on ``bench``, recording into ``session``.
+
+    On a resume ``replay_results`` holds the recorded result of each target before
+    ``start_index`` (see ``recorded_results``); the plan receives them in order, so an
+    adaptive plan continues from the same state."""
     plan = Plan.from_dict(spec.plan)
     bus = EventBus()
     writer = SessionWriter(session, bus)
@@ -110,7 +115,9 @@ def run_job(
         camera=bench.camera if calibrated else None,
         camera_to_stage=bench.stage_from_camera if calibrated else None,
     )
-    job = worker.submit(Job(id=job_id, spec=spec, start_index=start_index))
+    job = worker.submit(
+        Job(id=job_id, spec=spec, start_index=start_index, replay_results=replay_results)
+    )
     try:
         while not job.done.wait(0.2):
             pass
@@ -163,6 +170,7 @@ def resume_scan(bench: Bench, session_dir: Path, *, progress: bool = True) -> Sc
         job = candidates[-1]
         spec = JobSpec.from_dict(job["spec"])
         start = session.next_index(job["id"])
+        model = _load_model(spec)
         return run_job(
             bench,
             session,
@@ -170,10 +178,42 @@ def resume_scan(bench: Bench, session_dir: Path, *, progress: bool = True) -> Sc
             spec,
             start_index=start,
             progress=progress,
-            model=_load_model(spec),
+            model=model,
+            replay_results=recorded_results(session, job["id"], model=model),
         )
     finally:
         session.close()
+
+
+def recorded_results(session: Session, job_id: int, *, model: Any = None) -> list[dict[str, Any]]:
+    """The results the worker sent the plan for each stored probe of ``job_id``, in index
+    order, rebuilt from the session: index, x/y (mm, where the stage was), features,
+    probabilities (``None`` when the probe was not classified) and stop reason.
+    ``contact_z_mm`` is not stored per probe and is ``None``. A probe stored with
+    features but without its prediction (the scan stopped between the two commits) is
+    classified again with ``model``, as the worker did."""
+    from app.session import SessionReader
+
+    probes = SessionReader.from_connection(session._db, session.directory).probes(job_id)
+    results = []
+    for probe in sorted(probes, key=lambda p: p["index"]):
+        prediction = probe["prediction"] or {}
+        probabilities = prediction.get("probabilities")
+        if probabilities is None and model is not None and probe["features"]:
+            row = model.predict_proba([probe["features"]])[0]
+            probabilities = {c: float(p) for c, p in zip(model.classes, row)}
+        results.append(
+            {
+                "index": probe["index"],
+                "x_mm": probe["x_mm"],
+                "y_mm": probe["y_mm"],
+                "features": probe["features"],
+                "probabilities": dict(probabilities) if probabilities else None,
+                "contact_z_mm": None,
+                "stop_reason": probe["stop_reason"],
+            }
+        )
+    return results
 
 
 def _load_model(spec: JobSpec) -> Any:

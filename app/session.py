@@ -232,6 +232,14 @@ def decode_clip(data: bytes) -> AudioClip:
     )
 
 
+def _touch_height(trace: ProbeTrace) -> float | None:
+    """Tool height at contact (or where the descent stopped without one), mm."""
+    if trace.tool_z_mm.size == 0:
+        return None
+    at = trace.contact_index if trace.contact_index is not None else -1
+    return float(trace.tool_z_mm[at])
+
+
 class Session:
     """Writer of one session directory. Thread-safe; every write is its own transaction."""
 
@@ -381,6 +389,7 @@ class Session:
                     "index": index,
                     "x_mm": trace.x_mm,
                     "y_mm": trace.y_mm,
+                    "z_mm": _touch_height(trace),
                     "stop_reason": trace.stop_reason.value,
                     "features": features,
                 },
@@ -556,6 +565,38 @@ class SessionReader:
         """Both microphone channels of a stored probe, if it had audio."""
         data = self._blob(probe_id, "audio")
         return None if data is None else decode_clip(data)
+
+    def keyframe_index(self) -> list[tuple[int, int | None, float]]:
+        """Every keyframe's id, job and time (s), without loading its images."""
+        return [
+            (int(k), j, float(t))
+            for k, j, t in self._db.execute("SELECT id, job_id, time_s FROM keyframes ORDER BY id")
+        ]
+
+    def keyframe(self, keyframe_id: int) -> tuple[RgbdFrame, np.ndarray]:
+        """One keyframe (depth in mm) and its ``T_stage_from_camera`` (4x4)."""
+        row = self._db.execute(
+            "SELECT id, time_s, serial, intrinsics, transform, color, depth FROM keyframes "
+            "WHERE id=?",
+            (keyframe_id,),
+        ).fetchone()
+        if row is None:
+            raise SessionError(f"{self.directory} has no keyframe {keyframe_id}")
+        return self._keyframe_row(row)
+
+    def _keyframe_row(self, row: Any) -> tuple[RgbdFrame, np.ndarray]:
+        kid, time_s, serial, intr, transform, color, depth = row
+        info = json.loads(intr)
+        info["coeffs"] = tuple(info["coeffs"])
+        frame = RgbdFrame(
+            color=_unpng(bytes(color)),
+            depth_mm=_unpng(bytes(depth)).astype(np.float32),
+            intrinsics=CameraIntrinsics(**info),
+            time_s=time_s,
+            frame_number=kid,
+            serial=serial,
+        )
+        return frame, np.array(json.loads(transform))
 
     def keyframes(self) -> list[tuple[int, RgbdFrame, np.ndarray]]:
         """Every keyframe: id, the frame (depth in mm), and ``T_stage_from_camera`` (4x4)."""

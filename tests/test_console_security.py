@@ -444,24 +444,45 @@ class AttackerProcess:
             self._stderr.close()
 
 
-def _wait(condition: Callable[[], Any], timeout_s: float, what: str, step_s: float = 0.02) -> Any:
+def _wait(
+    condition: Callable[[], Any],
+    timeout_s: float,
+    what: str,
+    step_s: float = 0.02,
+    details: Callable[[], str] | None = None,
+) -> Any:
+    """The first truthy value of ``condition()``, polled until ``timeout_s`` (s)."""
     deadline = time.monotonic() + timeout_s
     while True:
         value = condition()
         if value:
             return value
         if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout_s:.0f} s waiting for {what}")
+            more = f": {details()}" if details is not None else ""
+            raise AssertionError(f"timed out after {timeout_s:.0f} s waiting for {what}{more}")
         time.sleep(step_s)
 
 
-def _holds(condition: Callable[[], bool], seconds: float, what: str) -> None:
-    """``condition`` stays true for ``seconds`` (watching for late effects)."""
+def _holds(check: Callable[[], None], seconds: float) -> None:
+    """Run ``check`` (it asserts) again and again for ``seconds``, to catch late effects."""
     deadline = time.monotonic() + seconds
-    while time.monotonic() < deadline:
-        assert condition(), what
+    while True:
+        check()
+        if time.monotonic() >= deadline:
+            return
         time.sleep(0.05)
-    assert condition(), what
+
+
+def _first_change(get: Callable[[], Any], expected: Any, seconds: float) -> Any:
+    """The first value of ``get()`` unequal to ``expected`` within ``seconds``, or ``None``."""
+    deadline = time.monotonic() + seconds
+    while True:
+        value = get()
+        if value != expected:
+            return value
+        if time.monotonic() >= deadline:
+            return None
+        time.sleep(0.05)
 
 
 class _Same:
@@ -567,6 +588,18 @@ def _client_tagged(app: ConsoleApp, tag: tuple[float, ...]) -> int | None:
             assert client_id != 0
             return client_id
     return None
+
+
+def _leftovers(app: ConsoleApp) -> str:
+    """What the console still holds for clients that are gone (for failure messages)."""
+    clients = set(app.console.server.get_clients())
+    operator = app.gate.roles.operator
+    return (
+        f"views {sorted(set(app.views._views) - clients)}, "
+        f"operator panels {sorted(set(app.panels) - clients)}, "
+        f"gate panels {sorted(set(app.gate._panels) - clients)}, "
+        f"operator {operator} ({'connected' if operator in clients else 'gone'})"
+    )
 
 
 @pytest.fixture(scope="module")
@@ -680,6 +713,11 @@ class Attack:
     garbage: dict[str, Any]
     before: dict[str, Any]
     after: dict[str, Any]
+    events: list[Any]
+    """The bus events (other than the live feed's) by the end of the attack."""
+    late: dict[str, Any] | None
+    """The first state seen that differed from ``before`` while watching for late
+    effects after the attack (``None``: none)."""
     observer_id: int
     rogue_id: int
     new_client_served: bool
@@ -706,7 +744,8 @@ def attack(rig: Rig) -> Attack:
         "the share requests to be refused",
     )
     rogue_id = _wait(lambda: _client_tagged(app, ROGUE_TAG), 30, "the rogue browser")
-    _holds(lambda: _state(rig) == before, 1.0, "the console's state changed after the attack")
+
+    late = _first_change(lambda: _state(rig), before, 1.0)
 
     garbage = rig.attacker.run("garbage", port=rig.port)
     with ViserWireClient(rig.port, decode="headers") as newcomer:
@@ -721,6 +760,8 @@ def attack(rig: Rig) -> Attack:
         garbage=garbage,
         before=before,
         after=after,
+        events=list(rig.events),
+        late=late,
         observer_id=observer_id,
         rogue_id=rogue_id,
         new_client_served=new_client_served,
@@ -773,8 +814,10 @@ def test_the_forged_messages_reached_the_server(rig: Rig, attack: Attack) -> Non
 
 
 def test_nothing_was_dispatched_and_nothing_changed(rig: Rig, attack: Attack) -> None:
+    if attack.late is not None:
+        assert attack.late == attack.before, "changed while watching after the attack"
     assert attack.after == attack.before
-    assert not rig.events, rig.events  # the worker published nothing: no job ran
+    assert attack.events == [], attack.events  # the worker published nothing: no job ran
     before = attack.before
     assert before["scan jobs"] == {} and before["session jobs"] == []
     assert before["worker jobs"] == [] and not before["worker busy"]
@@ -821,8 +864,12 @@ def test_browsers_that_vanish_at_once_leave_no_view_behind(rig: Rig, attack: Att
         clients = set(app.console.server.get_clients())
         return set(app.views._views) <= clients and set(app.gate._panels) <= clients
 
-    _wait(nothing_left, 15, "the vanished browsers' views to go")
-    _holds(nothing_left, 0.5, "a vanished browser's view came back")
+    _wait(nothing_left, 15, "the vanished browsers' views to go", details=lambda: _leftovers(app))
+
+    def still_nothing_left() -> None:
+        assert nothing_left(), _leftovers(app)
+
+    _holds(still_nothing_left, 0.5)
     assert app.gate.roles.operator == rig.operator_id
 
 
@@ -852,19 +899,84 @@ def test_the_operator_can_still_run_and_e_stop_and_observers_cannot_clear_it(
     # its click on its own marker selects the probe in its own view: the clicks arrive
     _wait(lambda: observer_view._selected is not None, 30, "the observer's own probe click")
 
-    def still_stopped() -> bool:
+    def still_stopped() -> None:
         now = sum(type(e).__name__ in ("JobStateChanged", "ProbeStarted") for e in rig.events)
-        return (
-            now == dispatches
-            and set(app.state.jobs) == jobs_before | {job}
-            and app.worker.motion.alarm() == alarm
-            and app.worker.motion.position() == stopped_at
-            and operator_view._selected is None
-            and app.gate.roles.operator == rig.operator_id
-        )
+        assert now == dispatches, rig.events[-5:]
+        assert set(app.state.jobs) == jobs_before | {job}
+        assert app.worker.motion.alarm() == alarm
+        assert app.worker.motion.position() == stopped_at
+        assert operator_view._selected is None
+        assert app.gate.roles.operator == rig.operator_id
 
-    _holds(still_stopped, 1.0, "a forged message after the E-stop changed something")
+    _holds(still_stopped, 1.0)
     assert [j for j in _session_jobs(app) if j[0] not in jobs_before] == [(job, "scan", "failed")]
+
+
+def test_a_token_holder_who_leaves_mid_login_leaves_no_operator_behind(
+    tmp_path: Path,
+) -> None:
+    """Clicks "Become operator" with the token and closes the tab at once, many times: the
+    login and the disconnect run on viser's thread pool in either order, and neither a
+    stale operator (which would lock everyone out) nor an orphaned panel may be left."""
+    from app.benches import build_bench
+    from app.config import SimBenchConfig
+    from app.console.app import open_console
+    from hardware.sim.scene import load_scene
+
+    bench = build_bench(SimBenchConfig(scene="concentric", realtime=True, speed=15.0))
+    app = open_console(bench, load_scene("concentric"), tmp_path / "session", port=0, live=False)
+    gate, roles = app.gate, app.gate.roles
+    busy = [0]
+    lock = threading.Lock()
+
+    def counted(inner: Callable[..., Any]) -> Callable[..., Any]:
+        def call(*args: Any) -> Any:
+            with lock:
+                busy[0] += 1
+            try:
+                return inner(*args)
+            finally:
+                with lock:
+                    busy[0] -= 1
+
+        return call
+
+    roles.login = counted(roles.login)  # type: ignore[method-assign]
+    gate._build_operator = counted(gate._build_operator)  # type: ignore[method-assign]
+    port = app.console.server.get_port()
+    try:
+        for _ in range(30):
+            client = ViserWireClient(port, decode="headers")
+            client.wait_for(lambda m: _label(m) == "Become operator", timeout_s=30.0)
+            client.send_gui_update(client.gui_id("Operator token"), {"value": app.token})
+            client.click_button(client.gui_id("Become operator"))
+            client.close()
+
+        def clean() -> bool:
+            clients = set(app.console.server.get_clients())
+            return (
+                busy[0] == 0
+                and (roles.operator is None or roles.operator in clients)
+                and set(app.panels) <= clients
+                and set(gate._panels) <= clients
+            )
+
+        _wait(clean, 15, "the browsers that left to be forgotten", details=lambda: _leftovers(app))
+
+        def still_clean() -> None:
+            assert clean(), _leftovers(app)
+
+        _holds(still_clean, 1.0)
+        with ViserWireClient(port, decode="headers") as last:
+            last.wait_for(lambda m: _label(m) == "Become operator", timeout_s=30.0)
+            last.send_gui_update(last.gui_id("Operator token"), {"value": app.token})
+            last.click_button(last.gui_id("Become operator"))
+            _wait(lambda: roles.operator is not None, 30, "the last browser's login")
+            assert roles.operator in app.console.server.get_clients()
+            assert set(app.panels) == {roles.operator}
+    finally:
+        app.close()
+        bench.close()
 
 
 if __name__ == "__main__":

@@ -18,6 +18,7 @@ from app.benches import Bench
 from app.bus import CloudFrame, EventBus, JobStateChanged
 from app.console.control import Controller
 from app.console.operator import LatestCloud, OperatorPanel
+from app.console.review import ReviewPanel, Timelines, list_session_dirs, review_models
 from app.console.roles import OperatorGate, new_token
 from app.console.scan_state import ProbeMark, ScanState
 from app.console.server import Console, move_camera, show_live, start_console
@@ -148,14 +149,37 @@ def open_console(
     gate = OperatorGate(console.server, token, build_operator)
     server = console.server
 
+    timelines = Timelines()
+    model_dirs = [session_dir.parent] + ([Path(model_path).parent] if model_path else [])
+    models = review_models(model_dirs, [Path(model_path)] if model_path else [])
+    reviews: dict[int, ReviewPanel] = {}
+
     @server.on_client_connect
     def _(client: Any) -> None:
         view = ClientView(client, state, load_clip=reader_lock)
         views.add(client.client_id, view)
+        reviews[client.client_id] = ReviewPanel(
+            client,
+            view,
+            timelines,
+            sessions=lambda: list_session_dirs(session_dir.parent),
+            models=models,
+            live_state=state,
+        )
+        if client.client_id not in server.get_clients():
+            # viser runs this on its thread pool: the browser may have left (and its
+            # disconnect callback run) while the view was being built
+            views.remove(client.client_id)
+            review = reviews.pop(client.client_id, None)
+            if review is not None:
+                review.close()
 
     @server.on_client_disconnect
     def _(client: Any) -> None:
         views.remove(client.client_id)
+        review = reviews.pop(client.client_id, None)
+        if review is not None:
+            review.close()
 
     def on_cloud(event: Any) -> None:
         cloud.update(event.points_mm)
@@ -182,6 +206,7 @@ def open_console(
         panels=app_panels,
     )
     app._closers.append(writer.close)
+    app._closers.append(timelines.close)
     app._closers.append(reader_lock.close)
     app._closers.append(bus.subscribe(on_cloud, kinds=(CloudFrame,)))
     app._closers.append(bus.subscribe(on_job, kinds=(JobStateChanged,)))

@@ -106,6 +106,10 @@ class OperatorGate:
             field.remove()
             button.remove()
             self._panels[client.client_id] = self._build_operator(client)
+            if client.client_id not in self.server.get_clients():
+                # viser runs this and the disconnect callback on its thread pool: if the
+                # browser left meanwhile, its disconnect may have been handled already
+                self._disconnected(client)
 
     def _disconnected(self, client: viser.ClientHandle) -> None:
         if self.roles.leave(client.client_id):

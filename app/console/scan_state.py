@@ -51,7 +51,8 @@ class ProbeMark:
     """Where the tool touched (contact), or where it stopped when it never did."""
     stop_reason: str
     features: dict[str, float]
-    trace: ProbeTrace
+    trace: ProbeTrace | None
+    """The recorded trace (``None`` when replayed: loaded from the session on demand)."""
     probe_id: int | None = None
     probabilities: dict[str, float] | None = None
     predicted: str | None = None
@@ -192,6 +193,12 @@ class ScanState:
                         break
         if what is not None:
             self._changed(what)
+
+    def add_probe(self, mark: ProbeMark) -> None:
+        """Take a finished probe (a replay's, without its trace) into the state."""
+        with self._lock:
+            self.probes.append(mark)
+        self._changed("probes")
 
     # -- reading -------------------------------------------------------------------------
 

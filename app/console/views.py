@@ -26,7 +26,7 @@ import viser
 import viser.uplot as uplot
 
 from app.console.scan_state import JobView, ProbabilityMap, ProbeMark, ScanState
-from hardware.interfaces import AudioClip
+from hardware.interfaces import AudioClip, ProbeTrace
 
 log = logging.getLogger(__name__)
 MM = 0.001
@@ -142,6 +142,7 @@ def _icosphere() -> tuple[npt.NDArray[np.float32], npt.NDArray[np.uint32]]:
 
 
 ClipLoader = Callable[[ProbeMark], AudioClip | None]
+TraceLoader = Callable[[ProbeMark], ProbeTrace | None]
 
 
 class ClientView:
@@ -153,11 +154,13 @@ class ClientView:
         state: ScanState,
         *,
         load_clip: ClipLoader | None = None,
+        load_trace: TraceLoader | None = None,
         order: float = 10.0,
     ) -> None:
         self.client = client
         self.state = state
         self.load_clip = load_clip
+        self.load_trace = load_trace
         self._lock = threading.Lock()
         self._dirty = {"jobs", "probes", "progress", "force"}
         self._class: str | None = state.classes[0] if state.classes else None
@@ -167,6 +170,7 @@ class ClientView:
         self._shown_panel: tuple[Any, ...] | None = None
         self._marker = _icosphere()
         self._probe_keys: list[tuple[int, int]] = []
+        self._probes_handle: Any = None
         self._handles: list[Any] = []
         gui = client.gui
         self._status_folder = gui.add_folder("Scan", order=order)
@@ -220,6 +224,33 @@ class ClientView:
         self._colour_bar.content = colour_bar_html(value)
         self._mark_dirty("probes")
 
+    def set_state(
+        self,
+        state: ScanState,
+        *,
+        load_clip: ClipLoader | None = None,
+        load_trace: TraceLoader | None = None,
+    ) -> None:
+        """Show another scan state (a replayed moment, or back to the live one)."""
+        with self._lock:
+            self.state = state
+            self.load_clip, self.load_trace = load_clip, load_trace
+            self._selected = None
+            self._shown_map = None
+            self._shown_panel = None
+            self._probe_keys = [(-1, -1)]  # forces the markers to be re-sent
+            self._dirty |= {"jobs", "probes", "progress", "force", "panel"}
+
+    def colour_class(self) -> str | None:
+        """The class this viewer colours by."""
+        with self._lock:
+            return self._class
+
+    def probe_count(self) -> int:
+        """How many probes this viewer's scene shows now."""
+        with self._lock:
+            return len(self._probe_keys)
+
     def select(self, key: tuple[int, int] | None) -> None:
         """Show probe ``key`` (job id, index) in the panel; ``None``: the latest."""
         with self._lock:
@@ -266,6 +297,9 @@ class ClientView:
     def _draw_status(self, jobs: dict[int, JobView]) -> None:
         current = self.state.current_job()
         if current is None:
+            self._status.content = "no job yet"
+            self._progress.value = 0.0
+            self._queue.content = ""
             return
         total = current.total or 0
         eta = f", about {current.eta_s:.0f} s left" if current.eta_s else ""
@@ -287,6 +321,10 @@ class ClientView:
         scene = self.client.scene
         current = self.state.current_job()
         if current is None or current.plan is None or current.kind != "scan":
+            if current is None:
+                scene.add_point_cloud(
+                    "/stage/plan", points=np.zeros((0, 3), np.float32), colors=PLANNED_RGB
+                )
             return
         targets = np.asarray(current.plan.targets, dtype=np.float64)
         z = self.state.plan_height(current.id)
@@ -305,6 +343,11 @@ class ClientView:
     ) -> None:
         scene = self.client.scene
         if not probes:
+            handle = getattr(self, "_probes_handle", None)
+            if handle is not None:
+                handle.remove()
+                self._probes_handle = None
+            self._probe_keys = []
             return
         positions = (
             np.array([(m.x_mm, m.y_mm, m.z_mm + LIFT_MM + MARKER_RADIUS_MM) for m in probes]) * MM
@@ -318,7 +361,7 @@ class ClientView:
         colours = probability_rgb(values)
         keys = [m.key for m in probes]
         with self.client.atomic():
-            if len(keys) != len(self._probe_keys):
+            if self._probes_handle is None or len(keys) != len(self._probe_keys):
                 handle = scene.add_batched_meshes_simple(
                     "/stage/probes",
                     vertices=self._marker[0],
@@ -398,8 +441,8 @@ class ClientView:
             f"**{which} probe**: job {mark.job_id}, target {mark.index} at "
             f"({mark.x_mm:.2f}, {mark.y_mm:.2f}) mm, stopped by {mark.stop_reason}"
         )
-        trace = mark.trace
-        if trace.contact_index is not None:
+        trace = mark.trace if mark.trace is not None else self._load(self.load_trace, mark)
+        if trace is not None and trace.contact_index is not None:
             start, stop = trace.contact_index, max(trace.stop_index, trace.contact_index + 1)
             z0 = float(trace.tool_z_mm[start])
             depth = (z0 - trace.tool_z_mm[start : stop + 1]).astype(np.float64)
@@ -418,12 +461,16 @@ class ClientView:
         latest = self.state.latest_clip
         if latest is not None and latest[0] == mark.key:
             return latest[1]
-        if self.load_clip is None:
+        return self._load(self.load_clip, mark)
+
+    @staticmethod
+    def _load(loader: Callable[[ProbeMark], Any] | None, mark: ProbeMark) -> Any:
+        if loader is None:
             return None
         try:
-            return self.load_clip(mark)
+            return loader(mark)
         except Exception as error:  # a missing blob is shown, not raised
-            log.warning("could not load the audio of probe %s: %s", mark.key, error)
+            log.warning("could not load the recording of probe %s: %s", mark.key, error)
             return None
 
     def close(self) -> None:

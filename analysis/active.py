@@ -1,0 +1,740 @@
+"""Active boundary search: an adaptive plan that probes where the boundary is least certain.
+
+Frame and units: the stage frame, millimetres, seconds. The plan works inside a region of
+interest (ROI) polygon, like the spokes plan, and looks for the border of one class (the
+*class of interest*, e.g. ``tpu`` or ``porcine``) against everything else.
+
+How it chooses (after Garg et al., CASE 2016, and the straddle heuristic of Bryan et al.,
+NeurIPS 2005):
+
+1. Candidates: a square grid of ``grid_mm`` over the ROI clipped to the workspace, every
+   point snapped to the stage resolution. Targets are only ever candidates, so the plan
+   never leaves the ROI or the workspace, and a probed candidate (and every candidate
+   closer than ``min_spacing_mm`` to a probed point) is never offered again.
+2. Initial design: ``initial_probes`` space-filling points (a scrambled Halton sequence
+   seeded by ``seed``, snapped to candidates), visited in nearest-neighbour order.
+3. After every probe a *surrogate* (by default a Gaussian process, Matérn 5/2, on the
+   probe's P(class of interest)) is refitted; it gives a mean ``mu`` and a standard
+   deviation ``sigma`` of the probability at every candidate.
+4. The next target maximises the straddle score ``kappa*sigma - |mu - level|`` minus
+   ``travel_weight_per_s`` times the stage's move time (``MotionModel``) from the last
+   probe: high where the surrogate is unsure and near the 0.5 level, cheap to reach.
+5. Stopping: the budget, or the boundary uncertainty falling to ``tolerance_mm``. That
+   uncertainty is the expected area on the wrong side of the estimated boundary,
+   ``sum over candidates of Phi(-|mu - level| / sigma) * grid_mm²``, divided by the
+   length of the estimated boundary (the ``level`` line of ``mu``): a mean displacement
+   of the boundary in mm. Also when no candidate is left.
+
+The plan receives each probe's result through the step protocol of
+``analysis.planning`` (``next`` then ``send`` per probe). It reads ``result
+["probabilities"]`` (``{class: p}``, ``None`` when the probe was not classified) and,
+when present, ``result["x_mm"]``/``["y_mm"]`` (where the probe really was; on a resume
+these come from the session). Unclassified probes still count towards the budget and are
+never repeated, but do not enter the surrogate. Everything is deterministic for a seed:
+the same results give the same targets, so a saved plan (``to_dict``/``Plan.from_dict``)
+replayed with the recorded results continues exactly where it stopped.
+
+Surrogates are pluggable: register a class with ``@register_surrogate("name")`` that has
+``fit(points_xy_mm (N, 2), values (N,))`` and ``predict(points_xy_mm (M, 2)) -> (mean (M,),
+std (M,))``, then build the plan with ``surrogate="name"`` (see docs/EXTENDING.md).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Generator, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any, Protocol, TypeVar, runtime_checkable
+
+import numpy as np
+import numpy.typing as npt
+import shapely
+from shapely.geometry import Polygon, box
+
+from analysis.planning import (
+    MotionModel,
+    Plan,
+    PlanError,
+    Workspace,
+    _as_points,
+    _count,
+    _length,
+    _roi_polygon,
+    register_plan,
+    register_plan_class,
+)
+
+KIND = "active"
+_WORKSPACE = Workspace()
+_MOTION = MotionModel()
+DEFAULT_LEVEL = 0.5
+DEFAULT_KAPPA = 1.96
+MAX_CANDIDATES = 250_000
+
+
+# -- surrogates ---------------------------------------------------------------------------------
+
+
+@runtime_checkable
+class Surrogate(Protocol):
+    """A model of the class probability over the plane, refitted after every probe."""
+
+    def fit(self, points_xy_mm: npt.NDArray[np.float64], values: npt.NDArray[np.float64]) -> None:
+        """Fit to probabilities ``values`` (N,) at ``points_xy_mm`` (N, 2), mm (N may be 0)."""
+        ...
+
+    def predict(
+        self, points_xy_mm: npt.NDArray[np.float64]
+    ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+        """Mean and standard deviation (both (M,)) of the probability at (M, 2) points."""
+        ...
+
+
+SurrogateFactory = TypeVar("SurrogateFactory", bound=Callable[..., Surrogate])
+
+SURROGATES: dict[str, Callable[..., Surrogate]] = {}
+"""Surrogate models by name; add to it with ``register_surrogate``."""
+
+
+def register_surrogate(name: str) -> Callable[[SurrogateFactory], SurrogateFactory]:
+    """Decorator registering a surrogate class (or factory) under ``name``.
+
+    It is called with the plan's ``surrogate_params`` as keyword arguments and must
+    return an object with ``fit`` and ``predict`` (see ``Surrogate``). Refuses a name
+    already taken.
+    """
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"a surrogate needs a non-empty string name, got {name!r}")
+
+    def decorate(factory: SurrogateFactory) -> SurrogateFactory:
+        if name in SURROGATES:
+            raise ValueError(f"surrogate {name!r} is already registered")
+        SURROGATES[name] = factory
+        return factory
+
+    return decorate
+
+
+def make_surrogate(name: str, params: Mapping[str, Any] | None = None) -> Surrogate:
+    """A new surrogate of a registered ``name`` built with ``params``; ``PlanError`` if
+    the name is unknown or the parameters do not fit."""
+    factory = SURROGATES.get(name)
+    if factory is None:
+        known = ", ".join(sorted(SURROGATES)) or "none"
+        raise PlanError(f"{KIND}: unknown surrogate {name!r}; known: {known}")
+    try:
+        model = factory(**dict(params or {}))
+    except (TypeError, ValueError) as error:
+        raise PlanError(f"{KIND}: surrogate {name!r}: {error}") from None
+    if not isinstance(model, Surrogate):
+        raise PlanError(f"{KIND}: surrogate {name!r} has no fit/predict methods")
+    return model
+
+
+def _matern52(distance_mm: np.ndarray, length_mm: float) -> np.ndarray:
+    scaled = math.sqrt(5.0) * distance_mm / length_mm
+    return (1.0 + scaled + scaled * scaled / 3.0) * np.exp(-scaled)
+
+
+def _distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Pairwise Euclidean distances (A, B) between (A, 2) and (B, 2) points."""
+    squared = (a * a).sum(axis=1)[:, None] + (b * b).sum(axis=1)[None, :] - 2.0 * a @ b.T
+    return np.sqrt(np.maximum(squared, 0.0))
+
+
+@register_surrogate("gp")
+class GaussianProcessSurrogate:
+    """Gaussian-process regression of the class probability (Matérn 5/2 kernel).
+
+    Prior: mean ``prior_mean`` (0.5: unknown ground is on the boundary level), amplitude
+    ``amplitude`` (SD of the probability, 0.5), observation noise ``noise`` (SD of a
+    classifier's probability at one point, 0.05). The length scale (mm) is the one of
+    ``length_scales_mm`` with the highest log marginal likelihood, chosen at every fit;
+    a fixed list keeps the fit deterministic and cheap (N ≤ a few hundred probes).
+    ``predict`` returns the latent function's mean and SD (noise excluded).
+    """
+
+    def __init__(
+        self,
+        *,
+        length_scales_mm: Sequence[float] = (2.0, 3.0, 4.0, 6.0, 8.0),
+        noise: float = 0.05,
+        amplitude: float = 0.5,
+        prior_mean: float = 0.5,
+    ) -> None:
+        scales = [float(s) for s in length_scales_mm]
+        if not scales or not all(math.isfinite(s) and s > 0 for s in scales):
+            raise ValueError(f"length_scales_mm must be positive mm, got {length_scales_mm!r}")
+        for name, value in (("noise", noise), ("amplitude", amplitude)):
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a positive number, got {value!r}")
+        self.length_scales_mm = scales
+        self.noise = float(noise)
+        self.amplitude = float(amplitude)
+        self.prior_mean = float(prior_mean)
+        self.length_mm = scales[len(scales) // 2]
+        """The length scale chosen at the last fit, mm."""
+        self._x = np.zeros((0, 2))
+        self._alpha = np.zeros(0)
+        self._chol: np.ndarray | None = None
+        self._cache: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    def fit(self, points_xy_mm: npt.NDArray[np.float64], values: npt.NDArray[np.float64]) -> None:
+        """Fit to ``values`` (N,) at ``points_xy_mm`` (N, 2) mm; N = 0 leaves the prior."""
+        from scipy.linalg import cho_factor, cho_solve
+
+        x = np.asarray(points_xy_mm, dtype=np.float64).reshape(-1, 2)
+        y = np.asarray(values, dtype=np.float64).reshape(-1) - self.prior_mean
+        self._x = x
+        if x.shape[0] == 0:
+            self._chol, self._alpha = None, np.zeros(0)
+            return
+        distance = _distances(x, x)
+        best: tuple[float, float, Any, np.ndarray] | None = None
+        for length in self.length_scales_mm:
+            k = self.amplitude**2 * _matern52(distance, length)
+            k[np.diag_indices_from(k)] += self.noise**2
+            factor = cho_factor(k, lower=True)
+            alpha = cho_solve(factor, y)
+            log_det = 2.0 * float(np.log(np.diag(factor[0])).sum())
+            evidence = -0.5 * float(y @ alpha) - 0.5 * log_det
+            if best is None or evidence > best[0] + 1e-9:
+                best = (evidence, length, factor, alpha)
+        assert best is not None
+        _, self.length_mm, factor, self._alpha = best
+        self._chol = factor[0]
+
+    def _cross_distances(self, points: np.ndarray) -> np.ndarray:
+        """Distances (N, M) from the training points to ``points``; rows for training
+        points already seen with the same query points are reused (an active search
+        asks about the same candidates after every probe)."""
+        cached = self._cache
+        if (
+            cached is not None
+            and cached[0].shape == points.shape
+            and np.array_equal(cached[0], points)
+            and cached[1].shape[0] <= self._x.shape[0]
+            and np.array_equal(cached[1], self._x[: cached[1].shape[0]])
+        ):
+            known = cached[1].shape[0]
+            rows = np.vstack([cached[2], _distances(self._x[known:], points)])
+        else:
+            rows = _distances(self._x, points)
+        self._cache = (points.copy(), self._x.copy(), rows)
+        return rows
+
+    def predict(
+        self, points_xy_mm: npt.NDArray[np.float64]
+    ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+        """Posterior mean and SD of the probability at (M, 2) points, mm; both (M,)."""
+        from scipy.linalg import solve_triangular
+
+        points = np.asarray(points_xy_mm, dtype=np.float64).reshape(-1, 2)
+        if self._chol is None or self._x.shape[0] == 0:
+            return (
+                np.full(points.shape[0], self.prior_mean),
+                np.full(points.shape[0], self.amplitude),
+            )
+        cross = self.amplitude**2 * _matern52(self._cross_distances(points), self.length_mm)
+        mean = self.prior_mean + cross.T @ self._alpha
+        v = solve_triangular(self._chol, cross, lower=True, check_finite=False)
+        variance = self.amplitude**2 - (v * v).sum(axis=0)
+        return mean, np.sqrt(np.maximum(variance, 1e-12))
+
+
+# -- the plan ------------------------------------------------------------------------------------
+
+
+def _radical_inverse(n: int, base: int) -> float:
+    """The van der Corput radical inverse of ``n`` in ``base`` (one Halton coordinate)."""
+    value, scale = 0.0, 1.0 / base
+    while n:
+        n, digit = divmod(n, base)
+        value += digit * scale
+        scale /= base
+    return value
+
+
+def _normal_cdf(z: np.ndarray) -> np.ndarray:
+    from scipy.special import ndtr
+
+    return np.asarray(ndtr(z), dtype=np.float64)
+
+
+def _move_times_s(start: np.ndarray, ends: np.ndarray, motion: MotionModel) -> np.ndarray:
+    """Stage move time (s) from ``start`` (2,) to each of ``ends`` (M, 2), mm: each axis's
+    trapezoidal profile, the slower axis sets the time (as ``MotionModel.move_time_s``)."""
+    d = np.abs(ends - start[None, :])
+    rate, accel = motion.xy_rate_mm_s, motion.xy_accel_mm_s2
+    full = d / rate + rate / accel
+    short = 2.0 * np.sqrt(d / accel)
+    return np.where(d >= rate * rate / accel, full, short).max(axis=1)
+
+
+def _number(where: str, name: str, value: object, *, minimum: float | None = None) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise PlanError(f"{where}: {name} must be a number, got {value!r}")
+    number = float(value)
+    if not math.isfinite(number):
+        raise PlanError(f"{where}: {name} must be finite, got {number}")
+    if minimum is not None and number < minimum:
+        raise PlanError(f"{where}: {name} must be >= {minimum:g}, got {number:g}")
+    return number
+
+
+@dataclass(frozen=True)
+class _Config:
+    """The plan's parameters, parsed and checked (see ``active`` for their meaning)."""
+
+    roi: np.ndarray
+    class_name: str
+    budget: int
+    tolerance_mm: float
+    seed: int
+    travel_weight_per_s: float
+    initial_probes: int
+    grid_mm: float
+    min_spacing_mm: float
+    level: float
+    kappa: float
+    surrogate: str
+    surrogate_params: dict[str, Any]
+    workspace: Workspace
+    motion: MotionModel
+
+
+def _config(params: Mapping[str, Any]) -> _Config:
+    where = KIND
+    required = ("roi_xy_mm", "class_name", "budget")
+    missing = [k for k in required if k not in params]
+    if missing:
+        raise PlanError(f"{where}: saved params are missing {', '.join(missing)}")
+    roi = _as_points(where, "ROI polygon", params["roi_xy_mm"])
+    class_name = params["class_name"]
+    if not isinstance(class_name, str) or not class_name:
+        raise PlanError(f"{where}: class_name must be a class of the model, got {class_name!r}")
+    space = params.get("workspace") or {}
+    try:
+        workspace = Workspace(
+            x_mm=tuple(space.get("x_mm", (0.0, 200.0))),  # pyright: ignore[reportArgumentType]
+            y_mm=tuple(space.get("y_mm", (0.0, 200.0))),  # pyright: ignore[reportArgumentType]
+            resolution_mm=float(space.get("resolution_mm", 1.0 / 320.0)),
+        )
+        motion = MotionModel(**(params.get("motion") or {}))
+    except TypeError as error:
+        raise PlanError(f"{where}: bad workspace or motion model: {error}") from None
+    resolution = workspace.resolution_mm
+    grid = _length(
+        where,
+        "grid",
+        params.get("grid_mm", 0.5),
+        minimum=resolution,
+        reason=f"below the stage resolution {resolution:g} mm",
+    )
+    grid = max(1, round(grid / resolution)) * resolution
+    budget = _count(where, "budget", params["budget"], 1)
+    initial = _count(where, "initial_probes", params.get("initial_probes", 1), 1)
+    surrogate_params = params.get("surrogate_params") or {}
+    if not isinstance(surrogate_params, dict):
+        raise PlanError(f"{where}: surrogate_params must be a dict")
+    level = _number(where, "level", params.get("level", DEFAULT_LEVEL))
+    if not 0.0 < level < 1.0:
+        raise PlanError(f"{where}: level must be between 0 and 1, got {level:g}")
+    return _Config(
+        roi=roi,
+        class_name=class_name,
+        budget=budget,
+        tolerance_mm=_number(where, "tolerance_mm", params.get("tolerance_mm", 0.0), minimum=0),
+        seed=_count(where, "seed", params.get("seed", 0), 0),
+        travel_weight_per_s=_number(
+            where, "travel_weight_per_s", params.get("travel_weight_per_s", 0.0), minimum=0
+        ),
+        initial_probes=min(initial, budget),
+        grid_mm=grid,
+        min_spacing_mm=_length(
+            where,
+            "min_spacing",
+            params.get("min_spacing_mm", grid),
+            minimum=resolution,
+            reason=f"below the stage resolution {resolution:g} mm",
+        ),
+        level=level,
+        kappa=_number(where, "kappa", params.get("kappa", DEFAULT_KAPPA), minimum=0),
+        surrogate=str(params.get("surrogate", "gp")),
+        surrogate_params=dict(surrogate_params),
+        workspace=workspace,
+        motion=motion,
+    )
+
+
+@dataclass(frozen=True)
+class _Candidates:
+    """The candidate grid: points (M, 2) mm, their (row, column) in the bounding grid of
+    ``shape`` (H, W) with axes ``x_mm`` (W,), ``y_mm`` (H,); the search region polygon."""
+
+    points: np.ndarray
+    rows: np.ndarray
+    columns: np.ndarray
+    x_mm: np.ndarray
+    y_mm: np.ndarray
+    region: Polygon
+
+
+def _candidates(config: _Config) -> _Candidates:
+    where = KIND
+    roi = _roi_polygon(where, config.roi)
+    space = config.workspace
+    region = shapely.intersection(
+        roi, box(space.x_mm[0], space.y_mm[0], space.x_mm[1], space.y_mm[1])
+    )
+    if region.is_empty or region.area <= 0:
+        raise PlanError(f"{where}: the ROI lies outside the workspace")
+    if not isinstance(region, Polygon):  # a non-convex ROI cut by the workspace edge
+        region = max(getattr(region, "geoms", []), key=lambda g: g.area)
+    res, grid = space.resolution_mm, config.grid_mm
+    minx, miny, maxx, maxy = region.bounds
+    x0 = math.ceil(minx / res - 1e-9) * res
+    y0 = math.ceil(miny / res - 1e-9) * res
+    nx = math.floor((maxx - x0) / grid + 1e-9) + 1
+    ny = math.floor((maxy - y0) / grid + 1e-9) + 1
+    if nx * ny > MAX_CANDIDATES:
+        raise PlanError(
+            f"{where}: a {nx} x {ny} candidate grid is too fine; use a grid above {grid:g} mm"
+        )
+    steps_per_cell = round(grid / res)
+    xs = (round(x0 / res) + steps_per_cell * np.arange(nx)) * res
+    ys = (round(y0 / res) + steps_per_cell * np.arange(ny)) * res
+    gx, gy = np.meshgrid(xs, ys)
+    inside = shapely.intersects_xy(region, gx, gy)
+    rows, columns = np.nonzero(inside)
+    if rows.size == 0:
+        raise PlanError(f"{where}: the ROI holds no point of a {grid:g} mm grid; draw it larger")
+    points = np.column_stack([xs[columns], ys[rows]])
+    return _Candidates(points, rows, columns, xs, ys, region)
+
+
+@register_plan_class(KIND)
+@dataclass(frozen=True, eq=False, repr=False)
+class ActivePlan(Plan):
+    """An adaptive boundary search (see the module docstring); built by ``active``.
+
+    It has no fixed targets (``targets`` is empty): ``steps()`` chooses each one from the
+    results so far. ``probe_count`` is the budget (an upper bound: the tolerance can stop
+    it earlier); ``estimated_duration_s`` and ``travel_mm`` are estimates for a preview.
+    """
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.targets.shape[0]:
+            raise PlanError(f"{KIND}: an adaptive plan has no fixed targets")
+        config = _config(self.params)
+        object.__setattr__(self, "_config", config)
+        object.__setattr__(self, "_grid", _candidates(config))
+
+    @property
+    def config(self) -> _Config:
+        """The parsed parameters."""
+        return self.__dict__["_config"]
+
+    @property
+    def candidates_xy_mm(self) -> npt.NDArray[np.float64]:
+        """Every point the plan may probe, (M, 2) mm (inside the ROI and the workspace,
+        on the stage resolution)."""
+        return self.__dict__["_grid"].points
+
+    @property
+    def region(self) -> Polygon:
+        """The search region: the ROI clipped to the workspace (shapely polygon, mm)."""
+        return self.__dict__["_grid"].region
+
+    @property
+    def probe_count(self) -> int:
+        """The budget: the most probes the plan will make."""
+        return self.config.budget
+
+    def _typical_move_mm(self) -> float:
+        return math.sqrt(self.region.area / max(1, self.config.budget))
+
+    def estimated_duration_s(self, model: MotionModel = _MOTION) -> float:
+        """An estimate, s: the budget's probe cycles plus, before each probe but the
+        first, a move of sqrt(ROI area / budget) mm along both axes."""
+        step = self._typical_move_mm() / math.sqrt(2.0)
+        move = model.move_time_s((0.0, 0.0), (step, step))
+        return self.config.budget * model.probe_s + (self.config.budget - 1) * move
+
+    def travel_mm(self) -> float:
+        """An estimate, mm: budget − 1 moves of sqrt(ROI area / budget) mm."""
+        return (self.config.budget - 1) * self._typical_move_mm()
+
+    def validate(self, workspace: Workspace = _WORKSPACE) -> None:
+        """``PlanError`` naming the first candidate outside ``workspace`` (the bench's)."""
+        for index, (x, y) in enumerate(self.candidates_xy_mm):
+            why = workspace.outside(float(x), float(y))
+            if why is not None:
+                raise PlanError(f"{KIND}: candidate {index} at ({x:.2f}, {y:.2f}) mm {why}")
+
+    def search(self) -> ActiveSearch:
+        """A fresh search: its ``steps()`` is this plan's generator, and its attributes
+        show the state (points so far, the surrogate's map, uncertainty, why it stopped)."""
+        return ActiveSearch(self)
+
+    def steps(self) -> Generator[tuple[float, float], object, None]:
+        """Targets one at a time as (x, y) mm, each chosen after the previous result."""
+        return self.search().steps()
+
+
+class ActiveSearch:
+    """The running state of one ``ActivePlan`` search (one per ``steps()`` call).
+
+    Attributes after each probe: ``points_xy_mm`` (probed points, (n, 2) mm), ``values``
+    (their P(class), ``None`` when unclassified), ``mean`` and ``std`` (the surrogate at
+    every candidate, (M,)), ``uncertainty_mm`` (the stopping figure, mm) and
+    ``stop_reason`` (``budget``, ``tolerance`` or ``exhausted`` once it has stopped).
+    """
+
+    def __init__(self, plan: ActivePlan) -> None:
+        self.plan = plan
+        self.config = plan.config
+        self._grid: _Candidates = plan.__dict__["_grid"]
+        self.candidates = self._grid.points
+        count = self.candidates.shape[0]
+        self.available = np.ones(count, dtype=bool)
+        self.points: list[tuple[float, float]] = []
+        self.values: list[float | None] = []
+        self.mean = np.full(count, self.config.level)
+        self.std = np.full(count, 1.0)
+        self.uncertainty_mm = math.inf
+        self.stop_reason: str | None = None
+        self.surrogate = make_surrogate(self.config.surrogate, self.config.surrogate_params)
+        rng = np.random.default_rng(self.config.seed)
+        self._jitter = rng.uniform(0.0, 1e-9, count)  # a seeded tie-break, far below any score
+        self._design_rng = rng
+
+    @property
+    def points_xy_mm(self) -> npt.NDArray[np.float64]:
+        """Probed points so far, (n, 2) mm."""
+        return np.array(self.points, dtype=np.float64).reshape(-1, 2)
+
+    # -- the generator -------------------------------------------------------------------
+
+    def steps(self) -> Generator[tuple[float, float], object, None]:
+        """The step protocol: yields (x, y) mm, receives each probe's result."""
+        config = self.config
+        design = self._initial_design()
+        for k in range(config.budget):
+            if k < len(design) and self.available[design[k]]:
+                index: int | None = design[k]
+            else:
+                index = self._choose()
+            if index is None:
+                self.stop_reason = "exhausted"
+                return
+            x, y = (float(v) for v in self.candidates[index])
+            result = yield (x, y)
+            self._record(index, result)
+            if k + 1 >= len(design):
+                self._fit()
+                if self.uncertainty_mm <= config.tolerance_mm and k + 1 < config.budget:
+                    self.stop_reason = "tolerance"
+                    return
+        self.stop_reason = "budget"
+
+    # -- pieces --------------------------------------------------------------------------
+
+    def _initial_design(self) -> list[int]:
+        """``initial_probes`` candidates spread over the region, in nearest-neighbour order.
+
+        The points of a Halton sequence (bases 2 and 3) shifted by a seeded random offset
+        (a Cranley-Patterson rotation) over the region's bounding box, those inside the
+        region each snapped to the nearest candidate not within ``min_spacing_mm`` of one
+        already chosen.
+        """
+        count = self.config.initial_probes
+        region = self._grid.region
+        minx, miny, maxx, maxy = region.bounds
+        offset = self._design_rng.uniform(0.0, 1.0, 2)
+        spacing = self.config.min_spacing_mm - 1e-9
+        chosen: list[int] = []
+        free = np.ones(self.candidates.shape[0], dtype=bool)
+        n = 0
+        while len(chosen) < count and free.any() and n < 10_000 + 100 * count:
+            n += 1
+            u = (np.array([_radical_inverse(n, 2), _radical_inverse(n, 3)]) + offset) % 1.0
+            point = np.array([minx + u[0] * (maxx - minx), miny + u[1] * (maxy - miny)])
+            if not shapely.intersects_xy(region, point[0], point[1]):
+                continue
+            d = np.hypot(*(self.candidates - point).T)
+            d[~free] = np.inf
+            index = int(np.argmin(d))
+            chosen.append(index)
+            free &= np.hypot(*(self.candidates - self.candidates[index]).T) >= spacing
+        if not chosen:
+            return []
+        order = [chosen[0]]
+        rest = chosen[1:]
+        while rest:
+            last = self.candidates[order[-1]]
+            gaps = [float(np.hypot(*(self.candidates[i] - last))) for i in rest]
+            order.append(rest.pop(int(np.argmin(gaps))))
+        return order
+
+    def _record(self, index: int, result: object) -> None:
+        """Keep the probe (where it really was, and its P(class)); retire its neighbours."""
+        point = self.candidates[index]
+        value: float | None = None
+        if isinstance(result, Mapping):
+            x, y = result.get("x_mm"), result.get("y_mm")
+            if isinstance(x, (int, float)) and isinstance(y, (int, float)):
+                recorded = np.array([float(x), float(y)])
+                # where the stage really was: the candidate itself unless it is off by
+                # more than a stage step (then the recorded point is what was probed)
+                if float(np.hypot(*(recorded - point))) > self.config.workspace.resolution_mm:
+                    point = recorded
+            probabilities = result.get("probabilities")
+            if isinstance(probabilities, Mapping) and probabilities:
+                if self.config.class_name not in probabilities:
+                    raise PlanError(
+                        f"{KIND}: the model has no class {self.config.class_name!r} "
+                        f"(its classes: {', '.join(sorted(map(str, probabilities)))})"
+                    )
+                value = float(probabilities[self.config.class_name])
+        self.points.append((float(point[0]), float(point[1])))
+        self.values.append(value)
+        self.available[index] = False
+        near = np.hypot(*(self.candidates - point).T) < self.config.min_spacing_mm - 1e-9
+        self.available &= ~near
+
+    def _fit(self) -> None:
+        """Refit the surrogate and update the map and the uncertainty."""
+        config = self.config
+        known = [i for i, v in enumerate(self.values) if v is not None]
+        if not known and len(self.values) >= config.initial_probes:
+            raise PlanError(
+                f"{KIND}: none of the first {len(self.values)} probes was classified; an "
+                "active search needs a model (give the scan one)"
+            )
+        x = self.points_xy_mm[known]
+        y = np.array([self.values[i] for i in known], dtype=np.float64)
+        self.surrogate.fit(x, y)
+        self.mean, self.std = self.surrogate.predict(self.candidates)
+        self.uncertainty_mm = self._uncertainty_mm()
+
+    def _uncertainty_mm(self) -> float:
+        """Expected misplaced area (mm²) over the estimated boundary's length (mm)."""
+        import contourpy
+
+        config = self.config
+        gap = np.abs(self.mean - config.level)
+        wrong = _normal_cdf(-gap / np.maximum(self.std, 1e-12))
+        area = float(wrong.sum()) * config.grid_mm**2
+        grid = self._grid
+        field = np.full((grid.y_mm.size, grid.x_mm.size), np.nan)
+        field[grid.rows, grid.columns] = self.mean
+        length = 0.0
+        if grid.x_mm.size >= 2 and grid.y_mm.size >= 2:
+            generator = contourpy.contour_generator(
+                grid.x_mm, grid.y_mm, np.ma.masked_invalid(field)
+            )
+            for line in generator.lines(config.level):
+                line = np.asarray(line)
+                if line.shape[0] >= 2:
+                    length += float(np.linalg.norm(np.diff(line, axis=0), axis=1).sum())
+        return area / max(length, config.grid_mm)
+
+    def _choose(self) -> int | None:
+        """The available candidate with the best straddle score net of travel cost."""
+        if not self.available.any():
+            return None
+        config = self.config
+        score = config.kappa * self.std - np.abs(self.mean - config.level) + self._jitter
+        if self.points and config.travel_weight_per_s > 0:
+            here = np.asarray(self.points[-1])
+            score = score - config.travel_weight_per_s * _move_times_s(
+                here, self.candidates, config.motion
+            )
+        score = np.where(self.available, score, -np.inf)
+        return int(np.argmax(score))
+
+
+@register_plan(KIND)
+def active(
+    roi_xy_mm: npt.ArrayLike,
+    class_name: str,
+    budget: int = 60,
+    tolerance_mm: float = 0.0,
+    seed: int = 0,
+    travel_weight_per_s: float = 0.02,
+    initial_probes: int | None = None,
+    grid_mm: float = 0.5,
+    min_spacing_mm: float | None = None,
+    surrogate: str = "gp",
+    surrogate_params: Mapping[str, Any] | None = None,
+    *,
+    workspace: Workspace = _WORKSPACE,
+    motion_model: MotionModel = _MOTION,
+) -> ActivePlan:
+    """An active boundary search for ``class_name`` inside an ROI polygon ((K, 2) mm).
+
+    Args:
+        roi_xy_mm: ROI vertices in the stage frame, mm (simple, non-zero area; as spokes).
+        class_name: The class whose border is sought (a class of the scan's model).
+        budget: At most this many probes.
+        tolerance_mm: Stop early once the boundary uncertainty (the expected displacement
+            of the estimated boundary, mm; see the module docstring) is at or below this
+            (0: run to the budget).
+        seed: Seed of the initial design and the tie-break: the same seed and results
+            give the same targets.
+        travel_weight_per_s: Score lost per second of stage move to a candidate (the
+            straddle score is in probability units): 0 ignores travel.
+        initial_probes: Space-filling probes before the first adaptive choice (default:
+            a tenth of the budget, at least 6 and at most the budget).
+        grid_mm: Spacing of the candidate grid, mm (rounded to the stage resolution).
+        min_spacing_mm: Never probe closer than this to an earlier probe, mm (default:
+            ``grid_mm``, so no point is probed twice).
+        surrogate: Registered surrogate name (``gp``: ``GaussianProcessSurrogate``).
+        surrogate_params: Keyword arguments of the surrogate (JSON-ready).
+        workspace: The bench's reachable XY range and resolution (candidates are clipped
+            to it and saved with the plan).
+        motion_model: Stage timing used for the travel cost.
+    """
+    if initial_probes is None:
+        initial_probes = min(_count(KIND, "budget", budget, 1), max(6, round(budget / 10)))
+    params: dict[str, Any] = {
+        "roi_xy_mm": _as_points(KIND, "ROI polygon", roi_xy_mm).tolist(),
+        "class_name": class_name,
+        "budget": budget,
+        "tolerance_mm": tolerance_mm,
+        "seed": seed,
+        "travel_weight_per_s": travel_weight_per_s,
+        "initial_probes": initial_probes,
+        "grid_mm": grid_mm,
+        "surrogate": surrogate,
+        "surrogate_params": dict(surrogate_params or {}),
+        "workspace": {
+            "x_mm": list(workspace.x_mm),
+            "y_mm": list(workspace.y_mm),
+            "resolution_mm": workspace.resolution_mm,
+        },
+        "motion": {
+            "xy_rate_mm_s": motion_model.xy_rate_mm_s,
+            "xy_accel_mm_s2": motion_model.xy_accel_mm_s2,
+            "probe_s": motion_model.probe_s,
+        },
+        "level": DEFAULT_LEVEL,
+        "kappa": DEFAULT_KAPPA,
+    }
+    if min_spacing_mm is not None:
+        params["min_spacing_mm"] = min_spacing_mm
+    config = _config(params)  # normalises numbers (and refuses bad ones) before saving
+    params.update(
+        budget=config.budget,
+        tolerance_mm=config.tolerance_mm,
+        seed=config.seed,
+        travel_weight_per_s=config.travel_weight_per_s,
+        initial_probes=config.initial_probes,
+        grid_mm=config.grid_mm,
+        min_spacing_mm=config.min_spacing_mm,
+    )
+    plan = ActivePlan(kind=KIND, params=params, targets=np.zeros((0, 2)))
+    make_surrogate(plan.config.surrogate, plan.config.surrogate_params)  # refuse it now
+    return plan

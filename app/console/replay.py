@@ -1,0 +1,232 @@
+"""A recorded session as a timeline: the state of the scan after any moment, rebuilt by
+feeding the stored events into a fresh ``ScanState`` (the state the live console
+draws from), so a replay is drawn by exactly the code that draws a live scan.
+
+Opening reads only the event log and the job table; traces, audio and keyframe
+images are read when a view asks for them. A session still being written can be
+opened, and ``refresh()`` picks up what was added since.
+"""
+
+from __future__ import annotations
+
+import bisect
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from analysis.planning import Plan, PlanError
+from app.bus import JobStateChanged, ProbeClassified, Progress
+from app.console.scan_state import ProbeMark, ScanState
+from app.session import SessionError, SessionReader
+from hardware.interfaces import AudioClip, ProbeTrace, RgbdFrame
+
+
+@dataclass(frozen=True)
+class Moment:
+    """What the scan looked like after ``events`` events (at ``time_s`` from the start)."""
+
+    state: ScanState
+    events: int
+    time_s: float
+    probes: int
+    keyframe_id: int | None
+    tool_xy_mm: tuple[float, float] | None
+
+
+class SessionTimeline:
+    """The events of one session directory, ready to be scrubbed."""
+
+    def __init__(self, directory: Path) -> None:
+        self.directory = Path(directory)
+        self._reader = SessionReader(self.directory)  # SessionError: missing, foreign, corrupt
+        self._lock = threading.Lock()
+        try:
+            self.meta = self._reader.meta()
+            if "schema_version" not in self.meta:
+                raise SessionError(
+                    f"{self.directory} is not a delineate session (no schema version)"
+                )
+        except SessionError:
+            self._reader.close()
+            raise
+        except Exception as error:
+            self._reader.close()
+            raise SessionError(f"{self.directory} is corrupt or not a session: {error}") from None
+        self._events: list[dict[str, Any]] = []
+        self._jobs: dict[int, dict[str, Any]] = {}
+        self._plans: dict[int, Plan | None] = {}
+        self._z_cache: dict[int, float] = {}
+        self._probe_positions: list[int] = []
+        """Event position just after each probe event."""
+        self.refresh()
+
+    # -- loading -------------------------------------------------------------------------
+
+    def refresh(self) -> int:
+        """Read events recorded since the last call (a session still being written);
+        returns how many are new."""
+        with self._lock:
+            last = self._events[-1]["seq"] if self._events else 0
+            try:
+                new = [e for e in self._reader.events() if e["seq"] > last]
+                jobs = {j["id"]: j for j in self._reader.jobs()}
+            except Exception as error:
+                raise SessionError(f"{self.directory}: cannot read its events: {error}") from None
+            for job_id, job in jobs.items():
+                if job_id not in self._plans:
+                    self._plans[job_id] = _plan_of(job)
+            self._jobs = jobs
+            for event in new:
+                self._events.append(event)
+                if event["kind"] == "probe":
+                    self._probe_positions.append(len(self._events))
+            return len(new)
+
+    @property
+    def event_count(self) -> int:
+        return len(self._events)
+
+    @property
+    def probe_count(self) -> int:
+        return len(self._probe_positions)
+
+    @property
+    def start_s(self) -> float:
+        return float(self._events[0]["time_s"]) if self._events else 0.0
+
+    @property
+    def duration_s(self) -> float:
+        """Wall time from the first to the last event, s."""
+        return float(self._events[-1]["time_s"]) - self.start_s if self._events else 0.0
+
+    # -- positions -----------------------------------------------------------------------
+
+    def position_of_probe(self, k: int) -> int:
+        """Events up to and including the k-th probe's classification (k probes shown);
+        ``k`` is clipped to 0..probe_count."""
+        k = max(0, min(int(k), self.probe_count))
+        if k == 0:
+            return self._probe_positions[0] - 1 if self._probe_positions else len(self._events)
+        end = self._probe_positions[k] - 1 if k < self.probe_count else len(self._events)
+        return end
+
+    def position_at(self, time_s: float) -> int:
+        """Events recorded up to ``time_s`` seconds after the first."""
+        times = [e["time_s"] for e in self._events]
+        return bisect.bisect_right(times, self.start_s + float(time_s))
+
+    def moment(self, position: int) -> Moment:
+        """The scan after the first ``position`` events."""
+        position = max(0, min(int(position), len(self._events)))
+        state = ScanState()
+        index_of: dict[int, tuple[int, int]] = {}
+        counts: dict[int, int] = {}
+        seen_jobs: set[int] = set()
+        keyframe_id, tool = None, None
+        for event in self._events[:position]:
+            kind, payload = event["kind"], event["payload"]
+            job_id: int = event["job_id"] if event["job_id"] is not None else 0
+            if job_id not in seen_jobs and job_id in self._jobs:
+                seen_jobs.add(job_id)
+                job = self._jobs[job_id]
+                plan = self._plans.get(job_id)
+                state.job_planned(job_id, str(job["spec"].get("kind", job["kind"])), plan)
+            if kind == "job_state":
+                state.apply(
+                    JobStateChanged(
+                        event["time_s"], job_id, payload["state"], payload.get("message", "")
+                    )
+                )
+            elif kind == "probe":
+                mark = _mark(event, self._z(event))
+                index_of[event["probe_id"]] = mark.key
+                state.add_probe(mark)
+                counts[job_id] = counts.get(job_id, 0) + 1
+                plan = self._plans.get(job_id)
+                total = plan.probe_count if plan is not None else None
+                state.apply(Progress(event["time_s"], job_id, counts[job_id], total, None))
+                tool = (mark.x_mm, mark.y_mm)
+            elif kind == "prediction" and event["probe_id"] in index_of:
+                job, index = index_of[event["probe_id"]]
+                state.apply(
+                    ProbeClassified(
+                        event["time_s"],
+                        job,
+                        index,
+                        payload["probabilities"],
+                        payload["predicted"],
+                        probe_id=event["probe_id"],
+                    )
+                )
+            elif kind == "keyframe":
+                keyframe_id = int(payload["keyframe_id"])
+        time_s = float(self._events[position - 1]["time_s"]) - self.start_s if position else 0.0
+        probes = bisect.bisect_right(self._probe_positions, position)
+        return Moment(state, position, time_s, probes, keyframe_id, tool)
+
+    def _z(self, event: dict[str, Any]) -> float:
+        """The probe's touch height, mm: from the event, or (sessions recorded before it
+        was logged) from its trace, read once."""
+        z = event["payload"].get("z_mm")
+        if z is not None:
+            return float(z)
+        probe_id = event["probe_id"]
+        if probe_id not in self._z_cache:
+            try:
+                with self._lock:
+                    trace = self._reader.trace(probe_id)
+                at = trace.contact_index if trace.contact_index is not None else -1
+                self._z_cache[probe_id] = float(trace.tool_z_mm[at])
+            except (SessionError, IndexError):
+                self._z_cache[probe_id] = 0.0
+        return self._z_cache[probe_id]
+
+    # -- blobs on demand -----------------------------------------------------------------
+
+    def trace(self, mark: ProbeMark) -> ProbeTrace | None:
+        if mark.probe_id is None:
+            return None
+        with self._lock:
+            return self._reader.trace(mark.probe_id)
+
+    def clip(self, mark: ProbeMark) -> AudioClip | None:
+        if mark.probe_id is None:
+            return None
+        with self._lock:
+            return self._reader.clip(mark.probe_id)
+
+    def keyframe(self, keyframe_id: int) -> tuple[RgbdFrame, np.ndarray]:
+        with self._lock:
+            return self._reader.keyframe(keyframe_id)
+
+    def close(self) -> None:
+        with self._lock:
+            self._reader.close()
+
+
+def _plan_of(job: dict[str, Any]) -> Plan | None:
+    plan = job["spec"].get("plan")
+    if not plan or job["spec"].get("kind", "scan") != "scan":
+        return None
+    try:
+        return Plan.from_dict(plan)
+    except PlanError:
+        return None
+
+
+def _mark(event: dict[str, Any], z_mm: float) -> ProbeMark:
+    payload = event["payload"]
+    return ProbeMark(
+        job_id=int(event["job_id"]),
+        index=int(payload["index"]),
+        x_mm=float(payload["x_mm"]),
+        y_mm=float(payload["y_mm"]),
+        z_mm=z_mm,
+        stop_reason=str(payload["stop_reason"]),
+        features=dict(payload.get("features") or {}),
+        trace=None,
+        probe_id=event["probe_id"],
+    )
