@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -147,33 +148,62 @@ def _grid_axes(
     return lo[0] + step_mm * np.arange(counts[0]), lo[1] + step_mm * np.arange(counts[1])
 
 
-def interpolated_map(
-    points_xy_mm: npt.ArrayLike, values: npt.ArrayLike, *, step_mm: float = 0.5
-) -> GridMap:
-    """Piecewise-linear interpolation of probe values (N,) at ``points_xy_mm`` (N, 2) over
-    their Delaunay triangulation; NaN outside the probes' convex hull.
-
-    Needs at least three probes not on one line.
-    """
-    from scipy.interpolate import LinearNDInterpolator
-    from scipy.spatial import QhullError
+def triangulate(points_xy_mm: npt.ArrayLike) -> Any:
+    """The Delaunay triangulation of probe positions (N, 2) mm, as a
+    ``matplotlib.tri.Triangulation`` (scipy's Qhull builds it; matplotlib's trapezoid
+    map finds the triangle of each grid point, fast even on a regular raster, where
+    scipy's own point location degrades badly). Needs three probes not on one line."""
+    import matplotlib.tri as mtri
+    from scipy.spatial import Delaunay, QhullError
 
     points = np.asarray(points_xy_mm, dtype=np.float64).reshape(-1, 2)
-    value = np.asarray(values, dtype=np.float64).reshape(-1)
-    if points.shape[0] != value.shape[0]:
-        raise MapError(f"{points.shape[0]} probe positions but {value.shape[0]} values")
     if points.shape[0] < 3:
         raise MapError(f"a map needs at least 3 probes, got {points.shape[0]}")
     spread = points - points.mean(axis=0)
     if np.linalg.matrix_rank(spread, tol=1e-6) < 2:
         raise MapError("the probes lie on one line: a map needs an area")
-    x, y = _grid_axes(points.min(axis=0), points.max(axis=0), step_mm)
     try:
-        interpolator = LinearNDInterpolator(points, value)
+        simplices = Delaunay(points).simplices
     except QhullError as error:
         raise MapError(f"the probes cannot be triangulated: {error}") from None
-    gx, gy = np.meshgrid(x, y)
-    return GridMap(x, y, np.asarray(interpolator(gx, gy), dtype=np.float64))
+    return mtri.Triangulation(points[:, 0], points[:, 1], simplices)
+
+
+def interpolate_on(
+    triangulation: Any, values: npt.ArrayLike, x_mm: npt.ArrayLike, y_mm: npt.ArrayLike
+) -> npt.NDArray[np.float64]:
+    """Piecewise-linear values (one per triangulated probe) at grid lines ``x_mm`` (W,)
+    by ``y_mm`` (H,): (H, W), NaN outside the triangulation."""
+    import matplotlib.tri as mtri
+
+    value = np.asarray(values, dtype=np.float64).reshape(-1)
+    if value.shape[0] != triangulation.x.shape[0]:
+        raise MapError(f"{triangulation.x.shape[0]} probe positions but {value.shape[0]} values")
+    gx, gy = np.meshgrid(np.asarray(x_mm, np.float64), np.asarray(y_mm, np.float64))
+    out = mtri.LinearTriInterpolator(triangulation, value)(gx, gy)
+    return np.ma.filled(out.astype(np.float64), np.nan)
+
+
+def interpolated_map(
+    points_xy_mm: npt.ArrayLike,
+    values: npt.ArrayLike,
+    *,
+    step_mm: float = 0.5,
+    triangulation: Any = None,
+) -> GridMap:
+    """Piecewise-linear interpolation of probe values (N,) at ``points_xy_mm`` (N, 2) over
+    their Delaunay triangulation (``triangulate``; pass one to reuse it), on a grid of
+    ``step_mm`` over their bounding box; NaN outside the probes' convex hull.
+
+    Needs at least three probes not on one line.
+    """
+    points = np.asarray(points_xy_mm, dtype=np.float64).reshape(-1, 2)
+    value = np.asarray(values, dtype=np.float64).reshape(-1)
+    if points.shape[0] != value.shape[0]:
+        raise MapError(f"{points.shape[0]} probe positions but {value.shape[0]} values")
+    tri = triangulation if triangulation is not None else triangulate(points)
+    x, y = _grid_axes(points.min(axis=0), points.max(axis=0), step_mm)
+    return GridMap(x, y, interpolate_on(tri, value, x, y))
 
 
 def radial_grid_map(

@@ -19,10 +19,12 @@ import numpy.typing as npt
 from analysis.maps import (
     GridMap,
     MapError,
+    interpolate_on,
     interpolated_map,
     level_lines,
     radial_grid_map,
     spokes_from_plan,
+    triangulate,
 )
 from analysis.planning import Plan
 from app.bus import (
@@ -290,9 +292,10 @@ def _probability_map(
         grid = _radial(plan, marks, p, step_mm)
         method = "radial"
     try:
+        tri = triangulate(xy)
         if grid is None:
-            grid, method = interpolated_map(xy, p, step_mm=step_mm), "linear"
-        heights = _heights_on(grid, xy, z)
+            grid, method = interpolated_map(xy, p, step_mm=step_mm, triangulation=tri), "linear"
+        heights = _heights_on(grid, tri, xy, z)
     except MapError:
         return None
     lines = []
@@ -319,21 +322,16 @@ def _radial(plan: Plan, marks: list[ProbeMark], p: np.ndarray, step_mm: float) -
     return radial_grid_map((float(center[0]), float(center[1])), spokes, step_mm=step_mm)
 
 
-def _heights_on(grid: GridMap, xy: np.ndarray, z: np.ndarray) -> np.ndarray:
+def _heights_on(grid: GridMap, tri: Any, xy: np.ndarray, z: np.ndarray) -> np.ndarray:
     """Probed surface height on the grid: linear inside the probes' hull, nearest outside."""
     from scipy.interpolate import NearestNDInterpolator
 
     gx, gy = np.meshgrid(grid.x_mm, grid.y_mm)
+    inside = interpolate_on(tri, z, grid.x_mm, grid.y_mm)
+    if np.isfinite(inside).all():
+        return inside
     nearest = NearestNDInterpolator(xy, z)(gx, gy)
-    try:
-        linear = interpolated_map(xy, z, step_mm=grid.step_mm or 1.0)
-        inside = _sample(
-            linear.x_mm, linear.y_mm, linear.values, np.column_stack([gx.ravel(), gy.ravel()])
-        )
-        inside = inside.reshape(gx.shape)
-        return np.where(np.isfinite(inside), inside, nearest)
-    except MapError:
-        return nearest
+    return np.where(np.isfinite(inside), inside, nearest)
 
 
 def _sample(x: np.ndarray, y: np.ndarray, values: np.ndarray, points: np.ndarray) -> np.ndarray:
