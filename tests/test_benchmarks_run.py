@@ -119,3 +119,23 @@ def test_bench_console_prints_one_json_line():
             assert phase[key] is not None and phase[key] > 0, (name, key)
         assert phase["min_client_hz"] > 0
         assert phase["frame_to_wire_ms_median"] <= phase["frame_to_wire_ms_p90"]
+
+
+def test_bench_review_prints_one_json_line():
+    out = (
+        subprocess.run(
+            [sys.executable, str(BENCHMARKS / "bench_review.py"), "--quick"],
+            capture_output=True,
+            text=True,
+            check=True,
+            timeout=300,
+            cwd=BENCHMARKS.parents[1],
+        )
+        .stdout.strip()
+        .splitlines()
+    )
+    assert len(out) == 1
+    figures = json.loads(out[0])
+    assert figures["probes"] == 200
+    assert figures["open_s"] > 0 and figures["jump_ms_median"] > 0
+    assert isinstance(figures["meets_goal"], bool)
