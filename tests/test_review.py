@@ -183,6 +183,11 @@ def test_two_reviewers_scrub_independently_in_the_browser(recorded):
             pages[0].get_by_text("Play").click()
             assert panels[1].view.probe_count() == 12
 
+            # A reviewer hears the latest probe shown: an audio player with its recording.
+            pages[1].wait_for_selector("audio", state="attached", timeout=20_000)
+            src = pages[1].locator("audio").first.get_attribute("src") or ""
+            assert src.startswith("data:audio/wav;base64,") and len(src) > 10_000
+
             # Re-classify and compare maps side by side.
             pages[1].get_by_role("button", name="Re-classify and compare").click()
             _wait(lambda: panels[1].comparison.visible, 30, "the comparison image")

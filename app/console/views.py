@@ -122,6 +122,30 @@ def spectrogram_image(clip: AudioClip, height_px: int = 64) -> npt.NDArray[np.ui
     return np.concatenate(rows[:-1], axis=0)
 
 
+def wav_bytes(clip: AudioClip) -> bytes:
+    """The clip as a 16-bit PCM WAV file (left microphone on the left channel)."""
+    import io
+
+    from scipy.io import wavfile
+
+    pcm = (np.clip(clip.samples, -1.0, 1.0) * 32767).astype(np.int16)
+    buffer = io.BytesIO()
+    wavfile.write(buffer, int(round(clip.rate_hz)), pcm)
+    return buffer.getvalue()
+
+
+def audio_html(clip: AudioClip) -> str:
+    """An audio player for the clip (the two microphones as left and right)."""
+    import base64
+
+    data = base64.b64encode(wav_bytes(clip)).decode("ascii")
+    return (
+        '<div style="font-size:0.8em">listen (left and right microphones)</div>'
+        f'<audio controls preload="none" style="width:100%" src="data:audio/wav;base64,{data}">'
+        "</audio>"
+    )
+
+
 def _viridis() -> npt.NDArray[np.uint8]:
     import matplotlib
 
@@ -209,6 +233,7 @@ class ClientView:
             self._spectrogram = gui.add_image(
                 np.zeros((8, 8, 3), np.uint8), label="spectrograms (left, right; 0-8 kHz)"
             )
+            self._audio = gui.add_html("")
             self._details = gui.add_markdown("")
         self._class_dropdown.on_update(self._class_changed)
         self._show_map.on_update(lambda _event: self._mark_dirty("probes"))
@@ -453,8 +478,10 @@ class ClientView:
         clip = self._clip_of(mark)
         if clip is not None and clip.samples.shape[0] >= 1024:
             self._spectrogram.image = spectrogram_image(clip)
+            self._audio.content = audio_html(clip)
         else:
             self._spectrogram.image = np.full((8, 8, 3), 255, np.uint8)
+            self._audio.content = ""
         self._details.content = _details_markdown(mark)
 
     def _clip_of(self, mark: ProbeMark) -> AudioClip | None:
