@@ -3,6 +3,7 @@ the session; a calibration job updates the pose everywhere it is used."""
 
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
@@ -95,3 +96,66 @@ def test_every_failure_says_what_to_do():
     assert "force limit" in what_to_do("BenchError: force limit tripped at target 3")
     assert "USB" in what_to_do("DeviceDisconnectedError: the serial port disappeared")
     assert "kept in the session" in what_to_do("ValueError: something else")
+
+
+def test_an_operator_selects_a_box_and_probes_a_single_clicked_point(tmp_path):
+    """Through viser's own protocol (no browser): log in, shift-drag a rectangle for a
+    box ROI with its preview, then a single probe at a clicked point."""
+    from tests.viser_wire import ViserWireClient
+
+    bench = build_bench(SimBenchConfig(scene="materials", realtime=True, speed=20.0))
+    app = open_console(bench, load_scene("materials"), tmp_path / "s", port=0, live=False)
+    try:
+        port = app.console.server.get_port()
+        with ViserWireClient(port, send_initial_camera=False) as operator:
+            operator.send_camera(
+                position=(0.1, 0.1, 0.3),
+                wxyz=(0.0, 1.0, 0.0, 0.0),  # looking straight down
+                look_at=(0.1, 0.1, 0.0),
+                up_direction=(0.0, 1.0, 0.0),
+                fov_rad=0.8,
+            )
+            deadline = time.monotonic() + 20
+            while not app.console.server.get_clients() and time.monotonic() < deadline:
+                time.sleep(0.05)
+            operator.wait_for(lambda m: "Become operator" in str(m.data), timeout_s=20)
+            operator.send_gui_update(operator.gui_id("Operator token"), {"value": app.token})
+            operator.click_button(operator.gui_id("Become operator"))
+            deadline = time.monotonic() + 20
+            while not app.panels and time.monotonic() < deadline:
+                time.sleep(0.05)
+            (panel,) = app.panels.values()
+            operator.scene_rect_select((0.4, 0.4), (0.6, 0.6), modifier="shift")
+            deadline = time.monotonic() + 10
+            while not panel.drawing.ready and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert panel.drawing.mode == "box" and panel.drawing.ready
+            roi = panel.drawing.roi_xy_mm()
+            assert roi.mean(axis=0) == pytest.approx((100.0, 100.0), abs=0.5)
+            # the rectangle's corners through the camera: 0.2 of the half-width each side
+            half_width = 300.0 * 0.2 * math.tan(0.4) * 1280 / 720
+            assert np.ptp(roi[:, 0]) == pytest.approx(2 * half_width, abs=0.5)
+            assert panel.preview is not None and panel.preview.kind == "spokes"
+
+            operator.send_gui_update(
+                operator.gui_id("Plan", kind="GuiDropdownMessage"), {"value": "single"}
+            )
+            operator.scene_click((0.1, 0.1, 0.3), (0.1, 0.0, -1.0))  # 30 mm right of centre
+            deadline = time.monotonic() + 10
+            while (
+                panel.preview is None or panel.preview.probe_count != 1
+            ) and time.monotonic() < deadline:
+                time.sleep(0.05)
+            target = panel.preview.targets[0]
+            assert target == pytest.approx((130.0, 100.0), abs=0.5)
+            operator.click_button(operator.gui_id("Run"))
+            deadline = time.monotonic() + 10
+            while not app.state.jobs and time.monotonic() < deadline:
+                time.sleep(0.05)
+            (job,) = app.state.jobs
+            assert _wait_final(app, job) == "completed"
+            (probe,) = app.state.probes
+            assert (probe.x_mm, probe.y_mm) == pytest.approx((130.0, 100.0), abs=0.01)
+    finally:
+        app.close()
+        bench.close()
