@@ -74,7 +74,9 @@ def write_session(directory: Path, probes: int, seed: int = 0) -> None:
             features = {"stiffness_n_per_mm": 0.5 if soft else 8.0, "indentation_mm": 2.0}
             probe_id = session.record_probe(job, index, trace, clip, features)
             p = float(np.clip(rng.normal(0.9 if soft else 0.1, 0.05), 0, 1))
-            session.record_prediction(probe_id, {"tpu": p, "pla": 1 - p}, "tpu" if p > 0.5 else "pla")
+            session.record_prediction(
+                probe_id, {"tpu": p, "pla": 1 - p}, "tpu" if p > 0.5 else "pla"
+            )
         session.set_job_state(job, "completed")
     finally:
         session.close()
