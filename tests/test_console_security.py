@@ -48,6 +48,10 @@ if TYPE_CHECKING:
     from app.console.app import ConsoleApp
     from app.console.operator import OperatorPanel
 
+pytestmark = pytest.mark.filterwarnings(
+    # views built for browsers that already left (the vanishing-browser tests)
+    "ignore:Queued a .* on a closed connection:UserWarning"
+)
 ROOT = Path(__file__).resolve().parents[1]
 MM = 0.001
 ROI_CENTRE_MM = (100.0, 100.0)
@@ -650,7 +654,9 @@ def rig(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Rig]:
         assert operator_id is not None
         assert set(app.console.server.get_clients()) == {operator_id}
         panel = _wait(lambda: app.panels.get(operator_id), 30, "the operator's panel")
-        operator.wait_for(lambda m: _label(m) == "Close polygon", timeout_s=30.0)
+        # (its view is built by another connect callback, which may finish after the login)
+        _wait(lambda: app.views.view(operator_id), 60, "the operator's view")
+        operator.wait_for(lambda m: _label(m) == "Cancel", timeout_s=30.0)  # its last control
         assert operator.gui_id("Run", kind="GuiButtonMessage") == panel.run_button._impl.uuid
         _wait(
             lambda: not set(old_login.values()) & operator.gui_ids, 30, "the login panel's removal"
@@ -887,6 +893,14 @@ def test_the_operator_can_still_run_and_e_stop_and_observers_cannot_clear_it(
     alarm = app.worker.motion.alarm()
     assert alarm is not None and "estop" in alarm.code
     _wait(lambda: (job, "scan", "failed") in _session_jobs(app), 30, "the session's record")
+    _wait(
+        lambda: any(
+            (getattr(e, "job_id", None), getattr(e, "state", None)) == (job, "failed")
+            for e in rig.events
+        ),
+        30,
+        "our bus subscriber to see the scan fail too",  # (after the state and the session)
+    )
 
     # With the alarm latched, the attackers press Home, Run, Resume, ... and click probes.
     stopped_at = app.worker.motion.position()
@@ -973,7 +987,7 @@ def test_a_token_holder_who_leaves_mid_login_leaves_no_operator_behind(
             last.click_button(last.gui_id("Become operator"))
             _wait(lambda: roles.operator is not None, 30, "the last browser's login")
             assert roles.operator in app.console.server.get_clients()
-            assert set(app.panels) == {roles.operator}
+            _wait(lambda: set(app.panels) == {roles.operator}, 30, "its panel, and only its")
     finally:
         app.close()
         bench.close()
