@@ -88,7 +88,7 @@ class OperatorGate:
         server.on_client_disconnect(self._disconnected)
 
     def _connected(self, client: viser.ClientHandle) -> None:
-        folder = client.gui.add_folder("Role")
+        folder = client.gui.add_folder("Role", order=-100)  # the login comes first
         with folder:
             status = client.gui.add_markdown("**observer**: you can watch; nothing here moves")
             field = client.gui.add_text("Operator token", initial_value="")
