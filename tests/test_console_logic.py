@@ -301,3 +301,27 @@ def test_spectrogram_image_stacks_both_microphones():
     # the brightest row of each half sits at its tone (1 kHz low in the top half)
     top, bottom = image[:64].sum(axis=(1, 2)), image[66:].sum(axis=(1, 2))
     assert np.argmax(top) > np.argmax(bottom)
+
+
+def test_an_active_search_comes_from_the_drawing_and_needs_a_class():
+    d = Drawing()
+    _square(d, 20.0)
+    d.close()
+    params = PlanParameters(budget=30, boundary_class="tpu")
+    plan = plan_from_drawing("active", d, params, Workspace(), classes=("pla", "tpu"))
+    assert plan.kind == "active" and 0 < plan.probe_count <= 30
+    assert describe_plan(plan, MotionModel()).startswith("active:")
+    with pytest.raises(ControlError, match="needs a classifier"):
+        plan_from_drawing("active", d, params, Workspace())
+    with pytest.raises(ControlError, match="choose the class"):
+        plan_from_drawing(
+            "active", d, PlanParameters(boundary_class="fat"), Workspace(), classes=("pla", "tpu")
+        )
+    with pytest.raises(ControlError, match="budget must be between"):
+        plan_from_drawing(
+            "active",
+            d,
+            PlanParameters(budget=1, boundary_class="tpu"),
+            Workspace(),
+            classes=("tpu",),
+        )

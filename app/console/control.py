@@ -20,7 +20,7 @@ from app.jobs import Job, JobSpec, Worker
 from app.session import Session
 from hardware.interfaces import ProbeSettings
 
-PLAN_KINDS = ("spokes", "raster", "polyline", "single")
+PLAN_KINDS = ("spokes", "raster", "polyline", "single", "active")
 
 
 class ControlError(ValueError):
@@ -37,6 +37,10 @@ class PlanParameters:
     raster_step_mm: float = 2.0
     spacing_mm: float = 2.0
     offset_mm: float = 0.0
+    budget: int = 60
+    tolerance_mm: float = 0.0
+    boundary_class: str = ""
+    """Active search: the class whose border is sought."""
 
     def checked(self) -> PlanParameters:
         """Itself, or a ``ControlError`` naming the first value out of range."""
@@ -47,6 +51,8 @@ class PlanParameters:
             "raster_step_mm": (0.1, 50.0),
             "spacing_mm": (0.1, 50.0),
             "offset_mm": (0.0, 20.0),
+            "budget": (3, 2000),
+            "tolerance_mm": (0.0, 20.0),
         }
         for name, (lo, hi) in ranges.items():
             value = getattr(self, name)
@@ -54,15 +60,22 @@ class PlanParameters:
                 raise ControlError(f"{name} must be a number, got {value!r}")
             if not lo <= value <= hi:
                 raise ControlError(f"{name} must be between {lo:g} and {hi:g}, got {value:g}")
-        if int(self.n_spokes) != self.n_spokes:
-            raise ControlError(f"n_spokes must be a whole number, got {self.n_spokes}")
+        for name in ("n_spokes", "budget"):
+            if int(getattr(self, name)) != getattr(self, name):
+                raise ControlError(f"{name} must be a whole number, got {getattr(self, name)}")
         return self
 
 
 def plan_from_drawing(
-    kind: str, drawing: Drawing, params: PlanParameters, workspace: Workspace
+    kind: str,
+    drawing: Drawing,
+    params: PlanParameters,
+    workspace: Workspace,
+    *,
+    classes: tuple[str, ...] = (),
 ) -> Plan:
-    """The plan of ``kind`` over what was drawn; validated against ``workspace``."""
+    """The plan of ``kind`` over what was drawn; validated against ``workspace``.
+    ``classes`` are the classifier's (an active search needs one of them)."""
     if kind not in PLAN_KINDS:
         raise ControlError(f"unknown plan kind {kind!r}; one of {', '.join(PLAN_KINDS)}")
     params = params.checked()
@@ -78,6 +91,21 @@ def plan_from_drawing(
                 vertices_xy_mm=drawing.line_xy_mm(),
                 spacing_mm=params.spacing_mm,
                 offset_mm=params.offset_mm,
+            )
+        elif kind == "active":
+            if not classes:
+                raise ControlError("an active search needs a classifier: start with --model")
+            if params.boundary_class not in classes:
+                raise ControlError(
+                    f"choose the class whose boundary to find (one of {', '.join(classes)})"
+                )
+            plan = build_plan(
+                "active",
+                roi_xy_mm=drawing.roi_xy_mm(),
+                class_name=params.boundary_class,
+                budget=int(params.budget),
+                tolerance_mm=params.tolerance_mm,
+                workspace=workspace,
             )
         elif kind == "spokes":
             plan = build_plan(

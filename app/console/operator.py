@@ -113,6 +113,14 @@ class OperatorPanel:
             self.raster_step = gui.add_number("Raster step (mm)", 2.0, min=0.1, max=50.0, step=0.1)
             self.spacing = gui.add_number("Line spacing (mm)", 2.0, min=0.1, max=50.0, step=0.1)
             self.offset = gui.add_number("Line offset (mm)", 0.0, min=0.0, max=20.0, step=0.5)
+            classes = list(controller.state.classes)
+            self.boundary_class = gui.add_dropdown(
+                "Boundary of", options=classes or ["(no classifier)"], hint="active search"
+            )
+            self.budget = gui.add_number("Budget (probes)", 60, min=3, max=2000, step=1)
+            self.tolerance = gui.add_number(
+                "Tolerance (mm)", 0.0, min=0.0, max=20.0, step=0.1, hint="0: use the budget"
+            )
             self.label = gui.add_text("Label (for training)", initial_value="")
             self.preview_text = gui.add_markdown("draw an ROI to see the plan")
             self.run_button = gui.add_button("Run", color="green", disabled=True)
@@ -168,6 +176,9 @@ class OperatorPanel:
             self.raster_step,
             self.spacing,
             self.offset,
+            self.boundary_class,
+            self.budget,
+            self.tolerance,
         ):
             handle.on_update(lambda _e: self._guarded(self._update_preview))
         self.client.scene.on_click()(self._clicked)
@@ -306,6 +317,9 @@ class OperatorPanel:
             raster_step_mm=number(self.raster_step, "raster step"),
             spacing_mm=number(self.spacing, "line spacing"),
             offset_mm=number(self.offset, "line offset"),
+            budget=int(number(self.budget, "budget")),
+            tolerance_mm=number(self.tolerance, "tolerance"),
+            boundary_class=str(self.boundary_class.value),
         ).checked()
 
     def _update_preview(self) -> None:
@@ -387,4 +401,5 @@ def _what_to_draw(kind: str) -> str:
         "raster": "draw and close a polygon (or shift-drag a box) to raster",
         "polyline": "choose Shape: polyline and click along the line",
         "single": "click the point to probe",
+        "active": "draw and close a polygon (or shift-drag a box) where the boundary is",
     }.get(kind, "choose a plan")
