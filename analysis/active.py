@@ -4,21 +4,37 @@ Frame and units: the stage frame, millimetres, seconds. The plan works inside a 
 interest (ROI) polygon, like the spokes plan, and looks for the border of one class (the
 *class of interest*, e.g. ``tpu`` or ``porcine``) against everything else.
 
-How it chooses (after Garg et al., CASE 2016, and the straddle heuristic of Bryan et al.,
-NeurIPS 2005):
+How it chooses (after Garg et al., CASE 2016, GP adaptive sampling, and the straddle /
+level-set heuristics of Bryan et al., NeurIPS 2005):
 
 1. Candidates: a square grid of ``grid_mm`` over the ROI clipped to the workspace, every
    point snapped to the stage resolution. Targets are only ever candidates, so the plan
    never leaves the ROI or the workspace, and a probed candidate (and every candidate
    closer than ``min_spacing_mm`` to a probed point) is never offered again.
-2. Initial design: ``initial_probes`` space-filling points (a scrambled Halton sequence
-   seeded by ``seed``, snapped to candidates), visited in nearest-neighbour order.
+2. Initial design: ``initial_probes`` points, a third along the ROI's edge (so the
+   probes' hull covers the ROI) and the rest space-filling (a Halton sequence with a
+   seeded shift), snapped to candidates and visited in nearest-neighbour order.
 3. After every probe a *surrogate* (by default a Gaussian process, Matérn 5/2, on the
    probe's P(class of interest)) is refitted; it gives a mean ``mu`` and a standard
    deviation ``sigma`` of the probability at every candidate.
-4. The next target maximises the straddle score ``kappa*sigma - |mu - level|`` minus
+4. The next target (acquisition ``bisect``, the default) is whichever of two moves
+   promises more, both measured in mm of possible boundary error, less
    ``travel_weight_per_s`` times the stage's move time (``MotionModel``) from the last
-   probe: high where the surrogate is unsure and near the 0.5 level, cheap to reach.
+   probe:
+
+   * *bisect a bracket*: a bracket is an edge of the classified probes' Delaunay
+     triangulation whose ends lie on either side of the 0.5 level (where the boundary
+     estimate of ``analysis.maps.estimate_boundary`` crosses it). The widest bracket
+     longer than ``bracket_mm`` scores half its length, and is split at the free
+     candidate nearest its 0.5 crossing;
+   * *explore*: a candidate where the surrogate finds the boundary plausible
+     (``|mu - level| <= kappa*sigma``) scores its distance to the nearest probe times
+     ``2*Phi(-|mu - level| / sigma)`` (1 on the surrogate's level line, towards 0 where
+     it is sure). This follows the boundary into unprobed stretches and finds parts
+     that no bracket spans yet.
+
+   With acquisition ``straddle`` the target maximises the straddle score
+   ``kappa*sigma - |mu - level|`` less the travel cost (probability units).
 5. Stopping: the budget, or the boundary uncertainty falling to ``tolerance_mm``. That
    uncertainty is the expected area on the wrong side of the estimated boundary,
    ``sum over candidates of Phi(-|mu - level| / sigma) * grid_mm²``, divided by the
@@ -157,7 +173,7 @@ class GaussianProcessSurrogate:
     def __init__(
         self,
         *,
-        length_scales_mm: Sequence[float] = (2.0, 3.0, 4.0, 6.0, 8.0),
+        length_scales_mm: Sequence[float] = (4.0, 6.0, 8.0),
         noise: float = 0.05,
         amplitude: float = 0.5,
         prior_mean: float = 0.5,
@@ -297,10 +313,23 @@ class _Config:
     min_spacing_mm: float
     level: float
     kappa: float
+    acquisition: str
+    bracket_mm: float
     surrogate: str
     surrogate_params: dict[str, Any]
     workspace: Workspace
     motion: MotionModel
+
+
+ACQUISITIONS = ("bisect", "straddle")
+
+
+def _acquisition(value: object) -> str:
+    if value not in ACQUISITIONS:
+        raise PlanError(
+            f"{KIND}: acquisition must be one of {', '.join(ACQUISITIONS)}, got {value!r}"
+        )
+    return str(value)
 
 
 def _config(params: Mapping[str, Any]) -> _Config:
@@ -360,6 +389,14 @@ def _config(params: Mapping[str, Any]) -> _Config:
         ),
         level=level,
         kappa=_number(where, "kappa", params.get("kappa", DEFAULT_KAPPA), minimum=0),
+        acquisition=_acquisition(params.get("acquisition", "bisect")),
+        bracket_mm=_length(
+            where,
+            "bracket",
+            params.get("bracket_mm", 2.0 * grid),
+            minimum=grid,
+            reason=f"below the candidate grid {grid:g} mm",
+        ),
         surrogate=str(params.get("surrogate", "gp")),
         surrogate_params=dict(surrogate_params),
         workspace=workspace,
@@ -544,30 +581,43 @@ class ActiveSearch:
     def _initial_design(self) -> list[int]:
         """``initial_probes`` candidates spread over the region, in nearest-neighbour order.
 
-        The points of a Halton sequence (bases 2 and 3) shifted by a seeded random offset
-        (a Cranley-Patterson rotation) over the region's bounding box, those inside the
-        region each snapped to the nearest candidate not within ``min_spacing_mm`` of one
-        already chosen.
+        A third at equal arc length along the region's edge (from a seeded start), so the
+        probes' hull covers the region; the rest from a Halton sequence (bases 2 and 3)
+        shifted by a seeded random offset (a Cranley-Patterson rotation) over the region's
+        bounding box, those inside it. Each point is snapped to the nearest candidate not
+        within ``min_spacing_mm`` of one already chosen.
         """
         count = self.config.initial_probes
         region = self._grid.region
         minx, miny, maxx, maxy = region.bounds
-        offset = self._design_rng.uniform(0.0, 1.0, 2)
+        offset = self._design_rng.uniform(0.0, 1.0, 3)
         spacing = self.config.min_spacing_mm - 1e-9
         chosen: list[int] = []
         free = np.ones(self.candidates.shape[0], dtype=bool)
-        n = 0
-        while len(chosen) < count and free.any() and n < 10_000 + 100 * count:
-            n += 1
-            u = (np.array([_radical_inverse(n, 2), _radical_inverse(n, 3)]) + offset) % 1.0
-            point = np.array([minx + u[0] * (maxx - minx), miny + u[1] * (maxy - miny)])
-            if not shapely.intersects_xy(region, point[0], point[1]):
-                continue
+
+        def take(point: np.ndarray) -> None:
+            nonlocal free
             d = np.hypot(*(self.candidates - point).T)
             d[~free] = np.inf
             index = int(np.argmin(d))
             chosen.append(index)
             free &= np.hypot(*(self.candidates - self.candidates[index]).T) >= spacing
+
+        # a third on the region's edge, so the probes' hull covers it ...
+        edge = region.exterior
+        on_edge = count // 3
+        for k in range(on_edge):
+            if free.any():
+                at = (k + offset[2]) / on_edge * edge.length
+                take(np.asarray(edge.interpolate(at).coords[0]))
+        # ... the rest spread over it
+        n = 0
+        while len(chosen) < count and free.any() and n < 10_000 + 100 * count:
+            n += 1
+            u = (np.array([_radical_inverse(n, 2), _radical_inverse(n, 3)]) + offset[:2]) % 1.0
+            point = np.array([minx + u[0] * (maxx - minx), miny + u[1] * (maxy - miny)])
+            if shapely.intersects_xy(region, point[0], point[1]):
+                take(point)
         if not chosen:
             return []
         order = [chosen[0]]
@@ -642,9 +692,18 @@ class ActiveSearch:
         return area / max(length, config.grid_mm)
 
     def _choose(self) -> int | None:
-        """The available candidate with the best straddle score net of travel cost."""
+        """The next candidate (see the module docstring): with ``bisect``, whichever is
+        wider, the widest bracket (half its length) or the largest gap (distance to the
+        nearest probe) among candidates where the surrogate finds the boundary plausible;
+        with ``straddle``, the best straddle score."""
         if not self.available.any():
             return None
+        if self.config.acquisition == "bisect":
+            return self._bisect_or_explore()
+        return self._straddle()
+
+    def _straddle(self) -> int:
+        """The available candidate with the best straddle score net of travel cost."""
         config = self.config
         score = config.kappa * self.std - np.abs(self.mean - config.level) + self._jitter
         if self.points and config.travel_weight_per_s > 0:
@@ -654,6 +713,84 @@ class ActiveSearch:
             )
         score = np.where(self.available, score, -np.inf)
         return int(np.argmax(score))
+
+    def _brackets(self) -> tuple[np.ndarray, np.ndarray]:
+        """Edges of the classified probes' Delaunay triangulation whose ends lie on
+        opposite sides of ``level``: their lengths (E,) mm and the ``level`` crossing
+        (E, 2) mm of the probability linear along each (where the boundary estimate of
+        ``analysis.maps.estimate_boundary`` crosses them)."""
+        from scipy.spatial import Delaunay, QhullError
+
+        known = [i for i, v in enumerate(self.values) if v is not None]
+        empty = (np.zeros(0), np.zeros((0, 2)))
+        if len(known) < 3:
+            return empty
+        points = self.points_xy_mm[known]
+        values = np.array([self.values[i] for i in known], dtype=np.float64)
+        try:
+            triangles = Delaunay(points).simplices
+        except QhullError:
+            return empty  # all on one line so far
+        edges = np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]])
+        edges = np.unique(np.sort(edges, axis=1), axis=0)
+        above = values >= self.config.level
+        edges = edges[above[edges[:, 0]] != above[edges[:, 1]]]
+        if edges.shape[0] == 0:
+            return empty
+        a, b = points[edges[:, 0]], points[edges[:, 1]]
+        va, vb = values[edges[:, 0]], values[edges[:, 1]]
+        t = np.clip((self.config.level - va) / (vb - va), 0.0, 1.0)
+        return np.hypot(*(b - a).T), a + t[:, None] * (b - a)
+
+    def _bisect_or_explore(self) -> int:
+        """Bisection of the widest boundary bracket, or exploration of the widest gap
+        where the boundary may pass, both scored in mm (how far the boundary could be
+        from where the probes put it) less the travel cost."""
+        config = self.config
+        free = np.flatnonzero(self.available)
+        here = np.asarray(self.points[-1]) if self.points else None
+        unclassified = self.points_xy_mm[[v is None for v in self.values]]
+
+        def travel(points: np.ndarray) -> np.ndarray:
+            if here is None or config.travel_weight_per_s <= 0:
+                return np.zeros(points.shape[0])
+            return config.travel_weight_per_s * _move_times_s(here, points, config.motion)
+
+        best_index, best_score = None, -np.inf
+        lengths, crossings = self._brackets()
+        wide = np.flatnonzero(lengths > config.bracket_mm + 1e-9)
+        if wide.size:
+            score = lengths[wide] / 2.0 - travel(crossings[wide])
+            for edge, value in zip(wide[np.argsort(-score, kind="stable")], np.sort(score)[::-1]):
+                if unclassified.shape[0] and (
+                    np.hypot(*(unclassified - crossings[edge]).T).min() < lengths[edge] / 2.0
+                ):
+                    continue  # a probe there told nothing (no contact): leave this bracket
+                gaps = np.hypot(*(self.candidates[free] - crossings[edge]).T)
+                nearest = int(np.argmin(gaps + self._jitter[free]))
+                if gaps[nearest] < lengths[edge] / 2.0 - 1e-9:  # strictly inside the bracket
+                    best_index, best_score = int(free[nearest]), float(value)
+                    break
+        plausible = free[np.abs(self.mean[free] - config.level) <= config.kappa * self.std[free]]
+        if plausible.size:
+            probed = self.points_xy_mm
+            gap = np.full(plausible.size, np.inf)
+            for start in range(0, probed.shape[0], 256):
+                chunk = probed[start : start + 256]
+                d = np.hypot(
+                    self.candidates[plausible, None, 0] - chunk[None, :, 0],
+                    self.candidates[plausible, None, 1] - chunk[None, :, 1],
+                ).min(axis=1)
+                gap = np.minimum(gap, d)
+            doubt = 2.0 * _normal_cdf(
+                -np.abs(self.mean[plausible] - config.level)
+                / np.maximum(self.std[plausible], 1e-12)
+            )  # 1 on the surrogate's level line, towards 0 where it is sure
+            score = gap * doubt - travel(self.candidates[plausible]) + self._jitter[plausible]
+            k = int(np.argmax(score))
+            if best_index is None or score[k] > best_score:
+                best_index = int(plausible[k])
+        return best_index if best_index is not None else self._straddle()
 
 
 @register_plan(KIND)
@@ -669,6 +806,9 @@ def active(
     min_spacing_mm: float | None = None,
     surrogate: str = "gp",
     surrogate_params: Mapping[str, Any] | None = None,
+    kappa: float = DEFAULT_KAPPA,
+    acquisition: str = "bisect",
+    bracket_mm: float | None = None,
     *,
     workspace: Workspace = _WORKSPACE,
     motion_model: MotionModel = _MOTION,
@@ -693,6 +833,11 @@ def active(
             ``grid_mm``, so no point is probed twice).
         surrogate: Registered surrogate name (``gp``: ``GaussianProcessSurrogate``).
         surrogate_params: Keyword arguments of the surrogate (JSON-ready).
+        kappa: Weight of the surrogate's SD in the straddle score (exploration).
+        acquisition: ``bisect`` (split the widest boundary bracket first, the straddle
+            score once every bracket is within ``bracket_mm``) or ``straddle`` only.
+        bracket_mm: A bracket (a Delaunay edge between probes on either side of the
+            level) this short or shorter is resolved, mm (default: twice ``grid_mm``).
         workspace: The bench's reachable XY range and resolution (candidates are clipped
             to it and saved with the plan).
         motion_model: Stage timing used for the travel cost.
@@ -711,18 +856,21 @@ def active(
         "surrogate": surrogate,
         "surrogate_params": dict(surrogate_params or {}),
         "workspace": {
-            "x_mm": list(workspace.x_mm),
-            "y_mm": list(workspace.y_mm),
-            "resolution_mm": workspace.resolution_mm,
+            "x_mm": [float(v) for v in workspace.x_mm],
+            "y_mm": [float(v) for v in workspace.y_mm],
+            "resolution_mm": float(workspace.resolution_mm),
         },
         "motion": {
-            "xy_rate_mm_s": motion_model.xy_rate_mm_s,
-            "xy_accel_mm_s2": motion_model.xy_accel_mm_s2,
-            "probe_s": motion_model.probe_s,
+            "xy_rate_mm_s": float(motion_model.xy_rate_mm_s),
+            "xy_accel_mm_s2": float(motion_model.xy_accel_mm_s2),
+            "probe_s": float(motion_model.probe_s),
         },
         "level": DEFAULT_LEVEL,
-        "kappa": DEFAULT_KAPPA,
+        "kappa": kappa,
+        "acquisition": acquisition,
     }
+    if bracket_mm is not None:
+        params["bracket_mm"] = bracket_mm
     if min_spacing_mm is not None:
         params["min_spacing_mm"] = min_spacing_mm
     config = _config(params)  # normalises numbers (and refuses bad ones) before saving
@@ -733,6 +881,8 @@ def active(
         travel_weight_per_s=config.travel_weight_per_s,
         initial_probes=config.initial_probes,
         grid_mm=config.grid_mm,
+        kappa=config.kappa,
+        bracket_mm=config.bracket_mm,
         min_spacing_mm=config.min_spacing_mm,
     )
     plan = ActivePlan(kind=KIND, params=params, targets=np.zeros((0, 2)))

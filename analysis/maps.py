@@ -1,5 +1,10 @@
 """Probability maps from classified probes, the boundary they imply, and its error.
 
+Boundaries from any classified probes (``estimate_boundary``): the 0.5 line of one
+class's probability, or the borders between the argmax regions of several classes, on a
+grid, inside an ROI. Errors against the truth (``region_errors``, ``boundary_errors``):
+the mean and Hausdorff boundary distance (mm) and the symmetric-difference area (mm²).
+
 Radial interpolation (the paper's spokes): a point at polar (r, θ) about the spokes'
 centre takes, on each of the two spokes around θ, the value linearly interpolated at
 radius r along that spoke (held constant past its ends), then blends the two linearly
@@ -335,9 +340,11 @@ def probability_field(
     """Probe values (N,) at ``points_xy_mm`` (N, 2) interpolated onto a grid covering the
     bounding box of ``domain`` (plus one step), mm.
 
-    Piecewise linear over the probes' Delaunay triangulation; outside their convex hull
-    (or when fewer than three probes span an area) each grid point takes the value of the
-    nearest probe, so the field has a value everywhere (no NaN).
+    Piecewise linear over the probes' Delaunay triangulation. Outside their convex hull
+    each grid point takes the interpolated value at the nearest point of the hull's edge
+    (the field is extended unchanged along the hull's normals, so no islands appear
+    beyond it); when fewer than three probes span an area, the nearest probe's value. The
+    field has a value everywhere (no NaN).
     """
     from scipy.interpolate import LinearNDInterpolator, NearestNDInterpolator
     from scipy.spatial import QhullError
@@ -358,10 +365,22 @@ def probability_field(
     spread = points - points.mean(axis=0)
     if points.shape[0] >= 3 and np.linalg.matrix_rank(spread, tol=1e-6) == 2:
         try:
-            linear = np.asarray(LinearNDInterpolator(points, value)(gx, gy), dtype=np.float64)
-            field = np.where(np.isfinite(linear), linear, field)
+            interpolate = LinearNDInterpolator(points, value)
         except QhullError:
-            pass  # degenerate triangulation: the nearest-probe field stands
+            return GridMap(x, y, field)  # degenerate triangulation: the nearest-probe field
+        linear = np.asarray(interpolate(gx, gy), dtype=np.float64)
+        outside = ~np.isfinite(linear)
+        hull = MultiPoint([tuple(p) for p in points]).convex_hull
+        if outside.any() and isinstance(hull, Polygon):
+            ring = hull.exterior
+            query = shapely.points(gx[outside], gy[outside])
+            on_edge = shapely.get_coordinates(
+                shapely.line_interpolate_point(ring, shapely.line_locate_point(ring, query))
+            )
+            centre = np.array([hull.centroid.x, hull.centroid.y])
+            inward = on_edge + 1e-7 * (centre - on_edge)  # just inside the triangulation
+            linear[outside] = np.asarray(interpolate(inward), dtype=np.float64).reshape(-1)
+        field = np.where(np.isfinite(linear), linear, field)
     return GridMap(x, y, field)
 
 

@@ -376,14 +376,15 @@ def load_plugins() -> list[str]:
 
 
 def _unknown_kind_message(kind: str, what: str) -> str:
+    """Why ``kind`` was not found: the known kinds, where plug-ins come from, and any
+    plug-in that failed to load. ``what`` is ``plan kind`` or ``saved plan``."""
     known = ", ".join(sorted(set(PLAN_BUILDERS) | set(PLAN_CLASSES))) or "none"
-    message = f"unknown {what} {kind!r}; known kinds: {known}"
-    if what != "plan kind":
-        message = f"{what} of unknown kind {kind!r}; known kinds: {known}"
-    message += (
-        f" (plug-ins come from the {PLUGIN_GROUP!r} entry points or ${PLUGIN_ENV})"
-        if kind not in PLAN_BUILDERS
-        else ""
+    subject = (
+        f"unknown plan kind {kind!r}" if what == "plan kind" else f"{what} of unknown kind {kind!r}"
+    )
+    message = (
+        f"{subject}; known kinds: {known} (plug-ins come from the {PLUGIN_GROUP!r} "
+        f"entry points or ${PLUGIN_ENV})"
     )
     if PLUGIN_ERRORS:
         failed = "; ".join(f"{k}: {v}" for k, v in sorted(PLUGIN_ERRORS.items()))

@@ -362,31 +362,21 @@ def scan(
             result = resume_scan(device, resume, progress=True)
         else:
             session = session or new_session_dir()
-            active_options = None
-            if plan == "active":
-                model, class_name = _active_model(device, scene, model, class_name, session)
-                active_options = {
-                    "class_name": class_name,
-                    "budget": budget,
-                    "tolerance_mm": tolerance_mm,
-                    "seed": seed,
-                    "travel_weight_per_s": travel_weight,
-                }
-            the_plan = _plan_from_args(
-                device,
-                plan,
-                sample,
-                center,
-                n,
-                m,
-                step_mm,
-                vertices,
-                spokes,
-                margin_mm,
-                spacing_mm,
-                offset_mm,
-                active_options,
-            )
+            active_options = {
+                "class_name": class_name or "unknown",
+                "budget": budget,
+                "tolerance_mm": tolerance_mm,
+                "seed": seed,
+                "travel_weight_per_s": travel_weight,
+            }
+            args = (sample, center, n, m, step_mm, vertices, spokes, margin_mm, spacing_mm)
+            the_plan = _plan_from_args(device, plan, *args, offset_mm, active_options)
+            if plan == "active":  # the ROI is good: now the model and its class
+                model, class_name = _active_model(
+                    device, device.scene or scene, model, class_name, session
+                )
+                active_options["class_name"] = class_name
+                the_plan = _plan_from_args(device, plan, *args, offset_mm, active_options)
             spec = JobSpec(
                 plan=the_plan.to_dict(),
                 probe=settings,

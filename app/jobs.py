@@ -405,12 +405,18 @@ class Worker:
             StopReason.DEPTH_LIMIT,
         ):
             features = probe_features(trace, clip)
-        probabilities: dict[str, float] | None = None
+        probabilities: dict[str, float] | None = None  # classified first: the plan gets it
+        failure: Exception | None = None
         if self.model is not None and features:
-            row = self.model.predict_proba([features])[0]
-            probabilities = {c: float(p) for c, p in zip(self.model.classes, row)}
+            try:
+                row = self.model.predict_proba([features])[0]
+                probabilities = {c: float(p) for c, p in zip(self.model.classes, row)}
+            except Exception as error:  # stored first all the same, then the job fails
+                failure = error
         completed = ProbeCompleted(self.clock(), job.id, index, x, y, trace, clip, features)
         self.bus.publish(completed)  # the session writer stores it first
+        if failure is not None:
+            raise failure
         if probabilities is not None:
             self.bus.publish(
                 ProbeClassified(

@@ -7,6 +7,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
+
 BENCHMARKS = Path(__file__).resolve().parent / "benchmarks"
 
 
@@ -139,3 +141,39 @@ def test_bench_review_prints_one_json_line():
     assert figures["probes"] == 200
     assert figures["open_s"] > 0 and figures["jump_ms_median"] > 0
     assert isinstance(figures["meets_goal"], bool)
+
+
+def test_bench_delineation_prints_one_json_line_per_scene(tmp_path):
+    out = (
+        subprocess.run(
+            [
+                sys.executable,
+                str(BENCHMARKS / "bench_delineation.py"),
+                "--quick",
+                "--plot-dir",
+                str(tmp_path),
+            ],
+            capture_output=True,
+            text=True,
+            check=True,
+            timeout=600,
+            cwd=BENCHMARKS.parents[1],
+        )
+        .stdout.strip()
+        .splitlines()
+    )
+    assert len(out) == 2
+    for line in out:
+        figures = json.loads(line)
+        assert figures["scene"] in {"concentric", "porcine"}
+        raster = figures["raster"]
+        assert raster["probes"] > 100 and 0 < raster["mean_mm"] < 2.0
+        assert raster["hausdorff_mm"] >= raster["mean_mm"]
+        assert [s["n_spokes"] for s in figures["spokes"]] == [4, 8]
+        counts = [a["probes"] for a in figures["active"]]
+        assert counts == sorted(counts) and max(counts) < raster["probes"]
+        assert all(np.isfinite(a["mean_mm"]) for a in figures["active"])
+        assert "probe_ratio_raster_over_active" in figures
+        assert set(figures["probes_to_reach_raster"]) == {"spokes", "active"}
+        assert isinstance(figures["goal_met"], bool)
+        assert (tmp_path / f"delineation_{figures['scene']}.png").stat().st_size > 10_000
