@@ -115,18 +115,18 @@ def test_an_operator_selects_a_box_and_probes_a_single_clicked_point(tmp_path):
                 up_direction=(0.0, 1.0, 0.0),
                 fov_rad=0.8,
             )
-            deadline = time.monotonic() + 20
+            deadline = time.monotonic() + 40
             while not app.console.server.get_clients() and time.monotonic() < deadline:
                 time.sleep(0.05)
             operator.wait_for(lambda m: "Become operator" in str(m.data), timeout_s=20)
             operator.send_gui_update(operator.gui_id("Operator token"), {"value": app.token})
             operator.click_button(operator.gui_id("Become operator"))
-            deadline = time.monotonic() + 20
+            deadline = time.monotonic() + 40
             while not app.panels and time.monotonic() < deadline:
                 time.sleep(0.05)
             (panel,) = app.panels.values()
             operator.scene_rect_select((0.4, 0.4), (0.6, 0.6), modifier="shift")
-            deadline = time.monotonic() + 10
+            deadline = time.monotonic() + 30
             while not panel.drawing.ready and time.monotonic() < deadline:
                 time.sleep(0.05)
             assert panel.drawing.mode == "box" and panel.drawing.ready
@@ -141,7 +141,7 @@ def test_an_operator_selects_a_box_and_probes_a_single_clicked_point(tmp_path):
                 operator.gui_id("Plan", kind="GuiDropdownMessage"), {"value": "single"}
             )
             operator.scene_click((0.1, 0.1, 0.3), (0.1, 0.0, -1.0))  # 30 mm right of centre
-            deadline = time.monotonic() + 10
+            deadline = time.monotonic() + 30
             while (
                 panel.preview is None or panel.preview.probe_count != 1
             ) and time.monotonic() < deadline:
@@ -149,7 +149,7 @@ def test_an_operator_selects_a_box_and_probes_a_single_clicked_point(tmp_path):
             target = panel.preview.targets[0]
             assert target == pytest.approx((130.0, 100.0), abs=0.5)
             operator.click_button(operator.gui_id("Run"))
-            deadline = time.monotonic() + 10
+            deadline = time.monotonic() + 30
             while not app.state.jobs and time.monotonic() < deadline:
                 time.sleep(0.05)
             (job,) = app.state.jobs

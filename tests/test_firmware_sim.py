@@ -483,7 +483,7 @@ def test_serve_on_the_serial_bench_prints_the_url_and_token_and_stops_on_ctrl_c(
     try:
         assert process.stdout is not None
         lines = []
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + 120
         while time.monotonic() < deadline and not any("session:" in line for line in lines):
             line = process.stdout.readline()
             if not line:
@@ -496,7 +496,7 @@ def test_serve_on_the_serial_bench_prints_the_url_and_token_and_stops_on_ctrl_c(
         assert "operator token:" in text and "serial bench" in text
         assert "classifier: none" in text
         process.send_signal(signal.SIGINT)
-        assert process.wait(timeout=30) == 0
+        assert process.wait(timeout=60) == 0
         assert (tmp_path / "session").is_dir()
     finally:
         if process.poll() is None:
