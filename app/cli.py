@@ -190,12 +190,12 @@ def serve(
             if isinstance(bench_config, SerialBenchConfig)
             else f"scene {scene}"
         )
-        print(f"delineate console: {app.url}  ({where}; Ctrl-C to stop)", flush=True)
-        print(f"  operator token: {app.token}  (observers need none)", flush=True)
-        print(f"  camera pose: {pose_source}", flush=True)
-        print(f"  classifier: {model_source}", flush=True)
-        print(f"  session: {app.session.directory}", flush=True)
         try:
+            print(f"delineate console: {app.url}  ({where}; Ctrl-C to stop)", flush=True)
+            print(f"  operator token: {app.token}  (observers need none)", flush=True)
+            print(f"  camera pose: {pose_source}", flush=True)
+            print(f"  classifier: {model_source}", flush=True)
+            print(f"  session: {app.session.directory}", flush=True)
             while True:
                 time.sleep(1.0)
         except KeyboardInterrupt:

@@ -127,8 +127,10 @@ def test_an_operator_selects_a_box_and_probes_a_single_clicked_point(tmp_path):
             (panel,) = app.panels.values()
             operator.scene_rect_select((0.4, 0.4), (0.6, 0.6), modifier="shift")
             deadline = time.monotonic() + 30
-            while not panel.drawing.ready and time.monotonic() < deadline:
-                time.sleep(0.05)
+            while (
+                panel.preview is None or panel.preview.kind != "spokes"
+            ) and time.monotonic() < deadline:
+                time.sleep(0.05)  # the ROI and then its preview
             assert panel.drawing.mode == "box" and panel.drawing.ready
             roi = panel.drawing.roi_xy_mm()
             assert roi.mean(axis=0) == pytest.approx((100.0, 100.0), abs=0.5)
@@ -143,7 +145,9 @@ def test_an_operator_selects_a_box_and_probes_a_single_clicked_point(tmp_path):
             operator.scene_click((0.1, 0.1, 0.3), (0.1, 0.0, -1.0))  # 30 mm right of centre
             deadline = time.monotonic() + 30
             while (
-                panel.preview is None or panel.preview.probe_count != 1
+                panel.preview is None
+                or panel.preview.probe_count != 1
+                or abs(panel.preview.targets[0][0] - 130.0) > 0.5
             ) and time.monotonic() < deadline:
                 time.sleep(0.05)
             target = panel.preview.targets[0]

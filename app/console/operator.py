@@ -220,6 +220,8 @@ class OperatorPanel:
         mode = str(self.mode.value)
         if mode not in MODES:
             raise ControlError(f"unknown shape {mode!r}")
+        if mode == self.drawing.mode:
+            return  # an echo of a change already made (a rectangle select sets "box")
         self.drawing.set_mode(mode)
         if mode == "polyline" and self.kind.value in ("spokes", "raster"):
             self.kind.value = "polyline"
