@@ -600,23 +600,11 @@ class SessionReader:
 
     def keyframes(self) -> list[tuple[int, RgbdFrame, np.ndarray]]:
         """Every keyframe: id, the frame (depth in mm), and ``T_stage_from_camera`` (4x4)."""
-        out = []
-        for kid, time_s, serial, intr, transform, color, depth in self._db.execute(
+        rows = self._db.execute(
             "SELECT id, time_s, serial, intrinsics, transform, color, depth FROM keyframes "
             "ORDER BY id"
-        ):
-            info = json.loads(intr)
-            info["coeffs"] = tuple(info["coeffs"])
-            frame = RgbdFrame(
-                color=_unpng(bytes(color)),
-                depth_mm=_unpng(bytes(depth)).astype(np.float32),
-                intrinsics=CameraIntrinsics(**info),
-                time_s=time_s,
-                frame_number=kid,
-                serial=serial,
-            )
-            out.append((kid, frame, np.array(json.loads(transform))))
-        return out
+        ).fetchall()
+        return [(int(row[0]), *self._keyframe_row(row)) for row in rows]
 
     def feature_table(self) -> tuple[list[str], list[dict[str, Any]]]:
         """Columns and rows of the features table (one row per probe with features)."""
