@@ -6,10 +6,10 @@ Camera frame: RealSense convention, x right, y down, z forward (mm). A 4x4
 
 from __future__ import annotations
 
-import threading
 from collections.abc import Sequence
 from typing import Protocol
 
+import numba
 import numpy as np
 import numpy.typing as npt
 
@@ -138,7 +138,7 @@ def project(
 class Cloud:
     """Points of one frame in the stage frame.
 
-    ``points_mm`` (N, 3) float32 stage frame, mm (possibly a transposed view; use
+    ``points_mm`` (N, 3) float32 stage frame, mm (possibly a view; use
     ``np.ascontiguousarray`` before handing it to C code); ``pixels`` (N,) flat indices
     into the (H, W) image the points came from; ``colors`` (N, 3) uint8 RGB or ``None``.
     """
@@ -170,15 +170,44 @@ class Cloud:
         return int(self.points_mm.shape[0])
 
 
+@numba.njit(cache=True, nogil=True)
+def _project_window(
+    z: npt.NDArray[np.float32],
+    lo: npt.NDArray[np.float32],
+    hi: npt.NDArray[np.float32],
+    rays: npt.NDArray[np.float32],
+    origin: npt.NDArray[np.float32],
+    v0: int,
+    u0: int,
+    width: int,
+    points: npt.NDArray[np.float32],
+    pixels: npt.NDArray[np.intp],
+) -> int:
+    """Writes ``origin + z * ray`` for every window pixel with ``lo <= z <= hi`` into
+    ``points`` (N, 3) and its flat full-image index into ``pixels``; returns N."""
+    n = 0
+    for v in range(z.shape[0]):
+        for u in range(z.shape[1]):
+            d = z[v, u]
+            if d >= lo[v, u] and d <= hi[v, u]:
+                points[n, 0] = origin[0] + d * rays[0, v, u]
+                points[n, 1] = origin[1] + d * rays[1, v, u]
+                points[n, 2] = origin[2] + d * rays[2, v, u]
+                pixels[n] = (v0 + v) * width + u0 + u
+                n += 1
+    return n
+
+
 class CloudProjector:
     """Depth image -> stage-frame points, with everything frame-independent done once.
 
     The per-pixel rays are rotated into the stage frame once (``R @ ray``), so a frame
-    costs one multiply-add per axis over the image: ``p = t + z * (R @ ray)``. The crop
+    costs one multiply-add per axis per kept pixel: ``p = t + z * (R @ ray)``. The crop
     box becomes a per-pixel depth interval once, by the slab test of each ray against the
-    box, so cropping (and dropping holes, z = 0) is two comparisons on the depth. The
-    points are made for every pixel in planar (3, H*W) layout, where numpy is fastest, and
-    compacted once. Not for concurrent use from several threads (one scratch buffer).
+    box, so cropping (and dropping holes, z = 0) is two comparisons on the depth, and only
+    the rectangle of pixels whose rays meet the box is visited. One compiled pass over that
+    rectangle tests, projects and compacts (numba; compiled on first use and cached on
+    disk). Safe to call from several threads at once.
     """
 
     def __init__(
@@ -238,9 +267,8 @@ class CloudProjector:
         self._lo = window(lo_z)[0]
         self._hi = window(hi_z)[0]
         self._rays = window(rays.T)  # (3, h', w')
-        self._origin = origin.astype(np.float32).reshape(3, 1)
-        self._scratch = np.empty_like(self._rays)
-        self._lock = threading.Lock()
+        self._origin = origin.astype(np.float32)
+        self._capacity = (v1 - v0) * (u1 - u0)
 
     def points(
         self,
@@ -251,20 +279,17 @@ class CloudProjector:
         ``color`` (H, W, 3) the points carry their RGB."""
         if depth_mm.shape != self.shape:
             raise ValueError(f"depth image is {depth_mm.shape}, the intrinsics say {self.shape}")
+        if color is not None and color.shape[:2] != self.shape:
+            raise ValueError(f"color image is {color.shape}, the depth is {self.shape}")
         v0, v1, u0, u1 = self._window
         z = np.asarray(depth_mm, dtype=np.float32)[v0:v1, u0:u1]
-        inside = (z >= self._lo) & (z <= self._hi)
-        with self._lock:
-            np.multiply(self._rays, z, out=self._scratch)
-            flat = self._scratch.reshape(3, -1)
-            np.add(flat, self._origin, out=flat)
-            points = np.compress(inside.reshape(-1), flat, axis=1).T
-        mask = np.zeros(self.shape, dtype=bool)
-        mask[v0:v1, u0:u1] = inside
-        cloud = Cloud(points, mask=mask.reshape(-1))
+        points = np.empty((self._capacity, 3), dtype=np.float32)
+        pixels = np.empty(self._capacity, dtype=np.intp)
+        n = _project_window(
+            z, self._lo, self._hi, self._rays, self._origin, v0, u0, self.shape[1], points, pixels
+        )
+        cloud = Cloud(points[:n], pixels[:n])
         if color is not None:
-            if color.shape[:2] != self.shape:
-                raise ValueError(f"color image is {color.shape}, the depth is {self.shape}")
             cloud.colors = np.take(color.reshape(-1, 3), cloud.pixels, axis=0)
         return cloud
 

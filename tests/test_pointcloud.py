@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
+
 import numpy as np
 import pyrealsense2 as rs
 import pytest
@@ -98,6 +100,22 @@ def test_colors_follow_their_points():
     cloud = CloudProjector(D435I_COLOR, np.eye(4)).points(depth, color)
     assert cloud.colors is not None
     assert np.array_equal(cloud.colors, color.reshape(-1, 3)[cloud.pixels])
+
+
+def test_one_projector_serves_several_threads_at_once():
+    """The live feed and a keyframe writer may share a projector."""
+    rng = np.random.default_rng(5)
+    depths = [rng.uniform(250.0, 420.0, size=(480, 640)).astype(np.float32) for _ in range(4)]
+    for depth in depths:
+        depth[rng.random((480, 640)) < 0.1] = 0.0
+    projector = CloudProjector(D435I_COLOR, np.eye(4), crop_box_mm=([-80, -60, 0], [80, 60, 400]))
+    alone = [projector.points(depth) for depth in depths]
+    with ThreadPoolExecutor(max_workers=4) as pool:
+        together = list(pool.map(projector.points, depths * 8))
+    for index, cloud in enumerate(together):
+        expected = alone[index % len(depths)]
+        assert np.array_equal(cloud.pixels, expected.pixels)
+        assert np.array_equal(cloud.points_mm, expected.points_mm)
 
 
 def test_a_degenerate_crop_box_or_a_wrong_image_size_is_refused():
