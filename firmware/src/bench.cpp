@@ -432,8 +432,13 @@ static void home_step() {
 }
 
 static void probe_step() {
-  if (probe_phase == P_DESCENT && !cur.move_started) return;  // started in run_command
-  if (probe_phase == P_DESCENT && !mv.active) {
+  // The descent's move is started by loop() once the tare is in; until then the idle
+  // motor must not read as "the floor was reached". The timer ISR ends the tare
+  // (P_TARE -> P_DESCENT) at any moment, so the phase is read once: reading it twice
+  // let a tare that ended in between pass for a descent that had already stopped.
+  uint8_t phase = probe_phase;
+  if (phase == P_TARE || (phase == P_DESCENT && !cur.move_started)) return;
+  if (phase == P_DESCENT && !mv.active) {
     ATOMIC_BLOCK(ATOMIC_RESTORESTATE) {
       if (probe_phase == P_DESCENT) {  // the floor was reached: depth or soft limit
         probe_reason = cur.phase;

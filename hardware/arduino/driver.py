@@ -473,23 +473,7 @@ class SerialBench:
     # -- probing ---------------------------------------------------------------------------
 
     def _run_probe(self, feed: float, threshold: float, depth: float, dwell: float) -> _ProbeRun:
-        for attempt in range(3):
-            run = self._run_probe_once(feed, threshold, depth, dwell)
-            z = {s.z_steps for _, s in run.samples}
-            never_moved = run.end.reason in ("depth_limit", "soft_limit") and len(z) <= 1
-            if not never_moved:
-                return run
-            # Firmware 1.0 sometimes ends a PROBE at once, before its descent starts
-            # (under host load; not yet understood). Nothing moved, so asking again is safe.
-            log.warning(
-                "the bench ended PROBE before the descent started (attempt %d); asking again",
-                attempt + 1,
-            )
-        return run
-
-    def _run_probe_once(
-        self, feed: float, threshold: float, depth: float, dwell: float
-    ) -> _ProbeRun:
+        """One ``PROBE`` (feed mm/s, threshold N, depth mm, dwell s): its samples and end."""
         samples: list[tuple[float, wire.Sample]] = []
         messages: list[wire.Message] = []
         timeout = depth / feed + dwell + 5.0
