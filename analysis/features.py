@@ -1,6 +1,6 @@
 """Features of one probe: force (stiffness, indentation, smoothness) and audio (MFCCs).
 
-Definitions (docs/FEATURES.md gives them with figures):
+Definitions (docs/SIMULATION.md, "Probe features", gives them with their parameters):
 
 * **stiffness_n_per_mm**: least-squares slope of force over tool displacement on the
   loading part of the descent (contact to stop), restricted to samples between 20 %

@@ -8,6 +8,7 @@ import pytest
 from analysis.features import force_features
 from hardware.interfaces import StopReason
 from hardware.sim.bench import SimBench
+from hardware.sim.force_sensor import ForceChainParams, ForceSensorChain
 from hardware.sim.materials import bundled_materials
 from tests.conftest import probe_at, raster_points
 
@@ -133,3 +134,51 @@ def test_printed_lattice_response_depends_on_where_the_tip_lands(materials_bench
         for t in along
     ]
     assert np.ptp(stiffness) > 0.3  # walls are stiffer than the gaps
+
+
+def _chain(seed: int = 0, **params) -> ForceSensorChain:
+    return ForceSensorChain(ForceChainParams(**params), np.random.default_rng(seed), 1000.0)
+
+
+def test_the_chain_saturates_just_above_the_sensor_range_and_stays_on_the_adc_grid():
+    chain = _chain()
+    npc = chain.params.newtons_per_count
+    counts = chain.measure(np.concatenate([np.zeros(200), np.full(300, 12.0)]))
+    assert counts.dtype == np.int32 and 0 <= counts.min() and counts.max() <= 1023
+    rest = counts[:200].mean()
+    # the amplifier's 4.1 V swing: 12 N reads as just under 5 N above the zero
+    loaded = (counts[-100:].mean() - rest) * npc
+    assert 4.7 < loaded < 5.0
+    assert counts[-100:].max() == int(4.1 / chain.params.volts_per_count)
+
+
+def test_the_low_pass_is_first_order_at_42_hz():
+    chain = _chain(noise_v_rms=0.0, drift_v_per_sqrt_s=0.0)
+    counts = chain.measure(np.concatenate([np.zeros(100), np.full(400, 2.0)])).astype(float)
+    rise = (counts[100:] - counts[:100].mean()) / (counts[-50:].mean() - counts[:100].mean())
+    tau_samples = 1000.0 / (2 * np.pi * 42.2)  # 3.77 ms at 1 kHz
+    # 63 % of the step after one time constant, 95 % after three
+    assert np.argmax(rise >= 0.63) == pytest.approx(tau_samples, abs=1.0)
+    assert np.argmax(rise >= 0.95) == pytest.approx(3 * tau_samples, abs=1.5)
+
+
+def test_noise_and_drift_are_there_and_seeded():
+    still = _chain(seed=1, drift_v_per_sqrt_s=0.0).measure(np.zeros(5000)).astype(float)
+    assert 0.2 < still.std() < 0.8  # about 0.4 count of noise after the filter
+    # the offset drifts as a random walk: its spread grows with the square root of time
+    # (a drift 60 times the default so that it shows in whole counts within seconds)
+    walks = np.array(
+        [
+            _chain(seed=s, noise_v_rms=0.0, drift_v_per_sqrt_s=0.005).measure(np.zeros(40_000))
+            for s in range(24)
+        ],
+        dtype=float,
+    )
+    spread_10_s = (walks[:, 10_000] - walks[:, 0]).std()
+    spread_40_s = (walks[:, 39_999] - walks[:, 0]).std()
+    assert spread_10_s > 2.0  # 5 mV/sqrt(s) for 10 s is ~16 mV, ~3 counts
+    assert 1.4 < spread_40_s / spread_10_s < 2.8
+    steady = _chain(noise_v_rms=0.0, drift_v_per_sqrt_s=0.0).measure(np.zeros(40_000))
+    assert np.ptp(steady) == 0
+    again = _chain(seed=1, drift_v_per_sqrt_s=0.0).measure(np.zeros(5000)).astype(float)
+    assert np.array_equal(still, again)
