@@ -520,11 +520,10 @@ def calibrate(
 ) -> None:
     """Hand-eye calibration camera -> stage from the tool's laser spot.
 
-    The tool touches off each grid point, lifts, and the camera finds the laser spot
-    there; the similarity transform is fitted by SVD with outlier rejection.
-
     Args:
-        out: Calibration file to write (JSON).
+        out: Calibration file to write (JSON): the similarity transform fitted by SVD,
+            with outlier rejection, to where the camera saw the laser spot after the tool
+            touched off each grid point and lifted.
         bench: The simulated twin (default) or the real bench over serial.
         port: Serial port of the real bench.
         scene: Simulated scene (default: the stepped calibration target).
@@ -608,7 +607,14 @@ def sessions(
         directory: Folder of sessions (default: the per-user sessions folder).
         json_output: Print JSON.
     """
-    from app.session import DB_NAME, SessionError, SessionReader, default_sessions_dir
+    from app.session import (
+        ACTIVE_STATES,
+        DB_NAME,
+        SessionError,
+        SessionReader,
+        default_sessions_dir,
+        session_in_use,
+    )
 
     root = directory or default_sessions_dir()
     rows = []
@@ -624,14 +630,25 @@ def sessions(
         try:
             meta = reader.meta()
             jobs = reader.jobs()
+            live = session_in_use(path)
+            for job in jobs:  # left active by a process that is gone: say so, as open would
+                if not live and job["state"] in ACTIVE_STATES:
+                    job["state"] = "interrupted"
             rows.append(
                 {
                     "session": str(path),
                     "scene": meta.get("scene"),
                     "bench": meta.get("bench"),
+                    "in_use": live,
                     "probes": sum(j["probes"] for j in jobs),
                     "jobs": [
-                        {"id": j["id"], "state": j["state"], "probes": j["probes"]} for j in jobs
+                        {
+                            "id": j["id"],
+                            "kind": j["spec"].get("kind", "scan"),
+                            "state": j["state"],
+                            "probes": j["probes"],
+                        }
+                        for j in jobs
                     ],
                 }
             )
@@ -647,7 +664,13 @@ def sessions(
             print(f"{row['session']}: {row['error']}")
             continue
         states = ", ".join(f"job {j['id']} {j['state']} ({j['probes']})" for j in row["jobs"])
-        print(f"{row['session']}  {row['bench']}/{row['scene']}  {row['probes']} probes  {states}")
+        live = "  [open in a running process]" if row["in_use"] else ""
+        print(
+            f"{row['session']}  {row['bench']}/{row['scene']}  {row['probes']} probes  "
+            f"{states}{live}"
+        )
+        if any(j["state"] == "interrupted" and j["kind"] == "scan" for j in row["jobs"]):
+            print(f"    resume with: delineate scan --resume {row['session']}")
 
 
 def export(

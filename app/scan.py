@@ -7,6 +7,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from analysis.planning import Plan, Workspace
 from app.benches import Bench
 from app.bus import EventBus, JobStateChanged, ProbeCompleted, Progress
@@ -147,10 +149,13 @@ def start_scan(
     *,
     progress: bool = True,
 ) -> ScanResult:
-    """Validate the plan and model, create the session (refusing bad directories), run."""
-    plan.validate(workspace_of(bench))
+    """Validate the plan and model, create the session (refusing bad directories), run.
+
+    The session's metadata is ``meta`` plus the bench's description (``session_meta``)."""
+    workspace = workspace_of(bench)
+    plan.validate(workspace)
     model = _load_model(spec)
-    session = Session.create(session_dir, meta)
+    session = Session.create(session_dir, session_meta(bench, meta, workspace))
     try:
         job_id = session.add_job("scan", spec.to_dict())
         return run_job(bench, session, job_id, spec, progress=progress, model=model)
@@ -158,29 +163,66 @@ def start_scan(
         session.close()
 
 
+def session_meta(
+    bench: Bench, meta: dict[str, Any], workspace: Workspace | None = None
+) -> dict[str, Any]:
+    """``meta`` with what a reviewer needs to know of the bench, unless ``meta`` says it:
+    ``workspace_mm`` (X and Y travel and the stage step, mm), ``stage_from_camera`` (the
+    4x4 camera -> stage transform in use, mm, or ``None`` without a calibrated camera)
+    and, on the real bench, ``firmware_settings`` (the settings it reported)."""
+    workspace = workspace or workspace_of(bench)
+    pose = bench.stage_from_camera
+    described: dict[str, Any] = {
+        "workspace_mm": {
+            "x": list(workspace.x_mm),
+            "y": list(workspace.y_mm),
+            "resolution": workspace.resolution_mm,
+        },
+        "stage_from_camera": None if pose is None else np.asarray(pose, dtype=float).tolist(),
+    }
+    settings = getattr(bench.motion, "settings", None)
+    if isinstance(settings, dict) and settings:
+        described["firmware_settings"] = {str(k): float(v) for k, v in settings.items()}
+    return {**described, **meta}
+
+
 def resume_scan(bench: Bench, session_dir: Path, *, progress: bool = True) -> ScanResult:
-    """Continue the session's interrupted (or paused) job from its next target."""
+    """Continue the session's interrupted (or paused) scan jobs, oldest first, each from
+    its next target; a job that does not complete stops the rest (they stay interrupted).
+    Returns how the last job run ended."""
     session = Session.open(session_dir)
     try:
         candidates = [
-            j for j in _jobs(session) if j["state"] in (JobState.INTERRUPTED.value, "paused")
+            j
+            for j in _jobs(session)
+            if j["state"] in (JobState.INTERRUPTED.value, "paused")
+            and j["spec"].get("kind", "scan") == "scan"  # homing or calibrating: just redo it
         ]
         if not candidates:
-            raise SessionError(f"{session_dir} has no interrupted job to resume")
-        job = candidates[-1]
-        spec = JobSpec.from_dict(job["spec"])
-        start = session.next_index(job["id"])
-        model = _load_model(spec)
-        return run_job(
-            bench,
-            session,
-            job["id"],
-            spec,
-            start_index=start,
-            progress=progress,
-            model=model,
-            replay_results=recorded_results(session, job["id"], model=model),
-        )
+            raise SessionError(f"{session_dir} has no interrupted scan to resume")
+        result: ScanResult | None = None
+        for job in candidates:
+            spec = JobSpec.from_dict(job["spec"])
+            if progress and len(candidates) > 1:
+                print(
+                    f"resuming job {job['id']} ({spec.kind}, {job['probes']} probes kept)",
+                    file=sys.stderr,
+                )
+            model = _load_model(spec)
+            result = run_job(
+                bench,
+                session,
+                job["id"],
+                spec,
+                start_index=session.next_index(job["id"]),
+                progress=progress,
+                model=model,
+                replay_results=recorded_results(session, job["id"], model=model),
+            )
+            if result.state != JobState.COMPLETED.value:
+                break
+        assert result is not None
+        return result
     finally:
         session.close()
 

@@ -5,11 +5,16 @@ their state history, every probe (target, timing, stop reason, features, predict
 with its recordings as blobs (force trace, both audio channels), and the ordered event
 log the review timeline replays. A probe is committed, in one transaction with its
 blobs and its event, before anything else hears of it; a crash loses at most the probe
-in flight. Opening a session whose job was running marks that job ``interrupted``.
+in flight. One process at a time writes a session: the writer holds an exclusive lock
+on ``session.lock`` for as long as it is open (the operating system drops it when the
+process dies). Opening a session after a crash marks the job that was running (or
+paused) ``interrupted``, and so are the jobs still queued behind it, which never started:
+``delineate scan --resume`` continues them in order.
 """
 
 from __future__ import annotations
 
+import fcntl
 import io
 import json
 import os
@@ -35,6 +40,7 @@ from hardware.interfaces import (
 
 SCHEMA_VERSION = 1
 DB_NAME = "session.sqlite"
+LOCK_NAME = "session.lock"
 MIN_FREE_BYTES = 200 * 1024 * 1024
 ACTIVE_STATES = ("queued", "running", "paused")
 
@@ -115,6 +121,44 @@ def new_session_dir(parent: Path | None = None) -> Path:
         n += 1
         path = parent / f"{stamp}-{n}"
     return path
+
+
+def _lock_writer(directory: Path) -> io.TextIOWrapper:
+    """Take the session's writer lock (held until the returned file is closed)."""
+    path = directory / LOCK_NAME
+    handle = open(path, "a+", encoding="utf-8")  # held open: it is the lock
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        handle.seek(0)
+        owner = handle.read().strip() or "another process"
+        handle.close()
+        raise SessionError(
+            f"{directory} is open for writing by {owner}: stop it first, or review the "
+            "session read-only (delineate review)"
+        ) from None
+    handle.seek(0)
+    handle.truncate()
+    handle.write(f"process {os.getpid()}")
+    handle.flush()
+    return handle
+
+
+def session_in_use(directory: Path) -> bool:
+    """Whether a live process holds the session open for writing."""
+    path = directory / LOCK_NAME
+    if not path.exists():
+        return False
+    try:
+        with open(path, encoding="utf-8") as handle:
+            try:
+                fcntl.flock(handle, fcntl.LOCK_SH | fcntl.LOCK_NB)
+            except OSError:
+                return True
+            fcntl.flock(handle, fcntl.LOCK_UN)
+    except OSError:
+        return False
+    return False
 
 
 def _check_writable(directory: Path) -> None:
@@ -243,11 +287,23 @@ def _touch_height(trace: ProbeTrace) -> float | None:
 class Session:
     """Writer of one session directory. Thread-safe; every write is its own transaction."""
 
-    def __init__(self, directory: Path, connection: sqlite3.Connection) -> None:
+    def __init__(
+        self, directory: Path, connection: sqlite3.Connection, writer_lock: io.TextIOWrapper
+    ) -> None:
         self.directory = directory
         self._db = connection
         self._lock = threading.Lock()
+        self._writer_lock = writer_lock
         self.interrupted_jobs: list[int] = []
+
+    @classmethod
+    def _locked(cls, directory: Path) -> Session:
+        writer_lock = _lock_writer(directory)
+        try:
+            return cls(directory, cls._connect(directory), writer_lock)
+        except BaseException:
+            writer_lock.close()
+            raise
 
     @classmethod
     def create(cls, directory: Path, meta: dict[str, Any]) -> Session:
@@ -255,7 +311,7 @@ class Session:
         _check_writable(directory)
         if (directory / DB_NAME).exists():
             raise SessionError(f"{directory} already holds a session: open it or choose another")
-        session = cls(directory, cls._connect(directory))
+        session = cls._locked(directory)
         with session._lock, session._db:
             session._db.executescript(_SCHEMA)
             rows = {"schema_version": SCHEMA_VERSION, "created_s": time.time(), **meta}
@@ -267,28 +323,44 @@ class Session:
 
     @classmethod
     def open(cls, directory: Path) -> Session:
-        """Open an existing session for writing; running jobs become ``interrupted``."""
+        """Open an existing session for writing (refused while another process has it
+        open). Jobs left running, paused or queued by a process that stopped become
+        ``interrupted``, oldest first in ``interrupted_jobs``."""
         if not (directory / DB_NAME).exists():
             raise SessionError(f"{directory} holds no session ({DB_NAME} is missing)")
         _check_writable(directory)
-        session = cls(directory, cls._connect(directory))
-        session._check_schema()
-        now = time.time()
-        with session._lock, session._db:
-            rows = session._db.execute(
-                "SELECT id FROM jobs WHERE state IN ('running', 'paused')"
-            ).fetchall()
-            for (job_id,) in rows:
-                session._db.execute(
-                    "UPDATE jobs SET state='interrupted', updated_s=?, message=? WHERE id=?",
-                    (now, "the process stopped while the job was running", job_id),
-                )
-                session._db.execute(
-                    "INSERT INTO job_history VALUES (?, ?, 'interrupted', ?)",
-                    (job_id, now, "found running when the session was reopened"),
-                )
-            session.interrupted_jobs = [r[0] for r in rows]
+        session = cls._locked(directory)
+        try:
+            session._check_schema()
+            session._interrupt_leftovers()
+        except BaseException:
+            session.close()
+            raise
         return session
+
+    def _interrupt_leftovers(self) -> None:
+        now = time.time()
+        why = {
+            "running": ("the process stopped while the job was running", "found running"),
+            "paused": ("the process stopped while the job was paused", "found paused"),
+            "queued": ("the process stopped before the job started", "found queued"),
+        }
+        with self._lock, self._db:
+            rows = self._db.execute(
+                "SELECT id, state FROM jobs WHERE state IN ('running', 'paused', 'queued') "
+                "ORDER BY id"
+            ).fetchall()
+            for job_id, state in rows:
+                message, found = why[state]
+                self._db.execute(
+                    "UPDATE jobs SET state='interrupted', updated_s=?, message=? WHERE id=?",
+                    (now, message, job_id),
+                )
+                self._db.execute(
+                    "INSERT INTO job_history VALUES (?, ?, 'interrupted', ?)",
+                    (job_id, now, f"{found} when the session was reopened"),
+                )
+            self.interrupted_jobs = [r[0] for r in rows]
 
     @staticmethod
     def _connect(directory: Path) -> sqlite3.Connection:
@@ -309,13 +381,14 @@ class Session:
             raise SessionError(f"{self.directory}: unsupported session schema {row}")
 
     def close(self) -> None:
-        """Checkpoint and close the database."""
+        """Checkpoint and close the database, and release the writer lock."""
         with self._lock:
             try:
                 self._db.execute("PRAGMA wal_checkpoint(TRUNCATE)")
             except sqlite3.Error:
                 pass
             self._db.close()
+            self._writer_lock.close()
 
     # -- writing -------------------------------------------------------------------
 

@@ -15,7 +15,9 @@ def labelled_rows(session_dirs: list[Path]) -> tuple[list[dict[str, float]], lis
 
     A job's own label (``scan --label tpu``: "this raster probed TPU") wins; otherwise a
     simulated session is labelled from the scene's ground truth at each probe's centre
-    (evaluation only: the truth never enters the stored features).
+    (evaluation only: the truth never enters the stored features). Jobs without probes
+    with features (``home``, ``calibrate``, a scan stopped before its first contact) are
+    skipped; an unlabelled job with probes on a real bench is refused (``SessionError``).
     """
     rows: list[dict[str, float]] = []
     labels: list[str] = []
@@ -27,6 +29,8 @@ def labelled_rows(session_dirs: list[Path]) -> tuple[list[dict[str, float]], lis
             for job in reader.jobs():
                 label = job["spec"].get("label")
                 probes = [p for p in reader.probes(job["id"]) if p["features"]]
+                if not probes:
+                    continue
                 if label is None and truth is None:
                     raise SessionError(
                         f"{directory}: job {job['id']} has no label and the session is not "

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -21,8 +22,15 @@ def run(*args: str, check: bool = True) -> subprocess.CompletedProcess[str]:
 
 def test_help_lists_the_subcommands_with_one_line_help():
     out = run("--help").stdout
-    for command in ("scenes", "probe", "serve"):
-        assert command in out
+    listing = out[out.index("subcommands") :]
+    commands = re.findall(r"• (\w+) ", listing)
+    assert set(commands) >= {"scenes", "probe", "scan", "serve", "review", "calibrate", "train"}
+    assert commands == sorted(commands, key=listing.index)
+    # each entry is one sentence (wrapped to the terminal): no blank line inside the list
+    entries = listing.split("•")[1:]
+    for entry in entries:
+        text = " ".join(" ".join(entry.splitlines()).replace("│", " ").split()).rstrip("╰─╯ ")
+        assert text.count(". ") == 0 and text.endswith("."), text
     assert "Palpate one point" in out
 
 

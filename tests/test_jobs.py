@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -14,6 +15,7 @@ from app.jobs import Job, JobSpec, JobState, SessionWriter, Worker
 from app.scan import start_scan
 from app.session import Session, SessionReader
 from hardware.sim.bench import SimBench
+from tests.conftest import probe_at
 
 
 def setup(tmp_path, *, n=3, realtime=False):
@@ -101,6 +103,64 @@ def test_estop_bypasses_the_queue_and_fails_the_job(tmp_path):
     alarm = bench.alarm()
     assert alarm is not None and alarm.code == "estop"
     assert len(SessionReader(session.directory).probes(job_id)) == 3  # kept
+
+
+def test_estop_from_another_thread_stops_the_probe_in_flight_and_the_queue_waits(tmp_path):
+    from app.bus import ForceSamples
+    from hardware.sim.clock import SimClock
+
+    bench = SimBench("materials", seed=0, clock=SimClock(realtime=True, speed=8.0))
+    session = Session.create(tmp_path / "s", {"scene": "materials"})
+    plan = raster(bench.scene.sample("tpu").center_xy_mm, 3, 3, 1.0)
+    spec = JobSpec(plan=plan.to_dict())
+    first, second = (session.add_job("scan", spec.to_dict()) for _ in range(2))
+    bus = EventBus()
+    writer = SessionWriter(session, bus)
+    second_descent = threading.Event()  # the second probe is pressing on the sample
+    bus.subscribe(
+        lambda e: e.index == 1 and second_descent.set(), kinds=(ForceSamples,), priority=-1
+    )
+    worker = Worker(bench, bench.audio, bus)
+    try:
+        running = worker.submit(Job(id=first, spec=spec))
+        queued = worker.submit(Job(id=second, spec=spec))
+        assert second_descent.wait(60)
+        pressed = time.monotonic()
+        worker.estop()  # the operator's thread: not through the queue, not after the probe
+        assert time.monotonic() - pressed < 0.05
+        assert bench.alarm() is not None and bench.alarm().code == "estop"
+        assert running.wait(10) == JobState.FAILED and running.message == "E-stop"
+        assert time.monotonic() - pressed < 1.0  # not after the rest of the descent
+        assert queued.wait(10) == JobState.FAILED  # the latched alarm stops it before it moves
+        assert "estop" in queued.message
+    finally:
+        worker.shutdown()
+        writer.close()
+    reader = SessionReader(session.directory)
+    probes = reader.probes(first)
+    assert [p["index"] for p in probes] == [0, 1]  # the first, and the one cut short
+    assert probes[1]["stop_reason"] == "aborted"
+    assert reader.probes(second) == []
+    assert reader.job(first)["state"] == "failed"
+
+
+def test_a_full_session_directory_is_refused_before_the_bench_moves(tmp_path, monkeypatch):
+    import app.session as session_module
+    from app.session import SessionError
+
+    monkeypatch.setattr(session_module, "MIN_FREE_BYTES", 1 << 62)
+    bench = SimBench("materials", seed=0)
+    plan = raster(bench.scene.sample("tpu").center_xy_mm, 2, 2, 1.0)
+    with pytest.raises(SessionError, match="MB free"):
+        start_scan(
+            Bench(bench, bench.audio, "sim", "materials"),
+            plan,
+            JobSpec(plan=plan.to_dict()),
+            tmp_path / "s",
+            {},
+            progress=False,
+        )
+    assert not bench.homed and bench.position().z_mm == pytest.approx(bench.params.safe_z_mm)
 
 
 def test_a_device_that_disappears_mid_scan_fails_the_job_and_keeps_the_probes(tmp_path):
@@ -239,3 +299,31 @@ def test_the_worker_forwards_live_force_during_each_descent(tmp_path):
     assert forces.size == trace.force_n.size
     np.testing.assert_allclose(forces, trace.force_n)
     assert all(e.index == 0 and e.job_id == 1 for e in live)
+
+
+def test_resume_continues_the_interrupted_job_then_the_ones_queued_behind_it(tmp_path):
+    from app.benches import build_bench
+    from app.config import SimBenchConfig
+    from app.scan import resume_scan
+
+    bench, plan, session, _spec, first, _bus, _writer, _events, _worker = setup(tmp_path)
+    bench.home()
+    second = session.add_job(
+        "scan", JobSpec(plan=raster((30.0, 30.0), 2, 2, 1.0).to_dict()).to_dict()
+    )
+    # the first job dies after 4 of its 9 probes; the second never started
+    for index, (x, y) in enumerate(plan.targets[:4]):
+        trace = probe_at(bench, float(x), float(y))
+        session.record_probe(first, index, trace, None, {})
+    session.set_job_state(first, "running")
+    session._db.close()
+    session._writer_lock.close()
+
+    device = build_bench(SimBenchConfig(scene="materials", seed=0))
+    result = resume_scan(device, tmp_path / "s", progress=False)
+    assert result.job_id == second and result.state == "completed"
+    reader = SessionReader(tmp_path / "s")
+    assert [p["index"] for p in reader.probes(first)] == list(range(9))
+    assert [p["index"] for p in reader.probes(second)] == list(range(4))
+    assert reader.job(first)["state"] == reader.job(second)["state"] == "completed"
+    reader.close()

@@ -62,6 +62,13 @@ def test_a_scan_killed_mid_job_resumes_exactly_once(tmp_path):
     kept = committed(session_dir)
     assert 8 <= kept < 36
 
+    # the listing already tells the job is no longer running, and how to go on
+    listing = run("sessions", str(session_dir))
+    assert "job 1 interrupted" in listing.stdout
+    assert f"delineate scan --resume {session_dir}" in listing.stdout
+    (row,) = json.loads(run("sessions", str(session_dir), "--json").stdout)
+    assert row["in_use"] is False and row["jobs"][0]["state"] == "interrupted"
+
     # every committed probe is intact; the job is interrupted once reopened
     session = Session.open(session_dir)
     assert session.interrupted_jobs == [1]
@@ -110,9 +117,14 @@ def finished_session(tmp_path_factory) -> Path:
         "--session",
         str(session_dir),
         "--json",
-    ).stdout
-    result = json.loads(out)
+    )
+    result = json.loads(out.stdout)
     assert result["exit_status"] == "completed" and result["probes"] == result["planned"]
+    assert result["session"] == str(session_dir)
+    # the progress bar with its ETA on stderr, to the last probe
+    assert "probes, ETA" in out.stderr
+    assert f"{result['planned']}/{result['planned']} probes" in out.stderr
+    assert "job 1: completed" in out.stderr
     return session_dir
 
 
@@ -121,6 +133,17 @@ def test_sessions_lists_the_scan(finished_session):
     (row,) = rows
     assert row["scene"] == "concentric" and row["probes"] > 5
     assert row["jobs"][0]["state"] == "completed"
+
+
+def test_the_session_describes_its_bench_scene_calibration_and_model(finished_session):
+    reader = SessionReader(finished_session)
+    meta = reader.meta()
+    reader.close()
+    assert meta["bench"] == "sim" and meta["scene"] == "concentric" and meta["seed"] == 0
+    assert "model" in meta and meta["label"] == "stack"
+    assert meta["workspace_mm"]["x"][1] > 100 and meta["workspace_mm"]["resolution"] > 0
+    pose = np.array(meta["stage_from_camera"])
+    assert pose.shape == (4, 4) and np.allclose(pose[3], [0, 0, 0, 1])
 
 
 def test_export_round_trips(finished_session, tmp_path):

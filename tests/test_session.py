@@ -49,11 +49,44 @@ def test_reopening_marks_a_running_job_interrupted(tmp_path):
     job = session.add_job("scan", {"plan": {}})
     session.set_job_state(job, "running")
     session._db.close()  # the process died: no orderly close
+    session._writer_lock.close()
     reopened = Session.open(tmp_path / "s")
     assert reopened.interrupted_jobs == [job]
     info = reopened.job(job)
     assert info["state"] == "interrupted"
     assert [h["state"] for h in info["history"]] == ["running", "interrupted"]
+    reopened.close()
+
+
+def test_a_session_has_one_writer_at_a_time(tmp_path):
+    """A second process (here a second open) must not mark a live job interrupted."""
+    session = Session.create(tmp_path / "s", {})
+    job = session.add_job("scan", {"plan": {}})
+    session.set_job_state(job, "running")
+    assert session_module.session_in_use(tmp_path / "s")
+    with pytest.raises(SessionError, match="open for writing by process"):
+        Session.open(tmp_path / "s")
+    assert session.job(job)["state"] == "running"  # untouched by the refused open
+    reader = SessionReader(tmp_path / "s")  # reading alongside the writer is fine
+    assert reader.job(job)["state"] == "running"
+    reader.close()
+    session.close()
+    assert not session_module.session_in_use(tmp_path / "s")
+    Session.open(tmp_path / "s").close()
+
+
+def test_jobs_queued_behind_a_crash_are_interrupted_too_oldest_first(tmp_path):
+    session = Session.create(tmp_path / "s", {})
+    done, running, queued_a, queued_b = (session.add_job("scan", {"plan": {}}) for _ in range(4))
+    session.set_job_state(done, "completed")
+    session.set_job_state(running, "running")
+    session._db.close()
+    session._writer_lock.close()  # the process died: the OS drops its lock
+    reopened = Session.open(tmp_path / "s")
+    assert reopened.interrupted_jobs == [running, queued_a, queued_b]
+    assert reopened.job(done)["state"] == "completed"
+    assert "before the job started" in reopened.job(queued_a)["message"]
+    assert [h["state"] for h in reopened.job(queued_b)["history"]] == ["interrupted"]
     reopened.close()
 
 
