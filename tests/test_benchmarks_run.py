@@ -65,9 +65,28 @@ def test_bench_scan_prints_one_json_line():
     )
     assert len(out) == 1
     figures = json.loads(out[0])
-    assert figures["overhead_ms_median"] > 0
+    assert figures["overhead_ms_median"] > figures["classify_ms_median"] > 0
     assert figures["raster_exit_status"] == "completed"
     assert figures["raster25_wall_s"] > 0
+
+
+def test_bench_report_prints_one_json_line():
+    out = (
+        subprocess.run(
+            [sys.executable, str(BENCHMARKS / "bench_report.py"), "--quick"],
+            capture_output=True,
+            text=True,
+            check=True,
+            timeout=900,
+        )
+        .stdout.strip()
+        .splitlines()
+    )
+    assert len(out) == 1
+    figures = json.loads(out[0])
+    assert figures["quick_s"] > 0 and figures["quick_cpu_s"] > 0
+    assert figures["quick_probes"] > 100  # four rasters, the spokes and the polyline
+    assert "full_s" not in figures and figures["goal_quick_s"] == 120
 
 
 def test_bench_pointcloud_prints_one_json_line():

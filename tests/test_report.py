@@ -5,29 +5,46 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 
 def test_quick_report_writes_every_artifact(tmp_path):
     exe = str(Path(sys.executable).with_name("delineate"))
-    subprocess.run(
-        [exe, "report", "--out", str(tmp_path), "--quick"],
+    started = time.monotonic()
+    printed = subprocess.run(
+        [exe, "report", "--out", str(tmp_path), "--quick", "--json"],
         check=True,
         capture_output=True,
         text=True,
         timeout=600,
-    )
+    ).stdout
+    wall_s = time.monotonic() - started  # its speed goal is checked by bench_report.py
     for name in ("fig_pca.png", "fig_confusion_mlp.png", "fig_boundary.png", "fig_tissue.png"):
         assert (tmp_path / name).read_bytes()[:4] == b"\x89PNG", name
     metrics = json.loads((tmp_path / "metrics.json").read_text())
+    assert json.loads(printed) == metrics  # --json prints metrics.json
+    assert metrics["quick"] is True and metrics["runtime_s"] <= wall_s
     assert set(metrics["stiffness"]) == {"pla15", "pla5", "tpu", "porcine"}
     for name, row in metrics["stiffness"].items():
         assert abs(row["mean"] / row["paper_mean"] - 1) < 0.1, name
+    assert set(metrics["classification"]) == {
+        f"{kind}/{sensors}"
+        for kind in ("svm", "mlp")
+        for sensors in ("force", "mic_left", "mic_right", "audio", "all")
+    }
     assert metrics["classification"]["mlp/all"]["paper"] == 1.0
+    assert metrics["classification"]["svm/all"]["paper"] == 0.92
+    assert metrics["classification"]["mlp/force"]["paper"] == 0.8833
+    for row in metrics["classification"].values():
+        assert 0 <= row["accuracy"] <= 1 and 0 <= row["cv_mean"] <= 1
     boundary = metrics["boundary_search"]
     assert boundary["crossings_found"] == boundary["spokes"]
     assert boundary["mean_error_mm"] < 3.0  # the true TPU edge is 14 mm from the centre
     assert 0 <= metrics["tissue"]["agreement_with_truth"] <= 1
     report = (tmp_path / "report.md").read_text()
-    for figure in ("fig_pca.png", "fig_boundary.png", "fig_tissue.png"):
+    for figure in ("fig_pca.png", "fig_confusion_mlp.png", "fig_boundary.png", "fig_tissue.png"):
         assert f"({figure})" in report
+    assert "30.3875 ± 0.2283" in report  # the paper's Table I beside the simulated values
+    assert "| mlp/force |" in report and "88.33 %" in report
+    assert "Boundary error against the true TPU edge: mean" in report and " mm, max " in report

@@ -1,10 +1,12 @@
 """Host overhead per probe of a scan, and a 100-probe simulated raster end to end.
 
-``overhead_ms_median``: features (force + 12 MFCCs per microphone) and the durable
-session commit (trace and both audio channels) per probe; classification joins it when
-a model is given (none here yet). Motion is excluded. Goal: <= 20 ms. The anchor in the
-same run is ``sim_probe_ms_median``, the simulator's own cost per probe.
-``raster100_wall_s``: ``start_scan`` of a 10 x 10 raster at 1 mm, headless, end to end.
+``overhead_ms_median``: features (force + 12 MFCCs per microphone), classification by
+the all-sensor SVM a simulated scan uses (``train_scene_model``, saved and loaded as a
+model file is) and the durable session commits (trace, both audio channels, then the
+prediction) per probe, as the worker does them. Motion is excluded. Goal: <= 20 ms. The
+anchor in the same run is ``sim_probe_ms_median``, the simulator's own cost per probe;
+``classify_ms_median`` is the classification's share. ``raster100_wall_s``:
+``start_scan`` of a 10 x 10 raster at 1 mm with that model, headless, end to end.
 
     .venv/bin/python tests/benchmarks/bench_scan.py [--quick]
 """
@@ -19,11 +21,13 @@ import time
 from pathlib import Path
 
 from analysis.features import audio_window, probe_features
+from analysis.models import load, save
 from analysis.planning import raster
 from app.benches import Bench
 from app.jobs import JobSpec
 from app.scan import start_scan
 from app.session import Session
+from app.sim_model import train_scene_model
 from hardware.sim.bench import SimBench
 
 
@@ -36,18 +40,28 @@ def main() -> None:
         bench = SimBench("materials", seed=0)
         bench.home()
         cx, cy = bench.scene.sample("pla5").center_xy_mm
+        model_path = save(train_scene_model("materials", per_material=8), Path(tmp) / "m.skops")
+        model = load(model_path)
         session = Session.create(Path(tmp) / "overhead", {})
         job = session.add_job("scan", {})
-        probe_features(*_one(bench, cx, cy))  # warm librosa up; not counted
-        overhead, sim = [], []
+        model.predict_proba([probe_features(*_one(bench, cx, cy))])  # warm up; not counted
+        overhead, sim, classify = [], [], []
         for i in range(n * n):
             start = time.perf_counter()
             trace, clip = _one(bench, cx - 4 + i % n, cy - 4 + i // n)
             middle = time.perf_counter()
             features = probe_features(trace, clip)
-            session.record_probe(job, i, trace, clip, features)
+            probe_id = session.record_probe(job, i, trace, clip, features)
+            before_classify = time.perf_counter()
+            row = model.predict_proba([features])[0]
+            probabilities = {c: float(p) for c, p in zip(model.classes, row)}
+            after_classify = time.perf_counter()
+            session.record_prediction(
+                probe_id, probabilities, max(probabilities, key=probabilities.__getitem__)
+            )
             end = time.perf_counter()
             sim.append((middle - start) * 1000)
+            classify.append((after_classify - before_classify) * 1000)
             overhead.append((end - middle) * 1000)
         session.close()
 
@@ -57,7 +71,7 @@ def main() -> None:
         result = start_scan(
             Bench(scan_bench, scan_bench.audio, "sim", "materials"),
             plan,
-            JobSpec(plan=plan.to_dict()),
+            JobSpec(plan=plan.to_dict(), model=str(model_path)),
             Path(tmp) / "raster",
             {},
             progress=False,
@@ -70,6 +84,7 @@ def main() -> None:
                 "probes": n * n,
                 "overhead_ms_median": round(statistics.median(overhead), 2),
                 "overhead_ms_p90": round(sorted(overhead)[int(0.9 * len(overhead))], 2),
+                "classify_ms_median": round(statistics.median(classify), 2),
                 "sim_probe_ms_median": round(statistics.median(sim), 2),
                 f"raster{n * n}_wall_s": round(wall, 2),
                 "raster_exit_status": result.state,
