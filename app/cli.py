@@ -349,7 +349,7 @@ def scan(
         calibration: Camera calibration file; the session's keyframes use its pose.
     """
     from app.jobs import JobSpec
-    from app.scan import resume_scan, start_scan
+    from app.scan import motion_model_of, plan_summary, resume_scan, start_scan
     from app.session import new_session_dir
 
     bench_config = _bench_config(bench, port, scene, seed, bench_file)
@@ -390,6 +390,12 @@ def scan(
                 "model": spec.model,
                 "label": label,
             }
+            budget_note = " (its budget: it may stop sooner)" if plan == "active" else ""
+            print(
+                f"delineate: {plan_summary(the_plan, motion_model_of(device))}{budget_note}",
+                file=sys.stderr,
+                flush=True,
+            )
             result = start_scan(device, the_plan, spec, session, meta)
     finally:
         device.close()

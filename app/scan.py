@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from analysis.planning import Plan, Workspace
+from analysis.planning import MotionModel, Plan, Workspace
 from app.benches import Bench
 from app.bus import EventBus, JobStateChanged, ProbeCompleted, Progress
 from app.jobs import FINAL_STATES, Job, JobSpec, JobState, SessionWriter, Worker
@@ -49,6 +49,38 @@ def workspace_of(bench: Bench) -> Workspace:
         x_mm=(0.5, float(settings.get("travel_x", 200.0))),
         y_mm=(0.5, float(settings.get("travel_y", 200.0))),
     )
+
+
+def motion_model_of(bench: Bench) -> MotionModel:
+    """The X/Y motion-time model of a bench: the slower axis's rate (mm/s) and acceleration
+    (mm/s²) of the simulated stage or of the firmware's settings; the probe cycle stays
+    the default measured on the simulated bench."""
+    params = getattr(bench.motion, "params", None)
+    if params is not None:
+        rate = min(params.x.max_rate_mm_s, params.y.max_rate_mm_s)
+        accel = min(params.x.accel_mm_s2, params.y.accel_mm_s2)
+    else:
+        settings = getattr(bench.motion, "settings", {}) or {}
+        default = MotionModel()
+        rate = min(
+            float(settings.get("rate_x", default.xy_rate_mm_s)),
+            float(settings.get("rate_y", default.xy_rate_mm_s)),
+        )
+        accel = min(
+            float(settings.get("accel_x", default.xy_accel_mm_s2)),
+            float(settings.get("accel_y", default.xy_accel_mm_s2)),
+        )
+    return MotionModel(xy_rate_mm_s=rate, xy_accel_mm_s2=accel)
+
+
+def plan_summary(plan: Plan, motion_model: MotionModel, *, emphasis: str = "") -> str:
+    """One line: the plan's probe count (wrapped in ``emphasis``, e.g. ``**``), its
+    estimated time with ``motion_model`` and its travel (mm)."""
+    seconds = plan.estimated_duration_s(motion_model)
+    minutes, rest = divmod(int(round(seconds)), 60)
+    eta = f"{minutes} min {rest:02d} s" if minutes else f"{rest} s"
+    count = f"{emphasis}{plan.probe_count} probes{emphasis}"
+    return f"{plan.kind}: {count}, about {eta}, {plan.travel_mm():.0f} mm of travel"
 
 
 class _ProgressLine:
@@ -114,6 +146,7 @@ def run_job(
         bench.audio,
         bus,
         model=model,
+        motion_model=motion_model_of(bench),
         camera=bench.camera if calibrated else None,
         camera_to_stage=bench.stage_from_camera if calibrated else None,
     )

@@ -29,12 +29,16 @@ def dataset():
 
 
 @pytest.mark.parametrize("kind", ["svm", "mlp"])
-@pytest.mark.parametrize("sensors", ["force", "all"])
+@pytest.mark.parametrize("sensors", ["force", "mic_left", "mic_right", "audio", "all"])
 def test_models_separate_the_materials(dataset, kind, sensors):
+    """Each sensor set alone tells these three materials apart on the simulator, on
+    held-out probes and in stratified cross-validation."""
     rows, labels = dataset
     model, metrics = train(rows, labels, kind=kind, sensors=sensors, seed=0)
     assert metrics.classes == sorted(MATERIALS)
     assert metrics.accuracy >= 0.9
+    assert metrics.cv_accuracy_mean >= 0.85 and 0 <= metrics.cv_accuracy_sd < 0.2
+    assert all(recall >= 0.75 for recall in metrics.per_class_recall.values())
     assert np.array(metrics.confusion).sum() == metrics.n_test
     assert model.predict(rows[:1]) == [labels[0]]
     probabilities = model.predict_proba(rows)

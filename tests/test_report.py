@@ -41,7 +41,8 @@ def test_quick_report_writes_every_artifact(tmp_path):
     boundary = metrics["boundary_search"]
     assert boundary["crossings_found"] == boundary["spokes"]
     assert boundary["mean_error_mm"] < 3.0  # the true TPU edge is 14 mm from the centre
-    assert 0 <= metrics["tissue"]["agreement_with_truth"] <= 1
+    # the polyline's probes are classified as the tissue they really pressed on
+    assert metrics["tissue"]["agreement_with_truth"] >= 0.9 and metrics["tissue"]["probes"] >= 20
     report = (tmp_path / "report.md").read_text()
     for figure in ("fig_pca.png", "fig_confusion_mlp.png", "fig_boundary.png", "fig_tissue.png"):
         assert f"({figure})" in report

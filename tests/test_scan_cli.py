@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 import signal
 import sqlite3
 import subprocess
@@ -121,7 +122,8 @@ def finished_session(tmp_path_factory) -> Path:
     result = json.loads(out.stdout)
     assert result["exit_status"] == "completed" and result["probes"] == result["planned"]
     assert result["session"] == str(session_dir)
-    # the progress bar with its ETA on stderr, to the last probe
+    # the plan's size and estimated time up front, then the progress bar with its ETA
+    assert re.search(r"spokes: \d+ probes, about (\d+ min )?\d+ s, \d+ mm of travel", out.stderr)
     assert "probes, ETA" in out.stderr
     assert f"{result['planned']}/{result['planned']} probes" in out.stderr
     assert "job 1: completed" in out.stderr
@@ -196,3 +198,26 @@ def test_bad_scans_are_refused_before_anything_moves(args, message, tmp_path):
     assert result.returncode == 2, result.stderr
     assert message in result.stderr
     assert not (tmp_path / "s").exists()
+
+
+def test_plan_estimates_use_the_benchs_own_stage_speeds():
+    from types import SimpleNamespace
+
+    from analysis.planning import raster
+    from app.benches import build_bench
+    from app.config import SimBenchConfig
+    from app.scan import motion_model_of, plan_summary
+
+    sim = build_bench(SimBenchConfig(scene="materials"))
+    model = motion_model_of(sim)
+    params = sim.motion.params  # pyright: ignore[reportAttributeAccessIssue]
+    assert model.xy_rate_mm_s == params.x.max_rate_mm_s
+    assert model.xy_accel_mm_s2 == params.x.accel_mm_s2
+    # a real bench: the firmware's settings, the slower axis wins
+    settings = {"rate_x": 30.0, "rate_y": 12.5, "accel_x": 500.0, "accel_y": 400.0}
+    serial = SimpleNamespace(motion=SimpleNamespace(settings=settings))
+    slow = motion_model_of(serial)  # pyright: ignore[reportArgumentType]
+    assert (slow.xy_rate_mm_s, slow.xy_accel_mm_s2) == (12.5, 400.0)
+    plan = raster((100.0, 100.0), 10, 10, 5.0)
+    assert plan.estimated_duration_s(slow) > plan.estimated_duration_s(model)
+    assert plan_summary(plan, slow).startswith("raster: 100 probes, about ")

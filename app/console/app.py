@@ -25,7 +25,7 @@ from app.console.server import Console, move_camera, show_live, start_console
 from app.console.views import ClientView, ViewRefresher
 from app.jobs import CalibrationFinished, SessionWriter, Worker
 from app.live import LiveFeed
-from app.scan import workspace_of
+from app.scan import motion_model_of, workspace_of
 from app.session import Session, SessionReader
 from hardware.interfaces import AudioClip
 from hardware.sim.scene import Scene
@@ -125,6 +125,7 @@ def open_console(
         session,
         state,
         workspace=workspace_of(bench),
+        motion_model=motion_model_of(bench),
         force_limit_n=force_limit,
         model_path=model_path,
         has_camera=bench.camera is not None,

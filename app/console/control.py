@@ -17,6 +17,7 @@ from analysis.planning import MotionModel, Plan, PlanError, Workspace, build_pla
 from app.console.drawing import Drawing, DrawingError
 from app.console.scan_state import ACTIVE_STATES, ScanState
 from app.jobs import Job, JobSpec, Worker
+from app.scan import plan_summary
 from app.session import Session
 from hardware.interfaces import ProbeSettings
 
@@ -138,12 +139,8 @@ def plan_from_drawing(
 
 
 def describe_plan(plan: Plan, motion_model: MotionModel) -> str:
-    """One line for the preview: probe count, estimated time and travel."""
-    seconds = plan.estimated_duration_s(motion_model)
-    minutes, rest = divmod(int(round(seconds)), 60)
-    eta = f"{minutes} min {rest:02d} s" if minutes else f"{rest} s"
-    travel = plan.travel_mm()
-    return f"{plan.kind}: **{plan.probe_count} probes**, about {eta}, {travel:.0f} mm of travel"
+    """One line (Markdown) for the preview: probe count, estimated time and travel."""
+    return plan_summary(plan, motion_model, emphasis="**")
 
 
 def probe_settings(
