@@ -9,13 +9,20 @@ Sensor sets (feature names from ``analysis.features``):
 Models are ``StandardScaler`` + an RBF ``SVC`` with sigmoid-calibrated probabilities (``svm``) or
 ``StandardScaler`` + ``MLPClassifier`` (``mlp``). They are saved with skops (not
 pickle) together with their feature names, classes, sensor set and library versions;
-loading refuses files containing anything but scikit-learn and numpy types, and
-predicting refuses data whose features do not match.
+loading refuses files containing anything but scikit-learn and numpy types (and the
+types a registered classifier kind declares), and predicting refuses data whose
+features do not match.
+
+More kinds plug in without editing the application: a plug-in module (see
+``analysis.planning.load_plugins``: the ``delineate.plans`` entry points or
+``$DELINEATE_PLUGINS``) calls ``register_classifier("name", trusted=(...))`` on a factory
+``(seed) -> scikit-learn classifier``; ``delineate train --model name`` then trains it,
+and ``--model FILE`` loads what it saved (docs/EXTENDING.md).
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -28,11 +35,80 @@ ModelKind = Literal["svm", "mlp"]
 SensorSet = Literal["force", "mic_left", "mic_right", "audio", "all"]
 SENSOR_SETS: tuple[str, ...] = ("force", "mic_left", "mic_right", "audio", "all")
 MODEL_KINDS: tuple[str, ...] = ("svm", "mlp")
+"""The built-in kinds; ``classifier_kinds()`` adds the registered ones."""
 FORMAT_VERSION = 1
+
+ClassifierFactory = Callable[[int], Any]
+"""``(seed) -> an unfitted scikit-learn classifier`` with ``predict_proba``."""
 
 
 class ModelError(ValueError):
     """A model cannot be trained, loaded or applied (the message says why)."""
+
+
+@dataclass(frozen=True)
+class ClassifierKind:
+    """A registered classifier kind: its factory and the types its saved files may hold
+    beyond scikit-learn's and numpy's (fully qualified names, e.g. ``mylab.models.Knn``)."""
+
+    name: str
+    factory: ClassifierFactory
+    trusted: tuple[str, ...] = ()
+
+
+CLASSIFIERS: dict[str, ClassifierKind] = {}
+
+
+def register_classifier(
+    name: str, *, trusted: Sequence[str] = ()
+) -> Callable[[ClassifierFactory], ClassifierFactory]:
+    """Decorator registering a classifier factory ``(seed) -> estimator`` as kind ``name``.
+
+    The estimator is put after a ``StandardScaler`` in the model's pipeline, so it sees
+    standardised features. ``trusted`` lists the types (beyond scikit-learn and numpy)
+    that a saved model of this kind contains, which ``load`` will then accept."""
+    if not name or not name.isidentifier():
+        raise ModelError(f"a classifier kind needs an identifier-like name, got {name!r}")
+
+    def decorate(factory: ClassifierFactory) -> ClassifierFactory:
+        if name in CLASSIFIERS and CLASSIFIERS[name].factory is not factory:
+            raise ModelError(f"classifier kind {name!r} is already registered")
+        CLASSIFIERS[name] = ClassifierKind(name, factory, tuple(trusted))
+        return factory
+
+    return decorate
+
+
+def classifier_kinds() -> list[str]:
+    """Every classifier kind: the built-ins and those of the plug-ins (loaded on call)."""
+    from analysis.planning import load_plugins
+
+    load_plugins()
+    return list(CLASSIFIERS)
+
+
+@register_classifier("svm")
+def _svm(seed: int) -> Any:
+    from sklearn.calibration import CalibratedClassifierCV
+    from sklearn.svm import SVC
+
+    # Probabilities by Platt scaling over internal folds (SVC's own `probability`
+    # option is deprecated in scikit-learn 1.9).
+    return CalibratedClassifierCV(
+        SVC(kernel="rbf", C=10.0, gamma="scale", random_state=seed),
+        method="sigmoid",
+        cv=3,
+        ensemble=False,  # pyright: ignore[reportArgumentType]
+    )
+
+
+@register_classifier("mlp")
+def _mlp(seed: int) -> Any:
+    from sklearn.neural_network import MLPClassifier
+
+    return MLPClassifier(
+        hidden_layer_sizes=(64, 32), max_iter=3000, random_state=seed, early_stopping=False
+    )
 
 
 def feature_names(sensors: str, channels: tuple[str, str] = ("left", "right")) -> list[str]:
@@ -51,28 +127,20 @@ def feature_names(sensors: str, channels: tuple[str, str] = ("left", "right")) -
 
 
 def make_pipeline(kind: str, seed: int = 0):
-    """An untrained scaling + classifier pipeline."""
-    from sklearn.calibration import CalibratedClassifierCV
-    from sklearn.neural_network import MLPClassifier
+    """An untrained scaling + classifier pipeline of a registered kind."""
     from sklearn.pipeline import Pipeline
     from sklearn.preprocessing import StandardScaler
-    from sklearn.svm import SVC
 
-    if kind == "svm":
-        # Probabilities by Platt scaling over internal folds (SVC's own `probability`
-        # option is deprecated in scikit-learn 1.9).
-        classifier = CalibratedClassifierCV(
-            SVC(kernel="rbf", C=10.0, gamma="scale", random_state=seed),
-            method="sigmoid",
-            cv=3,
-            ensemble=False,  # pyright: ignore[reportArgumentType]
-        )
-    elif kind == "mlp":
-        classifier = MLPClassifier(
-            hidden_layer_sizes=(64, 32), max_iter=3000, random_state=seed, early_stopping=False
-        )
-    else:
-        raise ModelError(f"unknown model {kind!r}; choose one of {', '.join(MODEL_KINDS)}")
+    if kind not in CLASSIFIERS:
+        kinds = classifier_kinds()
+        if kind not in CLASSIFIERS:
+            raise ModelError(
+                f"unknown model {kind!r}; choose one of {', '.join(kinds)} (more kinds come "
+                "from plug-ins: docs/EXTENDING.md)"
+            )
+    classifier = CLASSIFIERS[kind].factory(seed)
+    if not hasattr(classifier, "predict_proba"):
+        raise ModelError(f"classifier kind {kind!r} gives no probabilities (predict_proba)")
     return Pipeline([("scale", StandardScaler()), ("classify", classifier)])
 
 
@@ -232,7 +300,8 @@ def _plain(value: Any) -> Any:
 
 
 def load(path: Path) -> Model:
-    """Read a model saved by :func:`save`, trusting only scikit-learn and numpy types."""
+    """Read a model saved by :func:`save`, trusting only scikit-learn and numpy types and
+    those that registered classifier kinds declare (plug-ins are loaded first)."""
     import skops.io as sio
 
     if not path.exists():
@@ -243,7 +312,14 @@ def load(path: Path) -> Model:
         raise ModelError(f"{path} is not a skops model file: {error}") from None
     unexpected = [t for t in untrusted if not t.startswith(("sklearn.", "numpy."))]
     if unexpected:
-        raise ModelError(f"{path} contains types this loader does not trust: {unexpected}")
+        classifier_kinds()
+        declared = {t for kind in CLASSIFIERS.values() for t in kind.trusted}
+        unexpected = [t for t in unexpected if t not in declared]
+    if unexpected:
+        raise ModelError(
+            f"{path} contains types this loader does not trust: {unexpected} (a plug-in "
+            "classifier kind must declare them: register_classifier(..., trusted=...))"
+        )
     payload = sio.load(path, trusted=untrusted)
     if not isinstance(payload, dict) or payload.get("format_version") != FORMAT_VERSION:
         raise ModelError(f"{path} is not a delineate model (format {FORMAT_VERSION})")

@@ -700,7 +700,7 @@ def export(
 def train(
     sessions: tuple[Path, ...],
     out: Path,
-    model: Literal["svm", "mlp"] = "svm",
+    model: str = "svm",
     sensors: Literal["force", "mic_left", "mic_right", "audio", "all"] = "all",
     seed: int = 0,
     json_output: Annotated[bool, tyro.conf.arg(name="json")] = False,
@@ -711,15 +711,16 @@ def train(
         sessions: Session directories to train on (labels: the job's --label, else the
             simulator's ground truth).
         out: Where to save the model (.skops).
-        model: svm or mlp.
+        model: svm, mlp or a kind a plug-in registers (docs/EXTENDING.md).
         sensors: Which features: force, mic_left, mic_right, audio or all.
         seed: Seed of the split and the fit.
         json_output: Print the metrics as JSON.
     """
-    from analysis.models import save
+    from analysis.models import make_pipeline, save
     from analysis.models import train as fit
     from app.training import labelled_rows
 
+    make_pipeline(model)  # an unknown kind is refused before any session is read
     rows, labels = labelled_rows(list(sessions))
     trained, metrics = fit(rows, labels, kind=model, sensors=sensors, seed=seed)
     save(trained, out)

@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
+
+import pytest
 
 from app.session import SessionReader
 
@@ -18,10 +21,14 @@ def run(*args: str) -> str:
     ).stdout
 
 
-def test_train_from_sessions_then_scan_with_the_model(tmp_path):
+@pytest.fixture(scope="module")
+def labelled_sessions(tmp_path_factory) -> list[str]:
+    """Three small scans of the materials scene: one labelled by the user, two by the
+    simulator's ground truth."""
+    root = tmp_path_factory.mktemp("labelled")
     sessions = []
     for sample, label in (("pla5", ["--label", "pla5"]), ("tpu", []), ("porcine", [])):
-        directory = tmp_path / sample
+        directory = root / sample
         run(
             "scan",
             "--sample",
@@ -37,6 +44,11 @@ def test_train_from_sessions_then_scan_with_the_model(tmp_path):
             *label,
         )
         sessions.append(str(directory))
+    return sessions
+
+
+def test_train_from_sessions_then_scan_with_the_model(tmp_path, labelled_sessions):
+    sessions = labelled_sessions
     model_path = tmp_path / "model.skops"
     metrics = json.loads(
         run(
@@ -140,3 +152,124 @@ def test_a_real_bench_session_trains_from_its_labelled_jobs_only(tmp_path):
     _session_with_jobs(tmp_path / "bad", "serial", [("scan", "tpu", 1), ("scan", None, 2)])
     with pytest.raises(SessionError, match=r"job 2 has no label .* scan --label"):
         labelled_rows([tmp_path / "bad"])
+
+
+PLUGIN = """
+import numpy as np
+from sklearn.base import BaseEstimator, ClassifierMixin
+
+from analysis.models import register_classifier
+
+
+class SoftCentroid(ClassifierMixin, BaseEstimator):
+    \"\"\"Nearest class centroid, with a softmax of minus the distances as probabilities.\"\"\"
+
+    def __init__(self, temperature=1.0):
+        self.temperature = temperature
+
+    def fit(self, x, y):
+        self.classes_ = np.unique(y)
+        self.centroids_ = np.array([x[y == c].mean(axis=0) for c in self.classes_])
+        return self
+
+    def predict_proba(self, x):
+        d = np.linalg.norm(x[:, None, :] - self.centroids_[None], axis=2)
+        e = np.exp(-(d - d.min(axis=1, keepdims=True)) / self.temperature)
+        return e / e.sum(axis=1, keepdims=True)
+
+    def predict(self, x):
+        return self.classes_[np.argmax(self.predict_proba(x), axis=1)]
+
+
+@register_classifier("softcentroid", trusted=("mylab_centroid.SoftCentroid",))
+def soft_centroid(seed):
+    return SoftCentroid()
+"""
+
+
+def test_a_plug_in_classifier_kind_trains_saves_loads_and_classifies_a_scan(
+    tmp_path, labelled_sessions
+):
+    """A lab's own classifier, in its own module: no edit of the application."""
+    (tmp_path / "mylab_centroid.py").write_text(PLUGIN)
+    env = {
+        **os.environ,
+        "DELINEATE_PLUGINS": "mylab_centroid",
+        "PYTHONPATH": str(tmp_path) + os.pathsep + os.environ.get("PYTHONPATH", ""),
+    }
+
+    def delineate(*args: str, check: bool = True) -> subprocess.CompletedProcess[str]:
+        return subprocess.run(
+            [EXE, *args], capture_output=True, text=True, check=check, timeout=600, env=env
+        )
+
+    model_path = tmp_path / "centroid.skops"
+    train = delineate(
+        "train",
+        "--sessions",
+        *labelled_sessions,
+        "--out",
+        str(model_path),
+        "--model",
+        "softcentroid",
+        "--json",
+    )
+    metrics = json.loads(train.stdout)
+    assert metrics["model"] == "softcentroid" and metrics["accuracy"] >= 0.9
+    scan = tmp_path / "classified"
+    delineate(
+        "scan",
+        "--sample",
+        "porcine",
+        "--n",
+        "2",
+        "--m",
+        "2",
+        "--model",
+        str(model_path),
+        "--session",
+        str(scan),
+    )
+    reader = SessionReader(scan)
+    predictions = [p["prediction"] for p in reader.probes()]
+    reader.close()
+    assert [p["predicted"] for p in predictions] == ["porcine"] * 4
+    assert all(abs(sum(p["probabilities"].values()) - 1) < 1e-6 for p in predictions)
+
+    # without the plug-in its files are refused (they would hold an unknown type) ...
+    bare = {k: v for k, v in env.items() if k != "DELINEATE_PLUGINS"}
+    refused = subprocess.run(
+        [
+            EXE,
+            "scan",
+            "--sample",
+            "tpu",
+            "--n",
+            "1",
+            "--m",
+            "1",
+            "--model",
+            str(model_path),
+            "--session",
+            str(tmp_path / "refused"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env=bare,
+    )
+    assert refused.returncode == 2
+    assert "does not trust: ['mylab_centroid.SoftCentroid']" in refused.stderr
+    # ... and an unknown kind is named with the known ones, before any session is read
+    unknown = delineate(
+        "train",
+        "--sessions",
+        "/nonexistent",
+        "--out",
+        str(tmp_path / "x.skops"),
+        "--model",
+        "forest",
+        check=False,
+    )
+    assert unknown.returncode == 2
+    assert "unknown model 'forest'; choose one of svm, mlp, softcentroid" in unknown.stderr
