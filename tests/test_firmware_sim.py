@@ -7,6 +7,7 @@ that follow the simulated axes and an E-stop input. Motions are kept short.
 
 from __future__ import annotations
 
+import os
 import subprocess
 import threading
 import time
@@ -14,17 +15,26 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import pytest
 import serial
 
 from analysis.features import force_features
 from hardware.arduino import protocol as wire
 from hardware.arduino.driver import SerialBench
-from hardware.errors import AlarmError, DeviceDisconnectedError, OutOfWorkspaceError
-from hardware.interfaces import ProbeSettings, StopReason
+from hardware.errors import (
+    AlarmError,
+    BenchError,
+    DeviceDisconnectedError,
+    NotHomedError,
+    OutOfWorkspaceError,
+)
+from hardware.interfaces import LiveForce, Motion, ProbeSettings, StopReason
+from tests.test_serial_protocol import ScriptedFirmware, transcripts
 
 FIRMWARE = Path(__file__).resolve().parents[1] / "firmware"
 HARNESS = FIRMWARE / "build" / "bench-sim"
+WATCHDOG_S = (2048 << 6) / 128_000  # WDTO_1S: 128 k cycles of the 128 kHz watchdog clock
 
 
 @pytest.fixture(scope="session")
@@ -50,6 +60,14 @@ class Mega:
         assert line[0] == "POS", line
         return float(line[1]), float(line[2]), float(line[3])
 
+    def steps_at(self) -> tuple[tuple[int, int, int], float]:
+        """The harness's step counts of X, Y, Z and the simulated time they were read at, s."""
+        self.send("where")
+        assert self.process.stdout is not None
+        line = self.process.stdout.readline().split()
+        assert line[0] == "POS" and line[-1].startswith("T="), line
+        return (int(line[4]), int(line[5]), int(line[6])), float(line[-1][2:])
+
     def sim_time(self) -> float:
         """Simulated seconds since the harness started (it can lag the wall clock)."""
         self.send("time")
@@ -63,6 +81,38 @@ class Mega:
         end = self.sim_time() + seconds
         while self.sim_time() < end:
             time.sleep(0.05)
+
+    def _ask(self, command: str, answer: str) -> list[str]:
+        self.send(command)
+        assert self.process.stdout is not None
+        line = self.process.stdout.readline().split()
+        assert line and line[0] == answer, (command, line)
+        return line
+
+    def drivers_disabled(self) -> bool:
+        """The level of the drivers' EN pin: HIGH (True) leaves the motors unpowered."""
+        return self._ask("where", "POS")[7] == "EN=1"
+
+    def hang(self, *, interrupts: bool = False) -> tuple[int, float]:
+        """Hang the firmware as a bug would: at avr-libc's ``cli; rjmp .`` (nothing runs any
+        more), or with ``interrupts`` at its ``rjmp .`` alone (loop() is stuck, the ISRs run
+        on). Returns the address of the self-loop and the simulated time of the hang, s."""
+        line = self._ask("hang loop" if interrupts else "hang", "HANG")
+        assert line[2] == f"I={int(interrupts)}", line
+        return int(line[1], 16), float(line[-1][2:])
+
+    def cpu(self) -> dict[str, str]:
+        """The harness's ``cpu`` report: PC, I, HUNG, RESETS, CAUSE, AT (last reset), T."""
+        return dict(field.split("=", 1) for field in self._ask("cpu", "CPU")[1:])
+
+    def wait_reset(self, after_s: float, within_s: float = 3.0) -> tuple[float, str]:
+        """Wait, in simulated time, for a reset later than ``after_s``; its time and cause."""
+        while True:
+            cpu = self.cpu()
+            if int(cpu["RESETS"]) > 0 and float(cpu["AT"]) > after_s:
+                return float(cpu["AT"]), cpu["CAUSE"]
+            assert float(cpu["T"]) < after_s + within_s, f"no reset within {within_s} s: {cpu}"
+            time.sleep(0.02)
 
 
 def start_mega(built: Path, *, stiffness: float = 5.0, surface_mm: float = 70.0) -> Mega:
@@ -146,7 +196,151 @@ def test_firmware_builds_for_the_mega(built):
     assert text + data < 256 * 1024 and data + bss < 8 * 1024 - 1024  # leave stack room
 
 
+class _RawLink:
+    """The firmware's serial port without the driver: bytes out, lines in."""
+
+    def __init__(self, port: str) -> None:
+        self.serial = serial.Serial(port, wire.BAUD, timeout=0.05)
+        self._buffer = b""
+
+    def replay(self, line: str, timeout_s: float) -> list[str]:
+        """Send one framed line as bytes and return the firmware's lines up to its reply.
+
+        A ``?`` goes out every 0.1 s as the heartbeat of a motion command; the status
+        reports it brings and ``[MSG:...]`` lines are left out.
+        """
+        seq = line.split(" ", 1)[0]
+        self.serial.write(line.encode() + b"\n")
+        got: list[str] = []
+        deadline = time.monotonic() + timeout_s
+        beat = 0.0
+        while time.monotonic() < deadline:
+            if time.monotonic() - beat >= 0.1:
+                self.serial.write(wire.STATUS)
+                beat = time.monotonic()
+            self._buffer += self.serial.read(self.serial.in_waiting or 1)
+            while b"\n" in self._buffer:
+                text, self._buffer = self._buffer.split(b"\n", 1)
+                reply = text.decode().rstrip("\r")
+                if not reply or reply.startswith(("<", "[MSG:")):
+                    continue
+                got.append(reply)
+                if reply == f"ok {seq}" or (reply.startswith("error:") and f" {seq} " in reply):
+                    return got
+        raise AssertionError(f"no reply to {line!r} within {timeout_s} s; got {got}")
+
+
+def test_the_firmware_answers_the_protocol_md_transcripts(built):
+    """Every transcript of PROTOCOL.md, in the file's order, against the real firmware.
+
+    Lines are compared byte for byte, except that the firmware streams as many ``S``
+    samples as its descent takes (the transcript shows two): their count must match
+    the ``[PRB ...]`` line, whose reason and tare must be the transcript's and its
+    height within two Z steps. The surface (57.7 mm, 5 N/mm) puts the 1 N stop at the
+    transcript's 57.5 mm.
+    """
+    steps: list[tuple[str, str, list[str]]] = []  # (transcript, host line, replies)
+    for title, lines in transcripts().items():
+        for direction, line in lines:
+            if direction == ">":
+                steps.append((title, line, []))
+            else:
+                steps[-1][2].append(line)
+    mega = start_mega(built, stiffness=5.0, surface_mm=57.7)
+    try:
+        link = _RawLink(mega.port)
+        for title, line, expected in steps:
+            got = link.replay(line, timeout_s=120.0)
+            samples = [g for g in got if g.startswith("S ")]
+            assert bool(samples) == any(e.startswith("S ") for e in expected), (title, got)
+            for sample in samples:
+                assert isinstance(wire.parse_line(sample), wire.Sample), sample
+            plain = [g for g in got if not g.startswith(("S ", "[PRB"))]
+            assert plain == [e for e in expected if not e.startswith(("S ", "[PRB"))], title
+            want_end = [wire.parse_line(e) for e in expected if e.startswith("[PRB")]
+            ends = [wire.parse_line(g) for g in got if g.startswith("[PRB")]
+            assert len(ends) == len(want_end), (title, got)
+            for end, want in zip(ends, want_end):
+                assert isinstance(end, wire.ProbeEnd) and isinstance(want, wire.ProbeEnd)
+                assert (end.reason, end.tare) == (want.reason, want.tare), got
+                assert end.z_mm == pytest.approx(want.z_mm, abs=2 / 400)
+                assert end.n == len(samples)
+                assert 0 <= end.stop_seq < end.n
+        link.serial.close()
+    finally:
+        mega.process.kill()
+        mega.process.wait()
+
+
+def test_the_step_generator_reaches_10_000_steps_per_second(mega, bench):
+    # 60 mm/s on X asks 19 200 steps/s; the generator caps it at its own limit
+    bench._command("SET", "rate_x", 60.0, timeout_s=2.0)
+    bench._load_settings()
+    worker = threading.Thread(target=bench.move_to, args=(61.0, 1.0))
+    worker.start()
+    (x0, _, _), t0 = mega.steps_at()
+    while x0 < 8 * 320 and worker.is_alive():  # past the acceleration ramp (2.4 mm)
+        time.sleep(0.02)
+        (x0, _, _), t0 = mega.steps_at()
+    mega.wait_sim(0.8)
+    (x1, _, _), t1 = mega.steps_at()
+    worker.join(timeout=60)
+    assert x1 < 58 * 320  # still cruising, not braking yet
+    rate = (x1 - x0) / (t1 - t0)
+    assert rate == pytest.approx(10_000, rel=0.01)
+    assert bench.position().x_mm == pytest.approx(61.0, abs=0.01)
+
+
+def test_feed_hold_decelerates_and_holds_and_resume_finishes_the_move(mega, bench):
+    finished = threading.Event()
+
+    def move() -> None:
+        bench.move_to(60.0, 1.0)
+        finished.set()
+
+    worker = threading.Thread(target=move)
+    worker.start()
+    while mega.where()[0] < 10.0 and worker.is_alive():
+        time.sleep(0.02)
+    bench.stop()  # "!": decelerate at 200 mm/s² (25 mm/s stops in 1.6 mm) and hold
+    mega.wait_sim(0.25)
+    held = mega.where()
+    mega.wait_sim(0.2)
+    assert mega.where() == held
+    assert 10.0 < held[0] < 20.0
+    assert bench._refresh_status().state == "Hold" and not finished.is_set()
+    assert bench.alarm() is None  # a feed hold is not an alarm
+    bench.resume()  # "~"
+    worker.join(timeout=30)
+    assert finished.is_set()
+    assert mega.where()[0] == pytest.approx(60.0, abs=0.005)
+
+
+def test_feed_hold_ends_a_probe_as_aborted_without_an_alarm(mega, bench):
+    bench.move_to(5.0, 5.0, 73.0)
+    stopper = when_below(mega, 72.5, bench.stop)
+    trace = bench.probe(ProbeSettings(seek_feed_mm_s=1.0))
+    stopper.join()
+    assert trace.stop_reason == StopReason.ABORTED
+    assert bench.alarm() is None
+    stopped = mega.where()
+    assert 71.0 < stopped[2] < 72.5  # well above the surface at 70 mm
+    mega.wait_sim(0.2)
+    assert mega.where() == stopped
+    assert bench.probe().stop_reason == StopReason.THRESHOLD  # the next probe runs
+
+
+def test_a_descent_into_the_air_stops_at_its_depth_limit(mega, bench):
+    bench.move_to(5.0, 5.0, 74.0)  # the surface is at 70 mm
+    run = bench._run_probe(1.0, 1.0, 0.5, 0.0)  # PROBE 1 mm/s, 1 N, 0.5 mm deep
+    assert run.end.reason == "depth_limit"
+    assert run.end.z_mm == pytest.approx(73.5, abs=0.005)
+    assert mega.where()[2] == pytest.approx(73.5, abs=0.005)
+    assert len({s.z_steps for _, s in run.samples}) > 100  # it streamed the whole descent
+
+
 def test_home_then_move_arrives_where_asked(mega, bench):
+    assert isinstance(bench, Motion) and isinstance(bench, LiveForce)  # as the sim bench
     assert bench.homed
     x, y, z = mega.where()
     assert (x, y, z) == pytest.approx((1.0, 1.0, 79.0), abs=0.01)  # pulled off the switches
@@ -174,6 +368,10 @@ def test_guarded_probe_measures_the_harness_spring(mega, bench):
     assert trace.meta["dropped_samples"] == 0
     rate = (trace.time_s.size - 1) / (trace.time_s[-1] - trace.time_s[0])
     assert rate > 500  # the sample stream: >= 500 Hz (1 kHz nominal)
+    # the force is sampled by the firmware's 1 kHz timer: 1 ms between firmware stamps
+    intervals = np.diff(trace.time_s)
+    assert np.median(intervals) == pytest.approx(0.001, rel=0.01)
+    assert intervals.max() < 0.0015
     # contact where the harness put the surface (70 mm), stop at 1 N on a 5 N/mm spring
     assert trace.tool_z_mm[trace.stop_index] == pytest.approx(70.0 - 1.0 / 5.0, abs=0.02)
     assert trace.stop_index < trace.time_s.size - 50  # the dwell samples follow the stop
@@ -400,6 +598,237 @@ def test_an_estop_byte_followed_by_unlock_in_one_write_is_still_reported(mega, b
     assert "ALARM:4 host_estop" in lines
     assert "error:5 N200 alarm" in lines
     assert mega.where() == first  # the move stayed stopped
+
+
+def stop_program_address() -> int:
+    """Where avr-libc's ``__stop_program`` (``rjmp .``, after ``_exit``'s ``cli``) is."""
+    elf = FIRMWARE / "build" / "bench.elf"
+    listing = subprocess.run(["avr-nm", str(elf)], capture_output=True, text=True, check=True)
+    for line in listing.stdout.splitlines():
+        fields = line.split()
+        if fields[-1] == "__stop_program":
+            return int(fields[0], 16)
+    raise AssertionError(f"no __stop_program in {elf}")
+
+
+def test_a_firmware_hung_mid_probe_is_reset_by_the_watchdog_and_stays_in_alarm(mega, bench):
+    """A hang with the interrupts off (``cli; rjmp .``): the descent stops at once, the
+    watchdog resets the Mega 1.024 s later, and the driver fails the probe at once with
+    the ``watchdog`` alarm, which holds off motion until UNLOCK and HOME."""
+    bench.move_to(5.0, 5.0, 73.0)
+    outcome: list[Exception] = []
+
+    def probe() -> None:
+        try:
+            bench.probe(ProbeSettings(seek_feed_mm_s=0.5))
+        except Exception as error:
+            outcome.append(error)
+
+    worker = threading.Thread(target=probe)
+    worker.start()
+    while mega.where()[2] > 72.8 and worker.is_alive():
+        time.sleep(0.02)
+    loop_at, hung_at = mega.hang()
+    assert loop_at == stop_program_address()
+    frozen, _ = mega.steps_at()
+    mega.wait_sim(0.6)
+    steps, now = mega.steps_at()
+    assert steps == frozen and 70 * 400 < frozen[2] < 73 * 400  # hung mid-descent: stopped
+    assert mega.cpu()["HUNG"] == "1" and now - hung_at < WATCHDOG_S
+    assert worker.is_alive()  # the driver is still waiting for the probe's end
+
+    reset_at, cause = mega.wait_reset(hung_at)
+    assert cause == "watchdog"
+    assert reset_at - hung_at == pytest.approx(WATCHDOG_S, abs=0.01)
+    worker.join(timeout=20)  # well before the probe's own timeout (150 s)
+    assert not worker.is_alive() and len(outcome) == 1
+    error = outcome[0]
+    assert isinstance(error, AlarmError) and error.code == "watchdog", repr(error)
+    assert "PROBE: the bench rebooted while running it" in str(error)
+    assert "watchdog reset the firmware" in str(error) and "home()" in str(error)
+    assert bench.reboots == 1
+    alarm = bench.alarm()
+    assert alarm is not None and alarm.code == "watchdog"
+    assert "position is lost" in alarm.message
+    assert mega.drivers_disabled()  # the rebooted firmware starts with the motors off
+    assert not bench.homed
+    assert bench.settings["home_slow"] == 5.0  # reloaded from the rebooted bench's EEPROM
+
+    with pytest.raises(AlarmError, match="alarm 'watchdog'"):
+        bench.move_to(5.0, 5.0, 74.0)
+    with pytest.raises(AlarmError, match="alarm 'watchdog'"):
+        bench.probe()
+    with pytest.raises(AlarmError, match="alarm 'watchdog'"):
+        bench.retract(75.0)
+    assert mega.steps_at()[0] == frozen  # nothing moved since the hang
+    bench.unlock()
+    assert bench.alarm() is None
+    with pytest.raises(NotHomedError):
+        bench.move_to(5.0, 5.0, 74.0)  # the position was lost with the reset
+    bench.home()
+    bench.move_to(5.0, 5.0, 74.0)
+    assert mega.where() == pytest.approx((5.0, 5.0, 74.0), abs=0.005)
+    assert mega.cpu()["RESETS"] == "1"  # the watchdog is on and kept fed again
+
+
+class _Terminal:
+    """A host on the raw port: a ``?`` heartbeat every 0.1 s, every line kept."""
+
+    def __init__(self, port: str) -> None:
+        self.serial = serial.Serial(port, wire.BAUD, timeout=0.02)
+        self.lines: list[str] = []
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        buffer = b""
+        beat = 0.0
+        while not self._stop.is_set():
+            if time.monotonic() - beat >= 0.1:
+                self.serial.write(wire.STATUS)
+                beat = time.monotonic()
+            buffer += self.serial.read(self.serial.in_waiting or 1)
+            *complete, buffer = buffer.split(b"\n")
+            with self._lock:
+                self.lines += [line.decode(errors="replace").rstrip("\r") for line in complete]
+
+    def write(self, data: bytes) -> None:
+        self.serial.write(data)
+
+    def wait_for(self, line: str, timeout_s: float = 30.0) -> list[str]:
+        """Every line so far, once ``line`` is among them."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            with self._lock:
+                if line in self.lines:
+                    return list(self.lines)
+            time.sleep(0.02)
+        raise AssertionError(f"no {line!r} within {timeout_s} s; got {self.lines[-20:]}")
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+        self.serial.close()
+
+
+def test_a_main_loop_stuck_with_interrupts_on_is_stopped_by_the_heartbeat_then_reset(mega, bench):
+    """``hang loop``: loop() never returns but the ISRs run on, so the step generator keeps
+    the move going until the 1 kHz ISR sees the heartbeat run out (loop() no longer reads
+    the host's bytes, although the host keeps sending them); then the watchdog resets the
+    Mega. What the host sees, line by line, and the latched alarm over the wire."""
+    port = bench.port
+    bench.close()
+    host = _Terminal(port)
+    try:
+        host.write(wire.frame(300, "MOVE", 60.0, 5.0, 74.0))
+        while mega.where()[0] < 10.0:
+            time.sleep(0.02)
+        _, hung_at = mega.hang(interrupts=True)
+        (x0, _, _), _ = mega.steps_at()
+        mega.wait_sim(0.2)
+        (x1, _, _), t1 = mega.steps_at()
+        assert t1 - hung_at < 0.4 and x1 > x0  # the step ISR runs on, loop() does not
+        mega.wait_sim(0.7 - (t1 - hung_at))
+        (x2, _, _), t2 = mega.steps_at()
+        assert t2 - hung_at > 0.55  # past the 500 ms heartbeat
+        mega.wait_sim(0.2)
+        (x3, _, _), t3 = mega.steps_at()
+        assert t3 - hung_at < WATCHDOG_S and mega.cpu()["RESETS"] == "0"
+        assert x3 == x2  # stopped by the heartbeat, before the watchdog
+        assert (x2 - x0) / 320 <= 25.0 * 0.5 + 0.1  # <= 0.5 s at 25 mm/s after the hang
+
+        reset_at, cause = mega.wait_reset(hung_at)
+        assert (cause, reset_at - hung_at) == ("watchdog", pytest.approx(WATCHDOG_S, abs=0.01))
+        lines = host.wait_for("ALARM:6 watchdog")
+        banner = lines.index("[MSG:bench 1.0.0 ready]")
+        assert lines[banner + 1] == "ALARM:6 watchdog"
+        assert "[MSG:settings reset to defaults]" not in lines  # the EEPROM kept them
+        # the reboot starts with a line break: the banner never sticks to a line cut short
+        cut = lines[banner - 1]  # "" or the status report being sent when the reset hit
+        assert cut == "" or (cut.startswith("<") and not cut.endswith(">")), cut
+        before = lines[: banner - 1]
+        assert before and all(line.startswith(("<Idle|", "<Run|")) for line in before), before
+        assert before[-1].startswith("<Run|")  # reports while it moved, then nothing
+        assert not any("N300" in line for line in lines)  # the move never ends: no reply
+        status = host.wait_for("<Alarm|MPos:0.000,0.000,0.000|F:118|H:0|A:6>")
+        assert status  # the position is lost, the alarm latched
+
+        host.write(wire.frame(301, "MOVE", 5.0, 5.0, 74.0))
+        host.write(wire.frame(302, "PROBE", 1.0, 1.0, 5.0))
+        host.write(wire.frame(303, "RETRACT", 79.0))
+        host.wait_for("error:5 N303 alarm")
+        host.write(wire.frame(304, "UNLOCK"))
+        host.write(wire.frame(305, "MOVE", 5.0, 5.0, 74.0))
+        lines = host.wait_for("error:7 N305 not_homed")
+        replies = [line for line in lines if line.startswith(("ok", "error"))]
+        assert replies == [
+            "error:5 N301 alarm",
+            "error:5 N302 alarm",
+            "error:5 N303 alarm",
+            "ok N304",
+            "error:7 N305 not_homed",
+        ]
+        assert mega.steps_at()[0][0] == x3  # nothing moved
+    finally:
+        host.close()
+
+
+class _RebootingFirmware(ScriptedFirmware):
+    """test_serial_protocol's scripted firmware, which reboots in the middle of a MOVE."""
+
+    def __init__(self, *, watchdog: bool) -> None:
+        self.watchdog = watchdog
+        self.alarm = 0
+        super().__init__()
+
+    def send(self, text: str) -> None:
+        if text.startswith("<") and self.alarm:
+            text = text.replace("<Idle", "<Alarm").replace("|A:0>", f"|A:{self.alarm}>")
+        super().send(text)
+
+    def _line(self, line: str) -> None:
+        if " MOVE " not in line or not self.homed:
+            return super()._line(line)
+        self.received.append(line)
+        self.homed = False
+        os.write(self.master, b"<Run|MPos:12.3")  # the line the reset cut short
+        if self.watchdog:  # a garbled banner, then the alarm (a board flashed by ISP)
+            self.alarm = 6
+            self.send("[MSG:bench 1.0.0 ready]")
+            self.send("ALARM:6 watchdog")
+        else:  # a stock bootloader clears the reset cause: a plain boot, no alarm
+            self.send("")
+            self.send("[MSG:bench 1.0.0 ready]")
+
+
+@pytest.mark.parametrize("watchdog", [False, True], ids=["banner only", "alarm only"])
+def test_the_driver_fails_a_command_that_a_reboot_cut_short_at_once(watchdog):
+    """The command in flight when the Mega rebooted is never answered: the driver fails it
+    when the boot shows (its banner, or its ALARM:6 if the banner was garbled), rather
+    than at the command's timeout, and says what happened."""
+    peer = _RebootingFirmware(watchdog=watchdog)
+    try:
+        with SerialBench(peer.path, connect_timeout_s=3.0) as bench:
+            bench.home()
+            assert bench.reboots == 0  # the banner of a boot the port opening caused is not one
+            started = time.monotonic()
+            with pytest.raises(BenchError, match="MOVE: the bench rebooted while running it") as e:
+                bench.move_to(190.0, 20.0, 78.0)  # its timeout: 180 mm at 25 mm/s, 13.8 s
+            assert time.monotonic() - started < 5.0
+            assert bench.reboots == 1 and not bench.homed
+            assert "position is lost" in str(e.value) and "home()" in str(e.value)
+            alarm = bench.alarm()
+            if watchdog:
+                assert isinstance(e.value, AlarmError) and e.value.code == "watchdog"
+                assert alarm is not None and alarm.code == "watchdog"
+            else:
+                assert not isinstance(e.value, AlarmError) and alarm is None
+                assert "watchdog reset whose cause" in str(e.value)
+            assert bench.malformed_lines == 1  # the line the reset cut short
+    finally:
+        peer.close()
 
 
 def test_changing_the_axis_scale_requires_homing_again(mega, bench):

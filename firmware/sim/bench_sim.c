@@ -23,6 +23,7 @@
 #include <unistd.h>
 
 #include "sim_avr.h"
+#include "sim_core.h"
 #include "sim_elf.h"
 #include "sim_time.h"
 #include "avr_adc.h"
@@ -34,6 +35,10 @@
 #define POLL_CYCLES 1000            /* stdin queue / limits / pacing period */
 #define PINC_ADDR   0x26            /* ATmega2560 data-space address of PINC */
 #define PINE_ADDR   0x2C            /* ... and of PINE */
+#define MCUSR_ADDR  0x54            /* ... and of MCUSR */
+#define WDRF_BIT    3               /* MCUSR: watchdog reset flag */
+#define OP_CLI      0x94F8
+#define OP_RJMP_SELF 0xCFFF         /* rjmp . */
 #define DIR_SETUP_CYCLES  80        /* 5 us: TB6600 DIR set-up before a step */
 #define PULSE_MIN_CYCLES  35        /* 2.2 us: TB6600 minimum step pulse */
 
@@ -167,6 +172,48 @@ static void adc_hook(avr_irq_t *irq, uint32_t value, void *param)
 		e.mux.src == 0 ? force_mv() : 0);
 }
 
+/* ---- CPU: injected hangs and the resets that follow -------------------- */
+static avr_flashaddr_t stop_program;     /* byte address of "cli; rjmp ." (avr-libc _exit) */
+static int hung;                         /* 1: "hang", 2: "hang loop", until the next reset */
+static int resets;                       /* resets since start (not counting power-on) */
+static const char *reset_cause = "none";
+static avr_cycle_count_t reset_cycle;
+
+static unsigned flash_word(avr_flashaddr_t a) { return avr->flash[a] | avr->flash[a + 1] << 8; }
+
+static int is_stop_program(avr_flashaddr_t a)
+{
+	return a + 3 < (avr_flashaddr_t)avr->flashend + 1 && !(a & 1)
+		&& flash_word(a) == OP_CLI && flash_word(a + 2) == OP_RJMP_SELF;
+}
+
+/* The hang target: avr-libc's _exit (cli, then __stop_program: rjmp .), found by its
+ * symbol, else the first "cli; rjmp ." pair in the flash. 0 if there is none. */
+static avr_flashaddr_t find_stop_program(const elf_firmware_t *fw)
+{
+#if ELF_SYMBOLS
+	for (uint32_t i = 0; i < fw->symbolcount; i++)
+		if (!strcmp(fw->symbol[i]->symbol, "_exit") && is_stop_program(fw->symbol[i]->addr))
+			return fw->symbol[i]->addr;
+#endif
+	for (avr_flashaddr_t a = 2; a + 3 < fw->flashsize; a += 2)
+		if (is_stop_program(a))
+			return a;
+	return 0;
+}
+
+/* Called after every avr_run(): the PC is 0 only just after a reset (the first
+ * instruction is the jump to the C runtime). */
+static void note_reset(void)
+{
+	resets++;
+	reset_cause = avr->data[MCUSR_ADDR] & (1 << WDRF_BIT) ? "watchdog" : "other";
+	reset_cycle = avr->cycle;
+	hung = 0;
+}
+
+static double sim_s(avr_cycle_count_t c) { return avr_cycles_to_nsec(avr, c) / 1e9; }
+
 /* ---- stdin commands (read by a thread, applied in the sim thread) ------ */
 #define QLEN 64
 static char queue[QLEN][128];
@@ -227,11 +274,28 @@ static void command(char *line)
 	if (n == 0)
 		return;
 	if (!strcmp(w[0], "where") && n == 1) {
-		printf("POS %.4f %.4f %.4f %ld %ld %ld EN=%d\n", pos_mm(0), pos_mm(1), pos_mm(2),
-			steps[0], steps[1], steps[2], (porta_level() >> 6) & 1);
+		printf("POS %.4f %.4f %.4f %ld %ld %ld EN=%d T=%.6f\n", pos_mm(0), pos_mm(1),
+			pos_mm(2), steps[0], steps[1], steps[2], (porta_level() >> 6) & 1,
+			avr_cycles_to_nsec(avr, avr->cycle) / 1e9);
 	} else if (!strcmp(w[0], "time") && n == 1) {
 		printf("TIME %.6f %.6f\n", avr_cycles_to_nsec(avr, avr->cycle) / 1e9,
 			(wall_ns() - wall_start) / 1e9);
+	} else if (!strcmp(w[0], "hang") && (n == 1 || (n == 2 && !strcmp(w[1], "loop")))
+			&& stop_program) {
+		/* A firmware bug that never returns: "hang" jumps to "cli; rjmp ." (nothing
+		 * runs any more, interrupts included); "hang loop" to its "rjmp ." with the
+		 * interrupts on (loop() is stuck, the ISRs keep running). Only the watchdog
+		 * gets the CPU out. */
+		hung = n == 1 ? 1 : 2;
+		avr->state = cpu_Running;
+		avr_sreg_set(avr, S_I, hung == 2);
+		avr->pc = hung == 1 ? stop_program : stop_program + 2;
+		printf("HANG 0x%05x I=%d T=%.6f\n", (unsigned)stop_program + 2, hung == 2,
+			sim_s(avr->cycle));
+	} else if (!strcmp(w[0], "cpu") && n == 1) {
+		printf("CPU PC=0x%05x I=%d HUNG=%d RESETS=%d CAUSE=%s AT=%.6f T=%.6f\n",
+			(unsigned)avr->pc, avr->sreg[S_I], hung, resets, reset_cause,
+			sim_s(reset_cycle), sim_s(avr->cycle));
 	} else if (!strcmp(w[0], "quit") && n == 1) {
 		fflush(stdout);
 		_exit(0);
@@ -295,7 +359,7 @@ static void usage(const char *prog)
 		"  [--start-x MM] [--start-y MM] [--start-z MM] start position (100 100 40)\n"
 		"  [--travel-z MM] (80)  [--surface-mm MM] (20)  [--stiffness N_PER_MM] (1)\n"
 		"stdin: estop 0|1, limit x|y|z 0|1|auto, surface MM, stiffness K,\n"
-		"       spike N MS, where, time, quit\n", prog);
+		"       spike N MS, hang [loop], cpu, where, time, quit\n", prog);
 	exit(2);
 }
 
@@ -350,6 +414,7 @@ int main(int argc, char **argv)
 		die("simavr has no atmega2560 core\n");
 	avr->log = LOG_WARNING;
 	avr_load_firmware(avr, &fw);
+	stop_program = find_stop_program(&fw);
 	avr->frequency = F_CPU_HZ;
 	avr->vcc = avr->avcc = avr->aref = 5000;
 
@@ -401,8 +466,10 @@ int main(int argc, char **argv)
 				(unsigned long long)avr->cycle);
 			_exit(3);
 		}
-		if (avr->pc == 0)            /* just reset */
+		if (avr->pc == 0) {          /* just reset */
+			note_reset();
 			sync_pin_registers();
+		}
 		if (avr->cycle < next_poll)
 			continue;
 		next_poll = avr->cycle + POLL_CYCLES;

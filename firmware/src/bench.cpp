@@ -732,6 +732,9 @@ void setup() {
   ADCSRA |= (1 << ADSC);
   setup_timers();
 
+  // A reset (the watchdog, a power dip) cuts off the line being sent: end it, so the
+  // banner is a line of its own and the host can tell that the bench rebooted.
+  Serial.println();
   Serial.println(F("[MSG:bench " FIRMWARE_VERSION " ready]"));
   if (!loaded) Serial.println(F("[MSG:settings reset to defaults]"));
   if (mcusr_at_boot & (1 << WDRF)) {

@@ -6,12 +6,18 @@ sends; commands go out one at a time with a sequence number and checksum and are
 resent when the firmware reports a checksum error; a heartbeat (``?``) runs while a
 motion command is in flight; ``estop()`` writes the realtime byte at once, without
 waiting behind a command.
+
+A Mega that reboots under an open connection (its watchdog reset a hung firmware, a
+reset button, a power dip) announces itself with its boot banner mid-session: the
+command in flight is failed at once instead of waiting for a reply that will never
+come, and a watchdog reset surfaces as the latched alarm ``watchdog``.
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import re
 import threading
 import time
 from collections.abc import Callable
@@ -43,6 +49,12 @@ log = logging.getLogger(__name__)
 HEARTBEAT_PERIOD_S = 0.1
 SOFT_MARGIN_MM = 0.5
 _MOVING_STATES = frozenset({"Run", "Hold", "Home", "Probe"})
+_BOOT_BANNER = re.compile(r"bench \S+ ready")  # [MSG:bench <version> ready], sent by setup()
+_WATCHDOG = 6  # alarm code the firmware latches at boot after a watchdog reset
+_ALARM_HINTS = {
+    "watchdog": "the bench's watchdog reset the firmware (it hung for over 1 s): motion "
+    "stopped and the position is lost; unlock() and home() before moving",
+}
 
 _REASONS = {
     "threshold": StopReason.THRESHOLD,
@@ -61,12 +73,17 @@ class _Pending:
     collected: list[wire.Message] = field(default_factory=list)
     samples: list[tuple[float, wire.Sample]] = field(default_factory=list)
     disconnected: bool = False
+    rebooted: bool = False
 
 
 @dataclass(frozen=True)
 class _ProbeRun:
     samples: list[tuple[float, wire.Sample]]
     end: wire.ProbeEnd
+
+
+def _alarm_state(code: str, received_s: float) -> AlarmState:
+    return AlarmState(code, _ALARM_HINTS.get(code, f"bench alarm {code}"), received_s)
 
 
 def list_serial_ports() -> list[dict[str, str]]:
@@ -95,12 +112,14 @@ class SerialBench:
         self.connect_timeout_s = connect_timeout_s
         self.clock = clock
         self.malformed_lines = 0
+        self.reboots = 0
+        """Reboots of the bench seen mid-session (its boot banner after the handshake)."""
         self.firmware_version = ""
         self.settings: dict[str, float] = {}
         self._serial = None
         self._reader: threading.Thread | None = None
         self._write_lock = threading.Lock()
-        self._command_lock = threading.Lock()
+        self._command_lock = threading.RLock()  # re-entered to reload settings after a reboot
         self._pending: _Pending | None = None
         self._force_listener: ForceListener | None = None
         self._seq = 0
@@ -109,6 +128,8 @@ class SerialBench:
         self._alarm: AlarmState | None = None
         self._connected = False
         self._closing = False
+        self._session = False  # handshake done: a boot banner from now on is a reboot
+        self._booting = False  # a boot banner was the last line (its ALARM:6 may follow)
         self._heartbeat_stop = threading.Event()
         self._connect()
 
@@ -126,9 +147,11 @@ class SerialBench:
             ) from None
         self._connected = True
         self._closing = False
+        self._session = False
         self._reader = threading.Thread(target=self._read_loop, name="bench-serial", daemon=True)
         self._reader.start()
         self._handshake()
+        self._session = True  # the banner of the boot that opening the port caused is past
         self._load_settings()
         self._refresh_status()
 
@@ -232,6 +255,20 @@ class SerialBench:
                 raw, buffer = buffer.split(b"\n", 1)
                 self._dispatch(raw.decode("ascii", errors="replace"), self.clock())
 
+    def _rebooted(self) -> None:
+        """The bench booted while this session was open: fail the command in flight."""
+        if not self._session:
+            return  # the boot that opening the port caused (the handshake waits it out)
+        self.reboots += 1
+        log.error(
+            "the bench on %s rebooted mid-session: motion stopped and the position is lost",
+            self.port,
+        )
+        pending = self._pending
+        if pending is not None:
+            pending.rebooted = True
+            pending.done.set()
+
     def _lost(self) -> None:
         self._connected = False
         pending = self._pending
@@ -250,6 +287,7 @@ class SerialBench:
             log.warning("%s", error)
             return
         pending = self._pending
+        booting, self._booting = self._booting, False
         if isinstance(message, wire.Sample):
             if pending is not None:
                 pending.samples.append((received_s, message))
@@ -259,18 +297,25 @@ class SerialBench:
             self._status = message
             if message.alarm == 0:
                 self._alarm = None
-            elif self._alarm is None:
+            else:
                 name = wire.ALARMS.get(message.alarm, str(message.alarm))
-                self._alarm = AlarmState(name, f"bench alarm {name}", received_s)
+                if self._alarm is None or self._alarm.code != name:
+                    self._alarm = _alarm_state(name, received_s)
             self._status_event.set()
             return
         if isinstance(message, wire.Alarm):
             name = wire.ALARMS.get(message.code, message.text)
-            self._alarm = AlarmState(name, f"bench alarm {name}", received_s)
-            log.warning("bench alarm %s", name)
+            self._alarm = _alarm_state(name, received_s)
+            log.warning("bench alarm %s: %s", name, self._alarm.message)
+            if message.code == _WATCHDOG and not booting:
+                self._rebooted()  # only sent at boot: its banner was lost or garbled
             return
         if isinstance(message, wire.Info):
             log.info("bench: %s", message.text)
+            if _BOOT_BANNER.fullmatch(message.text):
+                self._rebooted()
+                booting = True
+            self._booting = booting  # the boot's other [MSG:...] lines come before its alarm
             return
         if isinstance(message, (wire.Ok, wire.Error)):
             if pending is None:
@@ -341,6 +386,8 @@ class SerialBench:
                             f"the bench on {self.port} went away during {name}; recorded "
                             "data is kept. Reconnect, unlock and home before going on"
                         )
+                    if pending.rebooted:
+                        raise self._reboot_error(name)
                     if samples is not None:
                         samples.extend(pending.samples)
                     if sink is not None:
@@ -358,6 +405,26 @@ class SerialBench:
                 if heartbeat is not None:
                     self._heartbeat_stop.set()
                     heartbeat.join(timeout=1.0)
+
+    def _reboot_error(self, name: str) -> BenchError:
+        """The error for a command cut short by a reboot, after catching up with the bench:
+        its latched alarm (a fresh status) and its settings (reloaded from its EEPROM)."""
+        self._pending = None
+        try:
+            self._refresh_status()
+            self._load_settings()
+        except (BenchError, TimeoutError) as error:
+            log.warning("could not query the bench after its reboot: %s", error)
+        alarm = self._alarm
+        if alarm is not None and alarm.code == "watchdog":
+            return AlarmError(
+                f"{name}: the bench rebooted while running it: {alarm.message}", code="watchdog"
+            )
+        return BenchError(
+            f"{name}: the bench rebooted while running it and latched no alarm (a reset, a "
+            "power dip, or a watchdog reset whose cause the Mega's bootloader cleared: see "
+            "docs/HARDWARE.md): motion stopped and the position is lost; home() before moving"
+        )
 
     def _error(self, name: str, reply: wire.Error, collected: list[wire.Message]) -> Exception:
         text = wire.ERRORS.get(reply.code, reply.text)
