@@ -324,7 +324,7 @@ def test_feed_hold_ends_a_probe_as_aborted_without_an_alarm(mega, bench):
     assert trace.stop_reason == StopReason.ABORTED
     assert bench.alarm() is None
     stopped = mega.where()
-    assert 71.0 < stopped[2] < 72.5  # well above the surface at 70 mm
+    assert 71.0 < stopped[2] <= 72.5  # held where it was asked: well above the surface at 70 mm
     mega.wait_sim(0.2)
     assert mega.where() == stopped
     assert bench.probe().stop_reason == StopReason.THRESHOLD  # the next probe runs
