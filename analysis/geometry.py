@@ -305,7 +305,7 @@ def voxel_decimate(cloud: Cloud, voxel_mm: float) -> Cloud:
     n = len(cloud)
     if n == 0:
         return cloud
-    planar = cloud.points_mm.T  # (3, N): contiguous when the points came from a projector
+    planar = cloud.points_mm.T  # (3, N) view: one row per axis
     scale = np.float32(1.0 / voxel_mm)
     cells = [np.floor((row - row.min()) * scale).astype(np.int64) for row in planar]
     dims = [int(c.max()) + 1 for c in cells]
