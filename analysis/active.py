@@ -17,10 +17,11 @@ level-set heuristics of Bryan et al., NeurIPS 2005):
 3. After every probe a *surrogate* (by default a Gaussian process, Matérn 5/2, on the
    probe's P(class of interest)) is refitted; it gives a mean ``mu`` and a standard
    deviation ``sigma`` of the probability at every candidate.
-4. The next target (acquisition ``bisect``, the default) is whichever of two moves
-   promises more, both measured in mm of possible boundary error, less
-   ``travel_weight_per_s`` times the stage's move time (``MotionModel``) from the last
-   probe:
+4. The next target. With acquisition ``trace`` (the default) the plan follows the
+   boundary once it has found it (stations of a boundary tracer, below); with
+   ``bisect`` it always takes whichever of two moves promises more, both measured in
+   mm of possible boundary error, less ``travel_weight_per_s`` times the stage's move
+   time (``MotionModel``) from the last probe:
 
    * *bisect a bracket*: a bracket is an edge of the classified probes' Delaunay
      triangulation whose ends lie on either side of the 0.5 level (where the boundary
@@ -32,6 +33,25 @@ level-set heuristics of Bryan et al., NeurIPS 2005):
      ``2*Phi(-|mu - level| / sigma)`` (1 on the surrogate's level line, towards 0 where
      it is sure). This follows the boundary into unprobed stretches and finds parts
      that no bracket spans yet.
+
+   ``trace``: the shortest bracket (after the initial design) is bisected down to
+   ``TRACE_START_WIDTHS`` trace widths w (``trace_width_mm``); from its crossing the
+   plan walks along the boundary in *stations* every s mm (``trace_step_mm``; coarser
+   when the budget left could not go all the way round at that spacing, judged from the
+   length of the surrogate's level line). Each station predicts the next crossing from
+   the last few (a curve fitted through them, its curvature shrunk towards a straight
+   line; at the start the normal is down the surrogate's slope), probes there, then w
+   further out if that probe was inside or w further in if it was outside, and keeps
+   stepping (then bisecting) until the class flips: the crossing is where P crosses the
+   level linearly between the last two probes either side. The walk goes both ways from
+   the first crossing and ends where it comes back within s/2 of a crossing found
+   before (the boundary closed), at the region's edge, or after two stations in a row
+   found no flip (a misclassified or unclassified probe, or a wrong turn). Then the
+   next bracket farther than s from every crossing starts another trace (another part
+   of the boundary); when there is none, the plan bisects and explores as ``bisect``
+   does, exploring only farther than s from the traced crossings. So most probes lie
+   within w of the boundary, about two per station, and a closed boundary of length L
+   costs about 2.4 L / s probes.
 
    With acquisition ``straddle`` the target maximises the straddle score
    ``kappa*sigma - |mu - level|`` less the travel cost (probability units).
@@ -315,13 +335,46 @@ class _Config:
     kappa: float
     acquisition: str
     bracket_mm: float
+    trace_step_mm: float
+    trace_width_mm: float
     surrogate: str
     surrogate_params: dict[str, Any]
     workspace: Workspace
     motion: MotionModel
 
 
-ACQUISITIONS = ("bisect", "straddle")
+ACQUISITIONS = ("trace", "bisect", "straddle")
+DEFAULT_TRACE_STEP_MM = 2.5
+DEFAULT_TRACE_WIDTH_MM = 0.7
+TRACE_PROBES_PER_STATION = 2.4
+"""Probes a traced station takes on average (two when the prediction is within w/2)."""
+TRACE_START_PROBES = 3
+"""Probes a trace takes to start (narrowing its first bracket), kept from its budget."""
+TRACE_LENGTH_MARGIN = 1.2
+"""The boundary is taken as this much longer than the surrogate's (smooth) level line."""
+TRACE_MAX_COARSENING = 3.0
+"""A short budget coarsens the stations' spacing at most this many times."""
+TRACE_START_WIDTHS = 3.0
+"""A trace starts from a bracket at most this many trace widths long."""
+TRACE_EDGE_MARGIN_MM = 0.25
+"""A trace's last station before the region's edge is this far inside it, mm."""
+TRACE_FIRST_STEP_MM = 1.5
+"""A trace's first station is this far from where it starts, the second twice as far
+(both at most the station spacing), mm: a path of one or two crossings cannot tell how
+the boundary bends."""
+TRACE_PLAIN_STEPS = 2
+"""Steps of one width a station takes before it doubles them."""
+TRACE_MAX_STEPS = 6
+"""Most steps (and most bisections) of one station."""
+TRACE_REACH_MM = 3.0
+"""A station looks at most this far from its predicted crossing, mm."""
+TRACE_SNAP = 0.6
+"""A station's probe is the candidate (or earlier probe) nearest the wanted point within
+this many trace widths (at least 0.75 of the candidate grid)."""
+TRACE_FIT_POINTS = 5
+"""Crossings the curve predicting the next station is fitted to."""
+TRACE_PRIOR_RADIUS_MM = 10.0
+"""The prior SD of the traced boundary's curvature is one over this, 1/mm."""
 
 
 def _acquisition(value: object) -> str:
@@ -369,6 +422,27 @@ def _config(params: Mapping[str, Any]) -> _Config:
     level = _number(where, "level", params.get("level", DEFAULT_LEVEL))
     if not 0.0 < level < 1.0:
         raise PlanError(f"{where}: level must be between 0 and 1, got {level:g}")
+    min_spacing = _length(
+        where,
+        "min_spacing",
+        params.get("min_spacing_mm", grid),
+        minimum=resolution,
+        reason=f"below the stage resolution {resolution:g} mm",
+    )
+    width = _length(
+        where,
+        "trace width",
+        params.get("trace_width_mm", DEFAULT_TRACE_WIDTH_MM),
+        minimum=resolution,
+        reason=f"below the stage resolution {resolution:g} mm",
+    )
+    trace_step = _length(
+        where,
+        "trace step",
+        params.get("trace_step_mm", DEFAULT_TRACE_STEP_MM),
+        minimum=resolution,
+        reason=f"below the stage resolution {resolution:g} mm",
+    )
     return _Config(
         roi=roi,
         class_name=class_name,
@@ -380,13 +454,7 @@ def _config(params: Mapping[str, Any]) -> _Config:
         ),
         initial_probes=min(initial, budget),
         grid_mm=grid,
-        min_spacing_mm=_length(
-            where,
-            "min_spacing",
-            params.get("min_spacing_mm", grid),
-            minimum=resolution,
-            reason=f"below the stage resolution {resolution:g} mm",
-        ),
+        min_spacing_mm=min_spacing,
         level=level,
         kappa=_number(where, "kappa", params.get("kappa", DEFAULT_KAPPA), minimum=0),
         acquisition=_acquisition(params.get("acquisition", "bisect")),
@@ -397,6 +465,8 @@ def _config(params: Mapping[str, Any]) -> _Config:
             minimum=grid,
             reason=f"below the candidate grid {grid:g} mm",
         ),
+        trace_step_mm=trace_step,
+        trace_width_mm=width,
         surrogate=str(params.get("surrogate", "gp")),
         surrogate_params=dict(surrogate_params),
         workspace=workspace,
@@ -542,6 +612,13 @@ class ActiveSearch:
         self.std = np.full(count, 1.0)
         self.uncertainty_mm = math.inf
         self.stop_reason: str | None = None
+        self.level_length_mm = 0.0
+        self.crossings: list[tuple[float, float]] = []
+        """Where the traced stations found the boundary (``trace``), mm, in the order found."""
+        self.station_probes: list[int] = []
+        """Probes each traced station spent (0 when it reused earlier probes only)."""
+        self._dead: list[np.ndarray] = []  # bracket crossings a trace could not start from
+        self._trace_spacing_mm = 0.0  # the station spacing of the last trace, mm
         self.surrogate = make_surrogate(self.config.surrogate, self.config.surrogate_params)
         rng = np.random.default_rng(self.config.seed)
         self._jitter = rng.uniform(0.0, 1e-9, count)  # a seeded tie-break, far below any score
@@ -558,11 +635,9 @@ class ActiveSearch:
         """The step protocol: yields (x, y) mm, receives each probe's result."""
         config = self.config
         design = self._initial_design()
+        chooser = self._chooser(design)
         for k in range(config.budget):
-            if k < len(design) and self.available[design[k]]:
-                index: int | None = design[k]
-            else:
-                index = self._choose()
+            index = next(chooser)
             if index is None:
                 self.stop_reason = "exhausted"
                 return
@@ -577,6 +652,18 @@ class ActiveSearch:
         self.stop_reason = "budget"
 
     # -- pieces --------------------------------------------------------------------------
+
+    def _chooser(self, design: list[int]) -> Generator[int | None, None, None]:
+        """Candidate indices, one per probe (``None``: nothing left to probe): the initial
+        design, then the acquisition's choices. It is advanced once per probe, after the
+        previous probe is recorded (and the surrogate refitted), so it reads the results
+        from the search's state."""
+        for index in design:
+            yield index if self.available[index] else self._choose()
+        if self.config.acquisition == "trace":
+            yield from self._trace_moves()
+        while True:
+            yield self._choose()
 
     def _initial_design(self) -> list[int]:
         """``initial_probes`` candidates spread over the region, in nearest-neighbour order.
@@ -689,6 +776,7 @@ class ActiveSearch:
                 line = np.asarray(line)
                 if line.shape[0] >= 2:
                     length += float(np.linalg.norm(np.diff(line, axis=0), axis=1).sum())
+        self.level_length_mm = length
         return area / max(length, config.grid_mm)
 
     def _choose(self) -> int | None:
@@ -698,7 +786,7 @@ class ActiveSearch:
         with ``straddle``, the best straddle score."""
         if not self.available.any():
             return None
-        if self.config.acquisition == "bisect":
+        if self.config.acquisition in ("bisect", "trace"):
             return self._bisect_or_explore()
         return self._straddle()
 
@@ -719,10 +807,16 @@ class ActiveSearch:
         opposite sides of ``level``: their lengths (E,) mm and the ``level`` crossing
         (E, 2) mm of the probability linear along each (where the boundary estimate of
         ``analysis.maps.estimate_boundary`` crosses them)."""
+        lengths, crossings, _, _ = self._bracket_edges()
+        return lengths, crossings
+
+    def _bracket_edges(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """As ``_brackets``, and each bracket's end at or above the level and its end
+        below it ((E, 2) mm each)."""
         from scipy.spatial import Delaunay, QhullError
 
         known = [i for i, v in enumerate(self.values) if v is not None]
-        empty = (np.zeros(0), np.zeros((0, 2)))
+        empty = (np.zeros(0), np.zeros((0, 2)), np.zeros((0, 2)), np.zeros((0, 2)))
         if len(known) < 3:
             return empty
         points = self.points_xy_mm[known]
@@ -740,7 +834,13 @@ class ActiveSearch:
         a, b = points[edges[:, 0]], points[edges[:, 1]]
         va, vb = values[edges[:, 0]], values[edges[:, 1]]
         t = np.clip((self.config.level - va) / (vb - va), 0.0, 1.0)
-        return np.hypot(*(b - a).T), a + t[:, None] * (b - a)
+        a_above = (va >= self.config.level)[:, None]
+        return (
+            np.hypot(*(b - a).T),
+            a + t[:, None] * (b - a),
+            np.where(a_above, a, b),
+            np.where(a_above, b, a),
+        )
 
     def _bisect_or_explore(self) -> int:
         """Bisection of the widest boundary bracket, or exploration of the widest gap
@@ -772,6 +872,10 @@ class ActiveSearch:
                     best_index, best_score = int(free[nearest]), float(value)
                     break
         plausible = free[np.abs(self.mean[free] - config.level) <= config.kappa * self.std[free]]
+        if plausible.size and self.crossings:
+            # the traced stretches are bracketed already: explore only away from them
+            away = _distances(self.candidates[plausible], np.array(self.crossings)).min(axis=1)
+            plausible = plausible[away > self._trace_spacing_mm]
         if plausible.size:
             probed = self.points_xy_mm
             gap = np.full(plausible.size, np.inf)
@@ -792,6 +896,356 @@ class ActiveSearch:
                 best_index = int(plausible[k])
         return best_index if best_index is not None else self._straddle()
 
+    # -- tracing -------------------------------------------------------------------------
+
+    def _trace_width_mm(self) -> float:
+        """The stations' bracket width, mm: ``trace_width_mm``, at least the candidate grid
+        and the minimum spacing (two probes of a bracket must both be allowed)."""
+        config = self.config
+        return max(config.trace_width_mm, config.grid_mm, config.min_spacing_mm)
+
+    def _trace_step_mm(self) -> float:
+        """The spacing of the stations along the boundary, mm: ``trace_step_mm`` (at least
+        twice the width), coarser when the budget left cannot trace the boundary at that
+        spacing (``TRACE_PROBES_PER_STATION`` probes a station; the boundary's length taken
+        as ``TRACE_LENGTH_MARGIN`` times the surrogate's level line, which smooths it), at
+        most ``TRACE_MAX_COARSENING`` times coarser."""
+        base = max(self.config.trace_step_mm, 2.0 * self._trace_width_mm())
+        remaining = self.config.budget - len(self.points) - TRACE_START_PROBES
+        if remaining <= 0:
+            return TRACE_MAX_COARSENING * base
+        length = TRACE_LENGTH_MARGIN * self.level_length_mm
+        needed = length * TRACE_PROBES_PER_STATION / remaining
+        return min(max(base, needed), TRACE_MAX_COARSENING * base)
+
+    def _trace_moves(self) -> Generator[int | None, None, None]:
+        """The ``trace`` acquisition after the initial design (see the module docstring):
+        find a bracket away from the boundary traced so far and narrow it, trace the
+        boundary from it both ways, again for every other part found; bisect or explore
+        when there is none."""
+        while True:
+            if not self.available.any():
+                yield None
+                return
+            start = self._trace_start()
+            if start is None:
+                yield self._bisect_or_explore()
+            elif isinstance(start, int):
+                yield start  # narrowing a bracket before tracing from it
+            else:
+                point, normal = start
+                before = len(self.points)
+                yield from self._trace(point, normal)
+                if len(self.points) == before and not self.available.any():
+                    yield None
+                    return
+
+    def _trace_start(self) -> int | tuple[np.ndarray, np.ndarray] | None:
+        """Where to start a trace: the shortest bracket (see ``_brackets``) farther than a
+        station spacing from every crossing traced (or tried) so far. If it is at most
+        ``TRACE_START_WIDTHS`` trace widths long, its crossing (2,) mm and the boundary's
+        normal there (2,) (unit, from inside to outside); if longer, the candidate that
+        bisects it; ``None`` if there is no such bracket."""
+        lengths, crossings, inside, outside = self._bracket_edges()
+        if lengths.size == 0:
+            return None
+        known = [np.asarray(c) for c in self.crossings] + self._dead
+        reach = self._trace_step_mm()
+        eligible = np.ones(lengths.size, dtype=bool)
+        if known:
+            gaps = _distances(crossings, np.array(known)).min(axis=1)
+            eligible &= gaps > reach
+        unclassified = self.points_xy_mm[[v is None for v in self.values]]
+        if unclassified.shape[0]:
+            near = _distances(crossings, unclassified).min(axis=1)
+            eligible &= near >= lengths / 2.0  # a probe there told nothing
+        free = np.flatnonzero(self.available)
+        short = TRACE_START_WIDTHS * self._trace_width_mm()
+        for edge in np.flatnonzero(eligible)[np.argsort(lengths[eligible], kind="stable")]:
+            if lengths[edge] <= short + 1e-9:
+                return crossings[edge], self._normal_at(
+                    crossings[edge], inside[edge], outside[edge]
+                )
+            if free.size:
+                gaps = np.hypot(*(self.candidates[free] - crossings[edge]).T)
+                nearest = int(np.argmin(gaps + self._jitter[free]))
+                if gaps[nearest] < lengths[edge] / 2.0 - 1e-9:  # strictly inside it
+                    return int(free[nearest])
+            self._dead.append(crossings[edge].copy())  # cannot narrow it: leave it
+        return None
+
+    def _normal_at(self, point: np.ndarray, inside: np.ndarray, outside: np.ndarray) -> np.ndarray:
+        """The boundary's unit normal (2,) at ``point`` (mm), from inside to outside: down
+        the surrogate's mean (a plane fitted to it within 2 mm), or along the bracket from
+        ``inside`` to ``outside`` when the surrogate is flat there or disagrees."""
+        along = outside - inside
+        along = along / max(float(np.hypot(*along)), 1e-12)
+        offsets = self.candidates - point
+        near = np.hypot(*offsets.T) <= 2.0
+        if near.sum() >= 6:
+            design = np.column_stack([offsets[near], np.ones(int(near.sum()))])
+            coefficients = np.linalg.lstsq(design, self.mean[near], rcond=None)[0]
+            gradient = coefficients[:2]
+            size = float(np.hypot(*gradient))
+            if size > 1e-9:
+                normal = -gradient / size
+                if float(normal @ along) >= 0.3:
+                    return normal
+        return along
+
+    def _trace(self, point: np.ndarray, normal: np.ndarray) -> Generator[int, None, None]:
+        """Trace the boundary from a bracket's crossing ``point`` (mm) with ``normal``:
+        a station there, then stations along the boundary one way, then the other way
+        from the first station (see ``_follow``)."""
+        step = self._trace_step_mm()
+        self._trace_spacing_mm = step
+        self._dead.append(np.asarray(point, dtype=np.float64).copy())  # tried: not again
+        first = yield from self._station(point, normal)
+        if first is None:
+            return
+        self.crossings.append((float(first[0][0]), float(first[0][1])))
+        path = [len(self.crossings) - 1]
+        yield from self._follow(path, normal, 1.0, step)
+        path.reverse()
+        yield from self._follow(path, normal, -1.0, step)
+
+    def _follow(
+        self, path: list[int], normal: np.ndarray, sign: float, step: float
+    ) -> Generator[int, None, None]:
+        """Stations every ``step`` mm along the boundary beyond the last crossing of
+        ``path`` (indices into ``crossings``, in travel order; extended in place).
+
+        Each next crossing is predicted from the last ones (``_predict``) and found by a
+        station there. It stops when the prediction comes back within half a step of a
+        crossing found before (the trace has closed or met another), after a last
+        station at the region's edge, or after two stations in a row found nothing (the
+        next tries once more, twice as far ahead).
+        """
+        failures = 0
+        inner = shapely.buffer(self._grid.region, -TRACE_EDGE_MARGIN_MM)
+        while True:
+            points = np.array([self.crossings[i] for i in path])
+            # short steps while there are too few crossings to see the boundary bend
+            ahead = min(step, TRACE_FIRST_STEP_MM * 2.0 ** (len(path) - 1)) * (failures + 1)
+            target, normal = _predict(points, normal, sign, ahead, self._trace_width_mm())
+            if self._joins(path, target, step):
+                return
+            last = points[-1]
+            final = False
+            if not shapely.intersects_xy(inner, target[0], target[1]):
+                target = _clip_to(inner, last, target)
+                if target is None or float(np.hypot(*(target - last))) < 0.4 * step:
+                    return
+                final = True
+            found = yield from self._station(target, normal)
+            if found is None:
+                failures += 1
+                if failures >= 2 or final:
+                    return
+                continue
+            failures = 0
+            self.crossings.append((float(found[0][0]), float(found[0][1])))
+            path.append(len(self.crossings) - 1)
+            if final:
+                return
+
+    def _joins(self, path: list[int], target: np.ndarray, step: float) -> bool:
+        """Whether the move from the path's last crossing to ``target`` passes within half
+        a ``step`` of a crossing other than the path's last three."""
+        recent = set(path[-3:])
+        others = [c for i, c in enumerate(self.crossings) if i not in recent]
+        if not others:
+            return False
+        start = np.asarray(self.crossings[path[-1]])
+        move = target - start
+        length2 = float(move @ move)
+        points = np.array(others)
+        if length2 <= 0:
+            gap = np.hypot(*(points - start).T)
+        else:
+            t = np.clip((points - start) @ move / length2, 0.0, 1.0)
+            gap = np.hypot(*(points - (start + t[:, None] * move)).T)
+        return bool(gap.min() < 0.5 * step)
+
+    def _station(
+        self, point: np.ndarray, normal: np.ndarray
+    ) -> Generator[int, None, tuple[np.ndarray, bool] | None]:
+        """Find where the boundary crosses the line through ``point`` along ``normal``
+        (unit, inside to outside), both mm, to within the trace width w.
+
+        The first probe is at ``point`` (the predicted crossing), the next one w further
+        out if it was inside, w further in if it was outside; while the class has not
+        flipped, further steps of w the same way (doubled after ``TRACE_PLAIN_STEPS``,
+        at most ``TRACE_REACH_MM`` from ``point``), then bisection down to w. Steps are
+        taken from where the last probe really was (the candidate grid moves it).
+        Earlier probes close to a wanted point are reused. Returns the crossing (2,) mm,
+        where P crosses the level linearly between the last probe on either side, and
+        whether the last probe was inside; ``None`` if a probe was unclassified, no
+        candidate was near a wanted point, or the class never flipped.
+        """
+        config = self.config
+        width = self._trace_width_mm()
+        tangent = np.array([-normal[1], normal[0]])
+        used: list[int] = []
+        spent = 0
+
+        def sample(offset: float) -> Generator[int, None, tuple[float, int] | None]:
+            """Probe (or reuse) near ``point + offset * normal``: its real offset and
+            index among the probes, ``None`` if there is none or it was unclassified."""
+            nonlocal spent
+            choice = self._pick(point + offset * normal, normal, tangent, used)
+            if choice is None:
+                return None
+            kind, index = choice
+            if kind == "candidate":
+                yield index
+                spent += 1
+                index = len(self.points) - 1
+            used.append(index)
+            if self.values[index] is None:
+                return None
+            return float((self.points_xy_mm[index] - point) @ normal), index
+
+        def inside(index: int) -> bool:
+            value = self.values[index]
+            return value is not None and value >= config.level
+
+        near = yield from sample(0.0)
+        far: tuple[float, int] | None = None
+        if near is not None:
+            same = inside(near[1])
+            way = 1.0 if same else -1.0  # outwards from the inside, inwards from outside
+            jump = width
+            for count in range(TRACE_MAX_STEPS):
+                if count >= TRACE_PLAIN_STEPS:
+                    jump *= 2.0
+                if abs(near[0] + way * jump) > TRACE_REACH_MM:
+                    break
+                probe = yield from sample(near[0] + way * jump)
+                if probe is None:
+                    break
+                if inside(probe[1]) != same:
+                    far = probe
+                    break
+                near = probe
+            for _ in range(TRACE_MAX_STEPS):
+                if far is None or abs(far[0] - near[0]) <= width * 1.05:
+                    break
+                probe = yield from sample((far[0] + near[0]) / 2.0)
+                if probe is None:
+                    break
+                if inside(probe[1]) == same:
+                    near = probe
+                else:
+                    far = probe
+        self.station_probes.append(spent)
+        if near is None or far is None:
+            return None
+        a, b = self.points_xy_mm[near[1]], self.points_xy_mm[far[1]]
+        va, vb = self.values[near[1]], self.values[far[1]]
+        assert va is not None and vb is not None
+        t = min(max((config.level - va) / (vb - va), 0.0), 1.0) if vb != va else 0.5
+        return a + t * (b - a), inside(used[-1])
+
+    def _pick(
+        self, wanted: np.ndarray, normal: np.ndarray, tangent: np.ndarray, used: list[int]
+    ) -> tuple[str, int] | None:
+        """The point to probe for ``wanted`` (mm): ``("probe", i)`` to reuse earlier
+        classified probe i (not among ``used``), or ``("candidate", j)`` to probe free
+        candidate j; whichever is closest within ``TRACE_SNAP`` trace widths (at least
+        0.75 of the candidate grid), an offset along ``normal`` counting twice one along
+        ``tangent``. ``None`` if neither is near (off the region, or crowded by
+        unclassified probes)."""
+        reach = max(TRACE_SNAP * self._trace_width_mm(), 0.75 * self.config.grid_mm)
+        best: tuple[float, str, int] | None = None
+        for kind, points, ids in (
+            ("probe", self.points_xy_mm, None),
+            ("candidate", self.candidates, np.flatnonzero(self.available)),
+        ):
+            if ids is None:
+                ids = np.array(
+                    [i for i, v in enumerate(self.values) if v is not None and i not in used],
+                    dtype=np.int64,
+                )
+            if ids.size == 0:
+                continue
+            offsets = points[ids] - wanted
+            near = np.hypot(*offsets.T) <= reach
+            if not near.any():
+                continue
+            ids, offsets = ids[near], offsets[near]
+            score = (offsets @ normal) ** 2 + 0.25 * (offsets @ tangent) ** 2
+            if kind == "candidate":
+                score = score + self._jitter[ids]
+            k = int(np.argmin(score))
+            if best is None or float(score[k]) < best[0]:
+                best = (float(score[k]), kind, int(ids[k]))
+        return None if best is None else (best[1], best[2])
+
+
+def _predict(
+    points: np.ndarray, normal: np.ndarray, sign: float, ahead: float, width: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The next crossing ``ahead`` mm beyond the last of ``points`` ((K, 2) mm, in travel
+    order) and the boundary's unit normal there, oriented like ``normal``.
+
+    From one crossing: along the tangent, ``sign`` times ``normal`` turned a quarter turn
+    anticlockwise. From two: along the line through them. From more: the last
+    ``TRACE_FIT_POINTS`` crossings, in a frame along their chord, are fitted with
+    ``y = a + b x + k x²/2`` by least squares (each crossing is only known to within a
+    trace ``width``, SD about 0.3 width; the curvature k has a prior SD of
+    ``1/TRACE_PRIOR_RADIUS_MM``, so that three noisy points do not bend the path), and
+    the prediction follows the circle of curvature k (at most a radian ahead) from the
+    fitted last point along the fitted heading.
+    """
+    last = points[-1]
+    if points.shape[0] == 1:
+        direction = sign * np.array([-normal[1], normal[0]])
+        return last + ahead * direction, normal
+    recent = points[-TRACE_FIT_POINTS:]
+    chord = recent[-1] - recent[0]
+    along = chord / max(float(np.hypot(*chord)), 1e-12)
+    left = np.array([-along[1], along[0]])
+    offset, slope, curvature = 0.0, 0.0, 0.0
+    if recent.shape[0] >= 3:
+        x = (recent - last) @ along
+        y = (recent - last) @ left
+        design = np.column_stack([np.ones_like(x), x, x * x / 2.0])
+        noise = 0.3 * width
+        prior = np.diag([0.0, 0.0, (noise * TRACE_PRIOR_RADIUS_MM) ** 2])
+        offset, slope, curvature = np.linalg.solve(design.T @ design + prior, design.T @ y)
+        curvature = float(np.clip(curvature, -1.0 / ahead, 1.0 / ahead))
+    start = last + offset * left
+    heading = along + slope * left
+    heading = heading / float(np.hypot(*heading))
+    side = np.array([-heading[1], heading[0]])
+    turn = curvature * ahead
+    if abs(turn) < 1e-9:
+        target, tangent = start + ahead * heading, heading
+    else:
+        target = start + (heading * math.sin(turn) + side * (1.0 - math.cos(turn))) / curvature
+        tangent = heading * math.cos(turn) + side * math.sin(turn)
+    across = np.array([tangent[1], -tangent[0]])
+    return target, across if float(across @ normal) >= 0 else -across
+
+
+def _clip_to(region: Any, start: np.ndarray, end: np.ndarray) -> np.ndarray | None:
+    """The last point of the segment from ``start`` towards ``end`` (mm) before it leaves
+    ``region`` (a shapely polygon), or ``None`` if ``start`` is outside it."""
+    from shapely.geometry import LineString, Point
+
+    if not shapely.intersects_xy(region, start[0], start[1]):
+        return None
+    inside = shapely.intersection(LineString([tuple(start), tuple(end)]), region)
+    if inside.is_empty:
+        return None
+    pieces = getattr(inside, "geoms", [inside])
+    origin = Point(tuple(start))
+    piece = min(pieces, key=lambda g: g.distance(origin))
+    coordinates = shapely.get_coordinates(piece)
+    far = coordinates[np.argmax(np.hypot(*(coordinates - start).T))]
+    return np.asarray(far, dtype=np.float64)
+
 
 @register_plan(KIND)
 def active(
@@ -807,8 +1261,10 @@ def active(
     surrogate: str = "gp",
     surrogate_params: Mapping[str, Any] | None = None,
     kappa: float = DEFAULT_KAPPA,
-    acquisition: str = "bisect",
+    acquisition: str = "trace",
     bracket_mm: float | None = None,
+    trace_step_mm: float = DEFAULT_TRACE_STEP_MM,
+    trace_width_mm: float = DEFAULT_TRACE_WIDTH_MM,
     *,
     workspace: Workspace = _WORKSPACE,
     motion_model: MotionModel = _MOTION,
@@ -834,10 +1290,17 @@ def active(
         surrogate: Registered surrogate name (``gp``: ``GaussianProcessSurrogate``).
         surrogate_params: Keyword arguments of the surrogate (JSON-ready).
         kappa: Weight of the surrogate's SD in the straddle score (exploration).
-        acquisition: ``bisect`` (split the widest boundary bracket first, the straddle
-            score once every bracket is within ``bracket_mm``) or ``straddle`` only.
+        acquisition: ``trace`` (follow the boundary in stations once a bracket is
+            found, then bisect and explore), ``bisect`` (split the widest boundary
+            bracket or explore the widest plausible gap, whichever is wider) or
+            ``straddle`` only; see the module docstring.
         bracket_mm: A bracket (a Delaunay edge between probes on either side of the
             level) this short or shorter is resolved, mm (default: twice ``grid_mm``).
+        trace_step_mm: ``trace``: spacing of the stations along the boundary, mm (at
+            least twice the trace width; coarser, up to 3 times, when the budget is too
+            small to go round the boundary at this spacing).
+        trace_width_mm: ``trace``: a station brackets the boundary between probes this
+            far apart across it, mm (at least ``grid_mm`` and ``min_spacing_mm``).
         workspace: The bench's reachable XY range and resolution (candidates are clipped
             to it and saved with the plan).
         motion_model: Stage timing used for the travel cost.
@@ -868,6 +1331,8 @@ def active(
         "level": DEFAULT_LEVEL,
         "kappa": kappa,
         "acquisition": acquisition,
+        "trace_step_mm": trace_step_mm,
+        "trace_width_mm": trace_width_mm,
     }
     if bracket_mm is not None:
         params["bracket_mm"] = bracket_mm
@@ -884,6 +1349,8 @@ def active(
         kappa=config.kappa,
         bracket_mm=config.bracket_mm,
         min_spacing_mm=config.min_spacing_mm,
+        trace_step_mm=config.trace_step_mm,
+        trace_width_mm=config.trace_width_mm,
     )
     plan = ActivePlan(kind=KIND, params=params, targets=np.zeros((0, 2)))
     make_surrogate(plan.config.surrogate, plan.config.surrogate_params)  # refuse it now

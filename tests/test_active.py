@@ -15,6 +15,7 @@ import pytest
 from shapely.geometry import Point, Polygon
 
 from analysis.active import (
+    ACQUISITIONS,
     SURROGATES,
     ActivePlan,
     GaussianProcessSurrogate,
@@ -91,11 +92,20 @@ def test_it_stops_at_its_budget_and_earlier_at_its_tolerance():
     assert search.stop_reason == "tolerance" and len(search.points) == 8
 
 
-def test_it_never_leaves_the_roi_or_the_workspace_and_never_repeats_a_point():
+@pytest.mark.parametrize("acquisition", ACQUISITIONS)
+def test_it_never_leaves_the_roi_or_the_workspace_and_never_repeats_a_point(acquisition):
     # a non-convex ROI that sticks out of the workspace on the left
     roi = [(-6.0, 20.0), (14.0, 20.0), (14.0, 26.0), (4.0, 26.0), (4.0, 34.0), (-6.0, 34.0)]
     workspace = Workspace(x_mm=(0.0, 200.0), y_mm=(0.0, 200.0))
-    plan = active(roi, "inner", budget=60, initial_probes=6, workspace=workspace, seed=3)
+    plan = active(
+        roi,
+        "inner",
+        budget=60,
+        initial_probes=6,
+        workspace=workspace,
+        seed=3,
+        acquisition=acquisition,
+    )
     visited = np.array(drive(plan, disc_oracle(center=(4.0, 26.0), radius=4.0)))
     assert visited.shape == (60, 2)
     polygon = Polygon(roi).buffer(1e-9)
@@ -116,10 +126,14 @@ def test_an_roi_outside_the_workspace_is_refused():
         active([(210, 10), (220, 10), (220, 20)], "inner")
 
 
-def test_the_same_seed_gives_the_same_sequence_and_another_seed_another():
-    one = drive(active(SQUARE, "inner", budget=30, seed=5), disc_oracle())
-    two = drive(active(SQUARE, "inner", budget=30, seed=5), disc_oracle())
-    other = drive(active(SQUARE, "inner", budget=30, seed=6), disc_oracle())
+@pytest.mark.parametrize("acquisition", ACQUISITIONS)
+def test_the_same_seed_gives_the_same_sequence_and_another_seed_another(acquisition):
+    def run(seed: int) -> list[tuple[float, float]]:
+        plan = active(SQUARE, "inner", budget=30, seed=seed, acquisition=acquisition)
+        return drive(plan, disc_oracle())
+
+    one, two, other = run(5), run(5), run(6)
+    assert len(one) == 30
     assert one == two
     assert one != other
 
@@ -128,6 +142,100 @@ def test_it_concentrates_on_the_boundary():
     visited = np.array(drive(active(SQUARE, "inner", budget=60, initial_probes=8), disc_oracle()))
     adaptive = np.abs(np.hypot(*(visited[8:] - 100.0).T) - 8.0)
     assert np.median(adaptive) < 2.0  # most choices lie near the radius-8 circle
+
+
+def step_oracle(inside):
+    """P = 1 where ``inside(x, y)``, else 0: a perfectly step-like classifier."""
+
+    def probabilities(x: float, y: float) -> dict[str, float]:
+        p = 1.0 if inside(x, y) else 0.0
+        return {"inner": p, "outer": 1.0 - p}
+
+    return probabilities
+
+
+def run_search(plan: ActivePlan, oracle):
+    """Drive a fresh search to its end; the search (its state) and the probes' results."""
+    search = plan.search()
+    steps = search.steps()
+    points, results = [], []
+    try:
+        target = next(steps)
+        while True:
+            points.append(target)
+            results.append(oracle(*target))
+            target = steps.send({"probabilities": results[-1]})
+    except StopIteration:
+        pass
+    return search, np.array(points), results
+
+
+def test_tracing_follows_a_circle_all_the_way_round():
+    from analysis.maps import estimate_boundary, region_errors
+
+    oracle = step_oracle(lambda x, y: math.hypot(x - 100.0, y - 100.0) < 8.0)
+    plan = active(SQUARE, "inner", budget=80, initial_probes=8, seed=1)
+    assert plan.config.acquisition == "trace"  # the default
+    search, points, results = run_search(plan, oracle)
+    assert points.shape == (80, 2) and search.stop_reason == "budget"
+    crossings = np.array(search.crossings)
+    radii = np.hypot(*(crossings - 100.0).T)
+    width = plan.config.trace_width_mm
+    assert np.abs(radii - 8.0).max() <= width  # every station brackets the circle
+    angles = np.sort(np.arctan2(crossings[:, 1] - 100.0, crossings[:, 0] - 100.0))
+    gaps = np.diff(np.concatenate([angles, angles[:1] + 2 * math.pi]))
+    assert gaps.max() * 8.0 < 2.0 * plan.config.trace_step_mm  # closed: no stretch left out
+    assert len(search.station_probes) >= 2 * math.pi * 8.0 / (1.5 * plan.config.trace_step_mm)
+    estimate = estimate_boundary(points, results, class_name="inner", roi_xy_mm=SQUARE)
+    errors = region_errors(
+        estimate.regions["inner"], Point(100.0, 100.0).buffer(8.0, 256), Polygon(SQUARE)
+    )
+    assert errors.mean_mm < 0.25 and errors.hausdorff_mm < 1.0
+    # while it traced, every probe was close to the circle
+    traced = np.abs(np.hypot(*(points[8 : 8 + sum(search.station_probes)] - 100.0).T) - 8.0)
+    assert np.percentile(traced, 90) < 2.0 * width
+
+
+def test_tracing_a_boundary_across_the_roi_runs_to_both_edges_and_stays_inside():
+    # a straight, slanted border crossing the square from bottom to top
+    oracle = step_oracle(lambda x, y: x < 100.0 + 0.3 * (y - 100.0))
+    plan = active(SQUARE, "inner", budget=60, initial_probes=8, seed=2)
+    search, points, _ = run_search(plan, oracle)
+    polygon = Polygon(SQUARE).buffer(1e-9)
+    assert all(polygon.covers(Point(x, y)) for x, y in points)
+    crossings = np.array(search.crossings)
+    offsets = crossings[:, 0] - (100.0 + 0.3 * (crossings[:, 1] - 100.0))
+    assert np.abs(offsets).max() <= plan.config.trace_width_mm
+    step = plan.config.trace_step_mm
+    assert crossings[:, 1].min() < 90.0 + step and crossings[:, 1].max() > 110.0 - step
+
+
+def test_a_short_budget_spaces_the_stations_out_to_close_the_trace():
+    oracle = step_oracle(lambda x, y: math.hypot(x - 100.0, y - 100.0) < 8.0)
+    roomy = run_search(active(SQUARE, "inner", budget=120, initial_probes=8), oracle)[0]
+    short = run_search(active(SQUARE, "inner", budget=40, initial_probes=8), oracle)[0]
+    assert short.stop_reason == "budget"
+    spacing = {}
+    for name, search in (("roomy", roomy), ("short", short)):
+        crossings = np.array(search.crossings)
+        steps = np.hypot(*np.diff(crossings, axis=0).T)
+        spacing[name] = float(np.median(steps))
+    assert spacing["short"] > 1.2 * spacing["roomy"]
+    angles = np.sort(np.arctan2(*(np.array(short.crossings) - 100.0).T[::-1]))
+    gaps = np.diff(np.concatenate([angles, angles[:1] + 2 * math.pi]))
+    assert gaps.max() < math.pi / 2  # round (nearly) the whole circle within 40 probes
+
+
+def test_a_trace_replayed_from_recorded_results_continues_where_it_stopped():
+    oracle = step_oracle(lambda x, y: math.hypot(x - 100.0, y - 100.0) < 8.0)
+    plan = active(SQUARE, "inner", budget=50, initial_probes=8, seed=4)
+    full = drive(plan, oracle)
+    steps = Plan.from_dict(json.loads(json.dumps(plan.to_dict()))).steps()
+    target = next(steps)
+    for done in range(31):  # mid-trace
+        assert target == full[done]
+        target = steps.send({"probabilities": oracle(*target)})
+    assert target == full[31]
 
 
 def test_a_saved_plan_rebuilt_mid_run_continues_with_the_same_targets():

@@ -11,11 +11,15 @@ against the simulator's ground truth:
   boustrophedon order. Its mean boundary error is the mark the others must reach.
 * ``spokes``: the paper's method (``analysis.planning.spokes``, 1 mm steps, no margin) at
   several numbers of spokes.
-* ``active``: ``analysis.active`` with its defaults (GP surrogate, bisect-or-explore
-  acquisition, travel-weighted) and a fixed initial design of 12 probes; its error at
-  budget B is that of the first B probes of one run (the plan's choices do not depend on
-  its budget, which only ends the loop; tolerance 0). Full runs use seeds 0, 1 and 2 and
-  report the median error per budget (and each seed's); ``--quick`` uses seed 0.
+* ``active``: ``analysis.active`` with its defaults (GP surrogate, the ``trace``
+  acquisition: bracket the boundary, follow it in stations, then bisect and explore;
+  travel-weighted) and a fixed initial design of 12 probes; its error at budget B is
+  that of the first B probes of one run with the largest budget (tolerance 0). The
+  plan's choices depend on its budget only where a short budget spaces the trace's
+  stations out (so that it can go all the way round); with the largest budget they
+  are the default 2.5 mm apart, so the figures at small budgets are those of a search
+  planned for more probes. Full runs use seeds 0, 1 and 2 and report the median error
+  per budget (and each seed's); ``--quick`` uses seed 0.
 
 Every method's probes are turned into a boundary the same way
 (``analysis.maps.estimate_boundary``: P(class) linear over the probes' Delaunay
