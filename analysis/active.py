@@ -422,27 +422,19 @@ def _config(params: Mapping[str, Any]) -> _Config:
     level = _number(where, "level", params.get("level", DEFAULT_LEVEL))
     if not 0.0 < level < 1.0:
         raise PlanError(f"{where}: level must be between 0 and 1, got {level:g}")
-    min_spacing = _length(
-        where,
-        "min_spacing",
-        params.get("min_spacing_mm", grid),
-        minimum=resolution,
-        reason=f"below the stage resolution {resolution:g} mm",
-    )
-    width = _length(
-        where,
-        "trace width",
-        params.get("trace_width_mm", DEFAULT_TRACE_WIDTH_MM),
-        minimum=resolution,
-        reason=f"below the stage resolution {resolution:g} mm",
-    )
-    trace_step = _length(
-        where,
-        "trace step",
-        params.get("trace_step_mm", DEFAULT_TRACE_STEP_MM),
-        minimum=resolution,
-        reason=f"below the stage resolution {resolution:g} mm",
-    )
+
+    def at_least_a_step(name: str, key: str, default: float) -> float:
+        return _length(
+            where,
+            name,
+            params.get(key, default),
+            minimum=resolution,
+            reason=f"below the stage resolution {resolution:g} mm",
+        )
+
+    min_spacing = at_least_a_step("min_spacing", "min_spacing_mm", grid)
+    width = at_least_a_step("trace width", "trace_width_mm", DEFAULT_TRACE_WIDTH_MM)
+    trace_step = at_least_a_step("trace step", "trace_step_mm", DEFAULT_TRACE_STEP_MM)
     return _Config(
         roi=roi,
         class_name=class_name,

@@ -12,98 +12,54 @@ import numpy as np
 BENCHMARKS = Path(__file__).resolve().parent / "benchmarks"
 
 
-def test_bench_sim_prints_one_json_line():
+def one_json_line(script: str, *args: str, timeout_s: float = 300) -> dict:
+    """Run a benchmark script with ``--quick`` from the repository root; its one JSON line."""
     out = (
         subprocess.run(
-            [sys.executable, str(BENCHMARKS / "bench_sim.py"), "--quick"],
+            [sys.executable, str(BENCHMARKS / script), "--quick", *args],
             capture_output=True,
             text=True,
             check=True,
-            timeout=300,
+            timeout=timeout_s,
             cwd=BENCHMARKS.parents[1],
         )
         .stdout.strip()
         .splitlines()
     )
-    assert len(out) == 1
-    figures = json.loads(out[0])
+    assert len(out) == 1, out
+    return json.loads(out[0])
+
+
+def test_bench_sim_prints_one_json_line():
+    figures = one_json_line("bench_sim.py")
     assert figures["probes"] == 100
     assert figures["probes_per_s"] > 0 and figures["realtime_factor"] > 0
     assert set(figures["probes_per_s_by_material"]) == {"pla15", "pla5", "tpu", "porcine"}
 
 
 def test_bench_serial_prints_one_json_line():
-    out = (
-        subprocess.run(
-            [sys.executable, str(BENCHMARKS / "bench_serial.py"), "--quick"],
-            capture_output=True,
-            text=True,
-            check=True,
-            timeout=300,
-        )
-        .stdout.strip()
-        .splitlines()
-    )
-    assert len(out) == 1
-    figures = json.loads(out[0])
+    figures = one_json_line("bench_serial.py")
     assert figures["round_trip_ms_median"] > 0
     assert figures["sample_rate_hz"] > 500
     assert figures["uart_limit_lines_per_s"] > figures["sample_rate_hz"]
 
 
 def test_bench_scan_prints_one_json_line():
-    out = (
-        subprocess.run(
-            [sys.executable, str(BENCHMARKS / "bench_scan.py"), "--quick"],
-            capture_output=True,
-            text=True,
-            check=True,
-            timeout=300,
-        )
-        .stdout.strip()
-        .splitlines()
-    )
-    assert len(out) == 1
-    figures = json.loads(out[0])
+    figures = one_json_line("bench_scan.py")
     assert figures["overhead_ms_median"] > figures["classify_ms_median"] > 0
     assert figures["raster_exit_status"] == "completed"
     assert figures["raster25_wall_s"] > 0
 
 
 def test_bench_report_prints_one_json_line():
-    out = (
-        subprocess.run(
-            [sys.executable, str(BENCHMARKS / "bench_report.py"), "--quick"],
-            capture_output=True,
-            text=True,
-            check=True,
-            timeout=900,
-        )
-        .stdout.strip()
-        .splitlines()
-    )
-    assert len(out) == 1
-    figures = json.loads(out[0])
+    figures = one_json_line("bench_report.py", timeout_s=900)
     assert figures["quick_s"] > 0 and figures["quick_cpu_s"] > 0
     assert figures["quick_probes"] > 100  # four rasters, the spokes and the polyline
     assert "full_s" not in figures and figures["goal_quick_s"] == 120
 
 
 def test_bench_pointcloud_prints_one_json_line():
-    out = (
-        subprocess.run(
-            [sys.executable, str(BENCHMARKS / "bench_pointcloud.py"), "--quick"],
-            capture_output=True,
-            text=True,
-            check=True,
-            timeout=300,
-            cwd=BENCHMARKS.parents[1],
-        )
-        .stdout.strip()
-        .splitlines()
-    )
-    assert len(out) == 1
-    figures = json.loads(out[0])
+    figures = one_json_line("bench_pointcloud.py")
     assert figures["resolution"] == "640x480"
     assert min(figures["ours_ms"], figures["rs_pointcloud_ms"], figures["open3d_ms"]) > 0
     assert figures["max_disagreement_with_rs_mm"] < 1e-3  # the same points as librealsense
@@ -111,20 +67,7 @@ def test_bench_pointcloud_prints_one_json_line():
 
 
 def test_bench_console_prints_one_json_line():
-    out = (
-        subprocess.run(
-            [sys.executable, str(BENCHMARKS / "bench_console.py"), "--quick"],
-            capture_output=True,
-            text=True,
-            check=True,
-            timeout=300,
-            cwd=BENCHMARKS.parents[1],
-        )
-        .stdout.strip()
-        .splitlines()
-    )
-    assert len(out) == 1
-    figures = json.loads(out[0])
+    figures = one_json_line("bench_console.py")
     assert figures["goal_hz"] == 15 and figures["goal_delay_ms"] == 66
     assert set(figures["meets_goal"]) == {"clients_1", "clients_10"}
     assert figures["machine"]["cpu_count"] >= 1
@@ -143,20 +86,7 @@ def test_bench_console_prints_one_json_line():
 
 
 def test_bench_review_prints_one_json_line():
-    out = (
-        subprocess.run(
-            [sys.executable, str(BENCHMARKS / "bench_review.py"), "--quick"],
-            capture_output=True,
-            text=True,
-            check=True,
-            timeout=300,
-            cwd=BENCHMARKS.parents[1],
-        )
-        .stdout.strip()
-        .splitlines()
-    )
-    assert len(out) == 1
-    figures = json.loads(out[0])
+    figures = one_json_line("bench_review.py")
     assert figures["probes"] == 200
     assert figures["open_s"] > 0 and figures["jump_ms_median"] > 0
     assert isinstance(figures["meets_goal"], bool)
