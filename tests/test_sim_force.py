@@ -123,6 +123,28 @@ def test_straddling_a_junction_gives_intermediate_stiffness():
     assert fat < on_edge < muscle
 
 
+@pytest.mark.parametrize("angle_deg", [0.0, 37.0, 71.0, 140.0])
+def test_a_tip_over_an_edge_measures_the_stiffness_of_the_area_still_in_contact(angle_deg):
+    """The flat punch hangs partly off the raised TPU disc (radius 14 mm, 4 mm above the
+    PLA): the measured stiffness is TPU's times the share of the face still on the disc,
+    whichever way the edge runs."""
+    from shapely.geometry import Point
+
+    from hardware.sim.contact import TIP_RADIUS_MM
+
+    bench = SimBench("concentric", seed=0)
+    bench.home()
+    tpu = PAPER_TABLE_I["tpu"][0]
+    disc = Point(100.0, 100.0).buffer(14.0, quad_segs=256)
+    direction = np.array([np.cos(np.radians(angle_deg)), np.sin(np.radians(angle_deg))])
+    for inside_mm in (0.8, 0.5, 0.2, 0.0, -0.3):
+        x, y = np.array([100.0, 100.0]) + (14.0 - inside_mm) * direction
+        tip = Point(x, y).buffer(TIP_RADIUS_MM, quad_segs=256)
+        share = tip.intersection(disc).area / tip.area
+        stiffness = force_features(probe_at(bench, x, y)).stiffness_n_per_mm
+        assert stiffness / tpu == pytest.approx(share, abs=0.06), (inside_mm, share)
+
+
 def test_printed_lattice_response_depends_on_where_the_tip_lands(materials_bench):
     bench = materials_bench
     cx, cy = bench.scene.sample("pla5").center_xy_mm

@@ -2,9 +2,11 @@
 
 Model (docs/SIMULATION.md has the derivation and sources):
 
-* The tip is a flat punch of radius ``TIP_RADIUS_MM`` sampled at 19 points. Each
-  point presses into whatever surface lies under it, so near a junction or an edge
-  the contact straddles both materials (or partly hangs in the air).
+* The tip is a flat punch of radius ``TIP_RADIUS_MM`` sampled at ``TIP_POINTS``
+  points spread evenly over its face, so each stands for the same area. Each point
+  presses into whatever surface lies under it, so near a junction or an edge the
+  contact straddles both materials (or partly hangs in the air) in proportion to the
+  area on each side.
 * Each point's material law is ``F = c · δ^n`` (``n = 1`` for printed lattices,
   ``n = 1.5`` Hertz-like for soft tissue) with the local stiffness multiplier of
   that sample at the tip centre (infill lattice or tissue heterogeneity).
@@ -30,6 +32,8 @@ from scipy.signal import lfilter
 from hardware.sim.materials import Material
 
 TIP_RADIUS_MM = 1.0
+TIP_POINTS = 64
+"""Sample points over the punch face; each carries 1/64 of its area."""
 BENCH_STIFFNESS_N_PER_MM = 150.0
 """Series stiffness of the frame, Z carriage and sensor beam, N/mm [estimate]."""
 
@@ -42,14 +46,22 @@ CALIBRATION_BAND = (0.2, 0.8)
 """Fraction of the peak loading force between which stiffness is fitted (features.py)."""
 
 
-def tip_offsets(radius_mm: float = TIP_RADIUS_MM) -> npt.NDArray[np.floating]:
-    """XY offsets (19, 2) of the tip's sample points: centre plus two hexagonal rings, mm."""
-    points = [(0.0, 0.0)]
-    for ring, count in ((0.5, 6), (1.0, 12)):
-        for k in range(count):
-            angle = 2 * math.pi * k / count + (math.pi / count if ring == 1.0 else 0.0)
-            points.append((ring * radius_mm * math.cos(angle), ring * radius_mm * math.sin(angle)))
-    return np.asarray(points)
+def tip_offsets(
+    radius_mm: float = TIP_RADIUS_MM, count: int = TIP_POINTS
+) -> npt.NDArray[np.floating]:
+    """XY offsets (count, 2) mm of the tip's sample points, each standing for an equal
+    share of the punch face: a sunflower (Vogel) spiral, point k at radius
+    ``R·sqrt((k + 0.5) / count)`` and angle ``k`` golden angles.
+
+    Equal areas are what make a tip hanging over an edge carry the load in proportion
+    to the area still in contact (a point on the rim stands for no more face than one
+    at the centre), and the spiral has no preferred direction, so that share changes
+    smoothly, in steps of ``1 / count``, whichever way an edge runs.
+    """
+    k = np.arange(count, dtype=np.float64)
+    radius = radius_mm * np.sqrt((k + 0.5) / count)
+    angle = k * math.pi * (3.0 - math.sqrt(5.0))
+    return np.column_stack([radius * np.cos(angle), radius * np.sin(angle)])
 
 
 @dataclass
