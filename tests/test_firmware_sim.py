@@ -749,6 +749,8 @@ def test_a_main_loop_stuck_with_interrupts_on_is_stopped_by_the_heartbeat_then_r
         cut = lines[banner - 1]  # "" or the status report being sent when the reset hit
         assert cut == "" or (cut.startswith("<") and not cut.endswith(">")), cut
         before = lines[: banner - 1]
+        if before and not before[0].startswith("<"):
+            before = before[1:]  # the terminal opened in the middle of the last host's report
         assert before and all(line.startswith(("<Idle|", "<Run|")) for line in before), before
         assert before[-1].startswith("<Run|")  # reports while it moved, then nothing
         assert not any("N300" in line for line in lines)  # the move never ends: no reply
