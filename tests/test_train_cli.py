@@ -21,6 +21,23 @@ def run(*args: str) -> str:
     ).stdout
 
 
+def classified_scan(sample: str, model: Path, session: Path) -> list[str]:
+    """The arguments of a 2 x 2 raster on ``sample`` classified by ``model`` into ``session``."""
+    return [
+        "scan",
+        "--sample",
+        sample,
+        "--n",
+        "2",
+        "--m",
+        "2",
+        "--model",
+        str(model),
+        "--session",
+        str(session),
+    ]
+
+
 @pytest.fixture(scope="module")
 def labelled_sessions(tmp_path_factory) -> list[str]:
     """Three small scans of the materials scene: one labelled by the user, two by the
@@ -68,19 +85,7 @@ def test_train_from_sessions_then_scan_with_the_model(tmp_path, labelled_session
     assert metrics["accuracy"] >= 0.9 and model_path.exists()
 
     scan = tmp_path / "classified"
-    run(
-        "scan",
-        "--sample",
-        "tpu",
-        "--n",
-        "2",
-        "--m",
-        "2",
-        "--model",
-        str(model_path),
-        "--session",
-        str(scan),
-    )
+    run(*classified_scan("tpu", model_path, scan))
     reader = SessionReader(scan)
     probes = reader.probes()
     assert len(probes) == 4
@@ -217,19 +222,7 @@ def test_a_plug_in_classifier_kind_trains_saves_loads_and_classifies_a_scan(
     metrics = json.loads(train.stdout)
     assert metrics["model"] == "softcentroid" and metrics["accuracy"] >= 0.9
     scan = tmp_path / "classified"
-    delineate(
-        "scan",
-        "--sample",
-        "porcine",
-        "--n",
-        "2",
-        "--m",
-        "2",
-        "--model",
-        str(model_path),
-        "--session",
-        str(scan),
-    )
+    delineate(*classified_scan("porcine", model_path, scan))
     reader = SessionReader(scan)
     predictions = [p["prediction"] for p in reader.probes()]
     reader.close()
