@@ -53,18 +53,20 @@ def workspace_of(bench: Bench) -> Workspace:
 
 def motion_model_of(bench: Bench) -> MotionModel:
     """The X/Y motion-time model of a bench: the slower axis's rate (mm/s) and acceleration
-    (mm/s²) of the simulated stage or of the firmware's settings; the probe cycle stays
-    the default measured on the simulated bench."""
+    (mm/s²) of the simulated stage or of the firmware's settings (rates capped by its
+    step-rate limit); the probe cycle stays the default measured on the simulated bench."""
     params = getattr(bench.motion, "params", None)
     if params is not None:
         rate = min(params.x.max_rate_mm_s, params.y.max_rate_mm_s)
         accel = min(params.x.accel_mm_s2, params.y.accel_mm_s2)
     else:
+        from hardware.arduino.driver import reachable_rate_mm_s
+
         settings = getattr(bench.motion, "settings", {}) or {}
         default = MotionModel()
         rate = min(
-            float(settings.get("rate_x", default.xy_rate_mm_s)),
-            float(settings.get("rate_y", default.xy_rate_mm_s)),
+            reachable_rate_mm_s(settings, "x", default.xy_rate_mm_s),
+            reachable_rate_mm_s(settings, "y", default.xy_rate_mm_s),
         )
         accel = min(
             float(settings.get("accel_x", default.xy_accel_mm_s2)),

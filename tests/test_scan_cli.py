@@ -221,3 +221,7 @@ def test_plan_estimates_use_the_benchs_own_stage_speeds():
     plan = raster((100.0, 100.0), 10, 10, 5.0)
     assert plan.estimated_duration_s(slow) > plan.estimated_duration_s(model)
     assert plan_summary(plan, slow).startswith("raster: 100 probes, about ")
+    # a rate setting above the firmware's 10 000 steps/s counts as what the axis reaches
+    fast = {**settings, "rate_x": 60.0, "rate_y": 60.0, "steps_x": 320.0, "steps_y": 400.0}
+    capped = motion_model_of(SimpleNamespace(motion=SimpleNamespace(settings=fast)))  # pyright: ignore[reportArgumentType]
+    assert capped.xy_rate_mm_s == 10_000 / 400.0

@@ -20,7 +20,7 @@ import math
 import re
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -48,6 +48,8 @@ log = logging.getLogger(__name__)
 
 HEARTBEAT_PERIOD_S = 0.1
 SOFT_MARGIN_MM = 0.5
+STEP_RATE_LIMIT_HZ = 10_000.0
+"""The firmware's fastest step rate on any axis: half its 20 kHz step tick, steps/s."""
 _MOVING_STATES = frozenset({"Run", "Hold", "Home", "Probe"})
 _BOOT_BANNER = re.compile(r"bench \S+ ready")  # [MSG:bench <version> ready], sent by setup()
 _WATCHDOG = 6  # alarm code the firmware latches at boot after a watchdog reset
@@ -94,6 +96,15 @@ def list_serial_ports() -> list[dict[str, str]]:
         {"device": p.device, "description": p.description or "", "hwid": p.hwid or ""}
         for p in sorted(list_ports.comports(), key=lambda p: p.device)
     ]
+
+
+def reachable_rate_mm_s(settings: Mapping[str, float], axis: str, default: float = 5.0) -> float:
+    """The speed a move along ``axis`` (``x``, ``y`` or ``z``) really reaches, mm/s: the
+    firmware's ``rate_<axis>`` setting, capped by its step-rate limit at ``steps_<axis>``
+    steps/mm (e.g. 31.25 mm/s on X at 320 steps/mm, whatever the rate setting says)."""
+    rate = float(settings.get(f"rate_{axis}", default))
+    steps_per_mm = float(settings.get(f"steps_{axis}", 0.0))
+    return min(rate, STEP_RATE_LIMIT_HZ / steps_per_mm) if steps_per_mm > 0 else rate
 
 
 class SerialBench:
@@ -494,7 +505,7 @@ class SerialBench:
         here = self._status.position_mm if self._status else (0.0, 0.0, 0.0)
         worst = 0.0
         for axis, (a, b) in enumerate(zip(here, target)):
-            rate = self.settings.get(f"rate_{'xyz'[axis]}", 5.0)
+            rate = reachable_rate_mm_s(self.settings, "xyz"[axis])
             if feed:
                 rate = min(rate, feed)
             worst = max(worst, abs(b - a) / rate)
