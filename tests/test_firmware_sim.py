@@ -202,6 +202,24 @@ class _RawLink:
     def __init__(self, port: str) -> None:
         self.serial = serial.Serial(port, wire.BAUD, timeout=0.05)
         self._buffer = b""
+        self._skip_boot()
+
+    def _skip_boot(self, timeout_s: float = 30.0) -> None:
+        """Drop the boot lines, whole or cut (opening the port flushes what is buffered,
+        possibly mid-banner): everything before the answer to a first ``?``, which the
+        firmware can only send once its setup has printed them."""
+        deadline = time.monotonic() + timeout_s
+        beat = 0.0
+        while time.monotonic() < deadline:
+            if time.monotonic() - beat >= 0.2:
+                self.serial.write(wire.STATUS)
+                beat = time.monotonic()
+            self._buffer += self.serial.read(self.serial.in_waiting or 1)
+            while b"\n" in self._buffer:
+                text, self._buffer = self._buffer.split(b"\n", 1)
+                if text.startswith(b"<"):
+                    return
+        raise AssertionError(f"the firmware sent no status report within {timeout_s} s")
 
     def replay(self, line: str, timeout_s: float) -> list[str]:
         """Send one framed line as bytes and return the firmware's lines up to its reply.

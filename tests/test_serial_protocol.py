@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import re
 import threading
+import time
 from pathlib import Path
 
 import pytest
@@ -106,14 +107,24 @@ def test_frame_refuses_what_it_cannot_encode(args, message):
 class ScriptedFirmware:
     """A peer on the other end of a pty that answers like the firmware's transcripts."""
 
-    def __init__(self, *, corrupt_first: bool = False, lose_banner: bool = True) -> None:
+    def __init__(
+        self,
+        *,
+        corrupt_first: bool = False,
+        lose_banner: bool = True,
+        move_s: float = 0.0,
+        stall_after_s: float | None = None,
+    ) -> None:
         self.master, slave = os.openpty()
         self.path = os.ttyname(slave)
         self._slave = slave
         self.received: list[str] = []
         self.corrupt_first = corrupt_first
         self.homed = False
+        self.x = 10.0
         self.z = 78.0
+        self.move_s = move_s  # how long a MOVE takes, whatever the driver expects
+        self.stall_after_s = stall_after_s  # a MOVE's axes stop here and it never ends
         self._stop = False
         self.thread = threading.Thread(target=self._run, daemon=True)
         self.thread.start()
@@ -131,7 +142,8 @@ class ScriptedFirmware:
             for byte in chunk:
                 if byte == ord("?"):
                     self.send(
-                        f"<Idle|MPos:10.000,20.000,{self.z:.3f}|F:118|H:{int(self.homed)}|A:0>"
+                        f"<Idle|MPos:{self.x:.3f},20.000,{self.z:.3f}|F:118|"
+                        f"H:{int(self.homed)}|A:0>"
                     )
                 elif byte == ord("\n"):
                     self._line(buffer.decode())
@@ -170,6 +182,10 @@ class ScriptedFirmware:
                 return self.send(f"error:7 N{n} not_homed")
             if float(args[0]) > 200:
                 return self.send(f"error:4 N{n} soft_limit")
+            if self.move_s > 0:
+                target = float(args[0])
+                threading.Thread(target=self._slow_move, args=(n, target), daemon=True).start()
+                return
         elif command == "RETRACT":
             self.z = float(args[0])
         elif command == "PROBE":
@@ -182,6 +198,16 @@ class ScriptedFirmware:
                     break
             self.z = z_steps / 400
             self.send(f"[PRB z={self.z:.3f} reason=threshold n={i + 1} tare=118 stop={i}]")
+        self.send(f"ok N{n}")
+
+    def _slow_move(self, n: str, target: float) -> None:
+        start, begin = time.monotonic(), self.x
+        while (elapsed := time.monotonic() - start) < self.move_s:
+            if self.stall_after_s is not None and elapsed >= self.stall_after_s:
+                return  # the axes stop and no reply ever comes
+            self.x = begin + (target - begin) * elapsed / self.move_s
+            time.sleep(0.02)
+        self.x = target
         self.send(f"ok N{n}")
 
     def close(self) -> None:
@@ -237,6 +263,34 @@ def test_driver_turns_the_sample_stream_into_a_trace(firmware):
         assert trace.force_n[trace.stop_index] >= 1.0
         assert trace.meta["dropped_samples"] == 0
         assert (trace.tool_z_mm[:-1] >= trace.tool_z_mm[1:]).all()  # descending
+
+
+def test_a_move_slower_than_the_settings_promise_is_waited_for_while_the_axes_move():
+    # 1 mm at rate_x 25 mm/s gets a 3.06 s timeout; this bench takes 5 s but keeps moving
+    peer = ScriptedFirmware(move_s=5.0)
+    try:
+        with SerialBench(peer.path, connect_timeout_s=3.0) as bench:
+            bench.home()
+            start = time.monotonic()
+            assert bench.move_to(11.0, 20.0, 78.0).x_mm == pytest.approx(11.0)
+            assert time.monotonic() - start >= 5.0
+    finally:
+        peer.close()
+
+
+def test_a_move_whose_axes_stop_times_out_soon_after_they_stop():
+    # 30 mm at 25 mm/s: a 4.8 s timeout; the axes are still moving then and stop at 6 s
+    peer = ScriptedFirmware(move_s=60.0, stall_after_s=6.0)
+    try:
+        with SerialBench(peer.path, connect_timeout_s=3.0) as bench:
+            bench.home()
+            start = time.monotonic()
+            with pytest.raises(TimeoutError, match=r"MOVE within 4.8 s \(waited \d.\d s while"):
+                bench.move_to(40.0, 20.0, 78.0)
+            # fails ~1 s after the axes stopped, not at 4x the timeout
+            assert 6.5 <= time.monotonic() - start <= 8.5
+    finally:
+        peer.close()
 
 
 def test_no_answer_gives_a_clear_error():

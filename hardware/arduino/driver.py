@@ -50,6 +50,11 @@ HEARTBEAT_PERIOD_S = 0.1
 SOFT_MARGIN_MM = 0.5
 STEP_RATE_LIMIT_HZ = 10_000.0
 """The firmware's fastest step rate on any axis: half its 20 kHz step tick, steps/s."""
+MOTION_GRACE_S = 1.0
+"""After its timeout, a motion command may wait this long past the last status report
+that showed the axes moving (they are still on their way), s."""
+MOTION_TIMEOUT_STRETCH = 4.0
+"""A motion command fails after at most this many times its timeout, moving or not."""
 _MOVING_STATES = frozenset({"Run", "Hold", "Home", "Probe"})
 _BOOT_BANNER = re.compile(r"bench \S+ ready")  # [MSG:bench <version> ready], sent by setup()
 _WATCHDOG = 6  # alarm code the firmware latches at boot after a watchdog reset
@@ -136,6 +141,7 @@ class SerialBench:
         self._seq = 0
         self._status: wire.Status | None = None
         self._status_event = threading.Event()
+        self._moved_s = -math.inf  # time.monotonic() of the last report with a new position
         self._alarm: AlarmState | None = None
         self._connected = False
         self._closing = False
@@ -305,6 +311,8 @@ class SerialBench:
                 self._report_sample(pending, received_s, message)
             return
         if isinstance(message, wire.Status):
+            if self._status is not None and message.position_mm != self._status.position_mm:
+                self._moved_s = time.monotonic()
             self._status = message
             if message.alarm == 0:
                 self._alarm = None
@@ -388,9 +396,16 @@ class SerialBench:
                         heartbeat = threading.Thread(target=self._heartbeat, daemon=True)
                         heartbeat.start()
                     self._write(wire.frame(pending.seq, name, *args))
-                    if not pending.done.wait(timeout_s):
+                    sent_s = time.monotonic()
+                    if not self._await_reply(pending, timeout_s, motion):
+                        waited_s = time.monotonic() - sent_s
                         raise TimeoutError(
                             f"the bench did not answer {name} within {timeout_s:.1f} s"
+                            + (
+                                f" (waited {waited_s:.1f} s while its axes moved)"
+                                if waited_s > timeout_s + 0.5
+                                else ""
+                            )
                         )
                     if pending.disconnected:
                         raise DeviceDisconnectedError(
@@ -416,6 +431,21 @@ class SerialBench:
                 if heartbeat is not None:
                     self._heartbeat_stop.set()
                     heartbeat.join(timeout=1.0)
+
+    def _await_reply(self, pending: _Pending, timeout_s: float, motion: bool) -> bool:
+        """Wait for ``pending``'s reply: ``timeout_s``, and for a motion command also while
+        the heartbeat's status reports show the axes still moving (a slower bench than its
+        settings promise, or a simulated Mega behind real time), up to
+        ``MOTION_TIMEOUT_STRETCH`` times ``timeout_s``. False when it never came."""
+        start = time.monotonic()
+        deadline = start + timeout_s
+        limit = start + timeout_s * MOTION_TIMEOUT_STRETCH
+        while not pending.done.wait(max(0.0, deadline - time.monotonic())):
+            now = time.monotonic()
+            if not motion or now >= limit or now - self._moved_s > MOTION_GRACE_S:
+                return False
+            deadline = min(self._moved_s + MOTION_GRACE_S, limit)
+        return True
 
     def _reboot_error(self, name: str) -> BenchError:
         """The error for a command cut short by a reboot, after catching up with the bench:
