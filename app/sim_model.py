@@ -2,8 +2,21 @@
 
 The console colours probes by a classifier's probabilities. On the simulated bench,
 with no model given, ``delineate serve`` trains one the way a lab would on its own
-samples: probes on every material of the scene (on a separate, headless copy of the
+phantoms: probes on every material of the scene (on a separate, headless copy of the
 bench, so the watched bench does not move), labelled from where they were made.
+
+Two kinds of training probe:
+
+* *whole contacts*, well inside each material (``exposed_points``): what the paper
+  trained on;
+* *edge probes*, across each sample's outline (``edge_points``), labelled with the
+  material under the tip's centre. A 2 mm tip over an edge measures a mixture (over a
+  raised edge, the stiffness of the part still in contact). Trained on whole contacts
+  alone, the SVM gives up on a class once about 70 % of the face is still on it, so its
+  0.5 line runs about 0.35 tip radii inside the true edge, and it calls the partial
+  contacts beyond the edge a third class. With edge probes its 0.5 line falls on the
+  edge. Only the probe's force and sound are features, never its position, so this
+  teaches what a partial contact looks like, not where any boundary is.
 """
 
 from __future__ import annotations
@@ -14,6 +27,7 @@ import numpy as np
 
 from analysis.features import audio_window, probe_features
 from analysis.models import Model, train
+from hardware.errors import AlarmError
 from hardware.sim.bench import SimBench
 from hardware.sim.scene import Scene
 
@@ -46,11 +60,66 @@ def exposed_points(
     return np.array(found).reshape(-1, 2)
 
 
+def edge_points(
+    bench: SimBench, per_sample: int, *, spread_mm: float = 1.5, seed: int = 0
+) -> list[tuple[float, float, str]]:
+    """Up to ``per_sample`` points (x, y mm, material under the point) within
+    ``spread_mm`` of each sample's outline, either side, evenly spread in arc length and
+    offset along its normal at random. Points over the bare table are left out."""
+    rng = np.random.default_rng(seed + 11)
+    found: list[tuple[float, float, str]] = []
+    for sample in bench.scene.samples:
+        outline = np.asarray(sample.footprint_xy_mm, dtype=np.float64)
+        ring = np.vstack([outline, outline[:1]])
+        segments = np.diff(ring, axis=0)
+        lengths = np.linalg.norm(segments, axis=1)
+        ends = np.concatenate([[0.0], np.cumsum(lengths)])
+        if per_sample <= 0 or ends[-1] <= 0:
+            continue
+        at = (np.arange(per_sample) + rng.uniform(0, 1)) * ends[-1] / per_sample
+        index = np.clip(np.searchsorted(ends, at, side="right") - 1, 0, len(lengths) - 1)
+        keep = lengths[index] > 0
+        index, at = index[keep], at[keep]
+        direction = segments[index] / lengths[index, None]
+        on_edge = ring[index] + direction * (at - ends[index])[:, None]
+        normal = np.column_stack([-direction[:, 1], direction[:, 0]])
+        points = on_edge + normal * rng.uniform(-spread_mm, spread_mm, size=(len(index), 1))
+        for (x, y), material in zip(points, bench.truth.material_at(points)):
+            if material != "table":
+                found.append((float(x), float(y), material))
+    return found
+
+
+def _probe_row(bench: SimBench, x: float, y: float) -> dict[str, float] | None:
+    """One probe at (x, y) mm from 3 mm above the highest surface under the tip: its
+    features, or ``None`` when it found no contact."""
+    around = np.array(
+        [[x, y]] + [[x + 1.5 * np.cos(a), y + 1.5 * np.sin(a)] for a in np.arange(8) * np.pi / 4]
+    )
+    top = float(bench.truth.surface(around).height_mm.max())
+    travel = min(top + 3.0, bench.params.safe_z_mm)
+    bench.move_to(x, y, travel)
+    trace = bench.probe()
+    bench.retract(travel)
+    if trace.contact_index is None:
+        return None
+    t0, t1 = audio_window(trace)
+    clip = bench.audio.clip(min(t0, float(trace.time_s[0])), max(t1, float(trace.time_s[-1])))
+    return probe_features(trace, clip)
+
+
 def train_scene_model(
-    scene: Scene | str, *, per_material: int = 12, kind: str = "svm", seed: int = 0
+    scene: Scene | str,
+    *,
+    per_material: int = 12,
+    per_edge: int = 36,
+    kind: str = "svm",
+    seed: int = 0,
 ) -> Model:
-    """An SVM (or MLP) over all sensors, trained on ``per_material`` simulated probes of
-    each material the scene has; raises ``ValueError`` for a scene with one material."""
+    """An SVM (or MLP) over all sensors, trained on ``per_material`` simulated whole
+    contacts of each material the scene has and ``per_edge`` edge probes across each
+    sample's outline (see the module's docstring); raises ``ValueError`` for a scene with
+    one material."""
     bench = SimBench(scene, seed=seed + 7)
     bench.home()
     rows: list[dict[str, float]] = []
@@ -58,28 +127,36 @@ def train_scene_model(
     materials = sorted({s.material for s in bench.scene.samples})
     if len(materials) < 2:
         raise ValueError(f"scene {bench.scene.name} has one material: nothing to tell apart")
-    for material in materials:
-        points = exposed_points(bench, material, per_material, seed=seed)
-        for x, y in points:
-            top = float(bench.truth.surface(np.array([[x, y]])).height_mm[0])
-            travel = min(top + 3.0, bench.params.safe_z_mm)
-            bench.move_to(float(x), float(y), travel)
-            trace = bench.probe()
-            bench.retract(travel)
-            if trace.contact_index is None:
-                continue
-            t0, t1 = audio_window(trace)
-            clip = bench.audio.clip(
-                min(t0, float(trace.time_s[0])), max(t1, float(trace.time_s[-1]))
-            )
-            rows.append(probe_features(trace, clip))
+    wanted = [
+        (float(x), float(y), material)
+        for material in materials
+        for x, y in exposed_points(bench, material, per_material, seed=seed)
+    ]
+    edges = edge_points(bench, per_edge, seed=seed)
+    wanted += edges
+    refused = 0
+    for x, y, material in wanted:
+        try:
+            row = _probe_row(bench, x, y)
+        except AlarmError:  # e.g. a soft edge over a rigid dish: the force limit tripped
+            refused += 1
+            bench.unlock()
+            bench.home()
+            continue
+        if row is not None:
+            rows.append(row)
             labels.append(material)
+    if refused:
+        log.info("%d training probes tripped an alarm and were left out", refused)
     model, metrics = train(rows, labels, kind=kind, sensors="all", seed=seed, cv_folds=3)
     log.info(
-        "trained a %s on %d simulated probes of %s: held-out accuracy %.2f",
+        "trained a %s on %d simulated probes of %s (of %d asked, %d across edges): "
+        "held-out accuracy %.2f",
         kind,
         len(rows),
         ", ".join(materials),
+        len(wanted),
+        len(edges),
         metrics.accuracy,
     )
     return model

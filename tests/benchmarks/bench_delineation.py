@@ -33,7 +33,10 @@ What is simulated, precisely:
   guarded descent, dwell, retract, with the force trace and both microphones
   synthesised, then ``analysis.features.probe_features`` and the class probabilities of
   an SVM that ``app.sim_model.train_scene_model`` trained on other simulated probes of
-  the scene's materials. Nothing about the boundary comes from ground truth.
+  the scene's materials (on another copy of the bench: whole contacts, and probes
+  across every sample's outline labelled with the material under the tip's centre).
+  Nothing about the boundary's position comes from ground truth: the features are the
+  probe's force and sound only.
 * Probes are cached by position (to the stage step): a point that two methods both
   visit (e.g. a raster point the active search also picks) is probed once and its
   result reused, as if the two scans had been recorded together.

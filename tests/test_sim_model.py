@@ -1,0 +1,61 @@
+"""The classifier a simulated scene trains for itself: where its class boundary falls."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from app.sim_model import _probe_row, edge_points, train_scene_model
+from hardware.sim.bench import SimBench
+
+TPU_EDGE_MM = 14.0  # the concentric scene's TPU disc, centred on (100, 100)
+
+
+def _tpu_crossing_mm(model, bench: SimBench, angle_rad: float) -> float:
+    """Where P(tpu) falls through 0.5 walking out from the disc's centre, mm from it."""
+    radii = np.arange(12.6, 15.41, 0.2)
+    direction = np.array([np.cos(angle_rad), np.sin(angle_rad)])
+    p = []
+    for r in radii:
+        x, y = np.array([100.0, 100.0]) + r * direction
+        row = _probe_row(bench, float(x), float(y))
+        assert row is not None
+        p.append(dict(zip(model.classes, model.predict_proba([row])[0]))["tpu"])
+    p = np.array(p)
+    first_out = int(np.argmax(p < 0.5))
+    assert first_out > 0 and p[:first_out].min() >= 0.5, p.round(2)
+    a, b = p[first_out - 1], p[first_out]
+    return float(radii[first_out - 1] + 0.2 * (a - 0.5) / (a - b))
+
+
+def test_edge_points_straddle_each_outline_and_carry_the_material_under_them():
+    bench = SimBench("concentric", seed=3)
+    points = edge_points(bench, 36, spread_mm=1.5, seed=0)
+    r = np.hypot(*(np.array([(x, y) for x, y, _ in points]) - 100.0).T)
+    near = [min(abs(r_i - edge) for edge in (14.0, 26.0, 40.0)) for r_i in r]
+    assert max(near) <= 1.5 + 0.02  # the outline is a polygon inscribed in the circle
+    inside = {m for (x, y, m), r_i in zip(points, r) if 12.5 < r_i < 14.0}
+    outside = {m for (x, y, m), r_i in zip(points, r) if 14.0 < r_i < 15.5}
+    assert inside == {"tpu"} and outside == {"pla5"}
+    assert "table" not in {m for _, _, m in points}  # beyond the base: left out
+    assert 36 * 2 <= len(points) <= 36 * 3
+
+
+@pytest.fixture(scope="module")
+def models():
+    return {
+        "whole contacts": train_scene_model("concentric", per_edge=0),
+        "with edges": train_scene_model("concentric"),
+    }
+
+
+@pytest.mark.parametrize("angle_deg", [110.0, 290.0])
+def test_edge_probes_put_the_class_boundary_on_the_edge_not_inside_it(models, angle_deg):
+    # Whole contacts only: the SVM gives up on TPU with ~70 % of the 2 mm tip still on
+    # the disc, 0.25-0.45 mm inside its edge. With edge probes: on the edge.
+    bench = SimBench("concentric", seed=5)
+    bench.home()
+    angle = np.deg2rad(angle_deg)
+    assert _tpu_crossing_mm(models["whole contacts"], bench, angle) < TPU_EDGE_MM - 0.2
+    crossing = _tpu_crossing_mm(models["with edges"], bench, angle)
+    assert crossing == pytest.approx(TPU_EDGE_MM, abs=0.15)
