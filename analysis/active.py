@@ -48,10 +48,14 @@ level-set heuristics of Bryan et al., NeurIPS 2005):
    before (the boundary closed), at the region's edge, or after two stations in a row
    found no flip (a misclassified or unclassified probe, or a wrong turn). Then the
    next bracket farther than s from every crossing starts another trace (another part
-   of the boundary); when there is none, the plan bisects and explores as ``bisect``
-   does, exploring only farther than s from the traced crossings. So most probes lie
-   within w of the boundary, about two per station, and a closed boundary of length L
-   costs about 2.4 L / s probes.
+   of the boundary). When there is none, a *refinement pass* puts a station halfway
+   between each two neighbouring crossings of every trace (on the chord's midpoint,
+   across the chord), so that the boundary estimate between stations is measured, not
+   bridged by a chord that cuts a curved boundary short. After that the plan bisects
+   and explores as ``bisect`` does, exploring only farther than s from the traced
+   crossings. So most probes lie within w of the boundary, about two per station, and a
+   closed boundary of length L costs about 2.4 L / s probes to trace and as many again
+   to refine.
 
    With acquisition ``straddle`` the target maximises the straddle score
    ``kappa*sigma - |mu - level|`` less the travel cost (probability units).
@@ -77,6 +81,7 @@ std (M,))``, then build the plan with ``surrogate="name"`` (see docs/EXTENDING.m
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Callable, Generator, Mapping, Sequence
 from dataclasses import dataclass
@@ -610,6 +615,9 @@ class ActiveSearch:
         self.station_probes: list[int] = []
         """Probes each traced station spent (0 when it reused earlier probes only)."""
         self._dead: list[np.ndarray] = []  # bracket crossings a trace could not start from
+        self._paths: list[tuple[list[int], bool]] = []  # traces: crossings in order, closed?
+        self.refined_from: int | None = None
+        """Probes made when the refinement pass began (``trace``; ``None``: not yet)."""
         self._trace_spacing_mm = 0.0  # the station spacing of the last trace, mm
         self.surrogate = make_surrogate(self.config.surrogate, self.config.surrogate_params)
         rng = np.random.default_rng(self.config.seed)
@@ -915,11 +923,16 @@ class ActiveSearch:
         find a bracket away from the boundary traced so far and narrow it, trace the
         boundary from it both ways, again for every other part found; bisect or explore
         when there is none."""
+        refined = False
         while True:
             if not self.available.any():
                 yield None
                 return
             start = self._trace_start()
+            if start is None and not refined:
+                refined = True
+                yield from self._refine()
+                continue
             if start is None:
                 yield self._bisect_or_explore()
             elif isinstance(start, int):
@@ -1000,6 +1013,41 @@ class ActiveSearch:
         yield from self._follow(path, normal, 1.0, step)
         path.reverse()
         yield from self._follow(path, normal, -1.0, step)
+        ends = np.array([self.crossings[path[0]], self.crossings[path[-1]]])
+        closed = len(path) > 2 and float(np.hypot(*(ends[1] - ends[0]))) < 1.5 * step
+        self._paths.append((path, closed))
+
+    def _refine(self) -> Generator[int, None, None]:
+        """The refinement pass, once every part of the boundary is traced: a station
+        halfway between each two neighbouring crossings of every trace (on the chord's
+        midpoint, across the chord), in order along the traces from the gap nearest the
+        last probe, so that the boundary between stations is measured rather than bridged
+        by the chord."""
+        self.refined_from = len(self.points)
+        gaps: list[tuple[float, np.ndarray, np.ndarray]] = []
+        for path, closed in self._paths:
+            order = path + path[:1] if closed else path
+            for i, j in itertools.pairwise(order):
+                a, b = np.asarray(self.crossings[i]), np.asarray(self.crossings[j])
+                chord = b - a
+                length = float(np.hypot(*chord))
+                if length < 2.0 * self._trace_width_mm():
+                    continue
+                middle = (a + b) / 2.0
+                normal = np.array([-chord[1], chord[0]]) / length
+                nearest = int(np.argmin(np.hypot(*(self.candidates - middle).T)))
+                ahead = int(np.argmin(np.hypot(*(self.candidates - middle - normal).T)))
+                if self.mean[ahead] > self.mean[nearest]:
+                    normal = -normal  # inside to outside: down the surrogate's mean
+                gaps.append((length, middle, normal))
+        if gaps and self.points:
+            here = np.asarray(self.points[-1])
+            first = int(np.argmin([np.hypot(*(g[1] - here)) for g in gaps]))
+            gaps = gaps[first:] + gaps[:first]  # along the traces, from the nearest gap
+        for _, middle, normal in gaps:
+            found = yield from self._station(middle, normal)
+            if found is not None:
+                self.crossings.append((float(found[0][0]), float(found[0][1])))
 
     def _follow(
         self, path: list[int], normal: np.ndarray, sign: float, step: float

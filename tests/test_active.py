@@ -196,6 +196,36 @@ def test_tracing_follows_a_circle_all_the_way_round():
     assert np.percentile(traced, 90) < 2.0 * width
 
 
+def test_once_traced_it_measures_the_boundary_halfway_between_its_stations():
+    from analysis.maps import estimate_boundary, region_errors
+
+    oracle = step_oracle(lambda x, y: math.hypot(x - 100.0, y - 100.0) < 8.0)
+    plan = active(SQUARE, "inner", budget=110, initial_probes=8, seed=1)
+    search, points, results = run_search(plan, oracle)
+    ((path, closed),) = search._paths
+    assert closed and search.refined_from is not None and search.refined_from < 90
+    angle = lambda c: np.arctan2(c[:, 1] - 100.0, c[:, 0] - 100.0)  # noqa: E731
+    traced = np.sort(angle(np.array([search.crossings[i] for i in path])))
+    refined = np.array(search.crossings[len(path) :])
+    assert len(refined) >= 0.8 * len(path)
+    width = plan.config.trace_width_mm
+    assert np.abs(np.hypot(*(refined - 100.0).T) - 8.0).max() <= width
+    # one new crossing in each gap between the trace's stations, near its middle
+    slot = np.searchsorted(traced, angle(refined)) % len(traced)
+    assert len(set(slot.tolist())) == len(refined)
+    gaps = np.diff(np.concatenate([traced, traced[:1] + 2 * math.pi]))
+    middle = traced[slot - 1] + gaps[slot - 1] / 2.0
+    off = np.angle(np.exp(1j * (angle(refined) - middle)))
+    assert np.abs(off).max() < gaps.max() / 4.0
+
+    def mean_error(n: int) -> float:
+        estimate = estimate_boundary(points[:n], results[:n], class_name="inner", roi_xy_mm=SQUARE)
+        circle = Point(100.0, 100.0).buffer(8.0, 256)
+        return region_errors(estimate.regions["inner"], circle, Polygon(SQUARE)).mean_mm
+
+    assert mean_error(len(points)) < 0.8 * mean_error(search.refined_from)
+
+
 def test_tracing_a_boundary_across_the_roi_runs_to_both_edges_and_stays_inside():
     # a straight, slanted border crossing the square from bottom to top
     oracle = step_oracle(lambda x, y: x < 100.0 + 0.3 * (y - 100.0))
