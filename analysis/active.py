@@ -921,8 +921,8 @@ class ActiveSearch:
     def _trace_moves(self) -> Generator[int | None, None, None]:
         """The ``trace`` acquisition after the initial design (see the module docstring):
         find a bracket away from the boundary traced so far and narrow it, trace the
-        boundary from it both ways, again for every other part found; bisect or explore
-        when there is none."""
+        boundary from it both ways, again for every other part found; when there is
+        none, one refinement pass (``_refine``), then bisect or explore."""
         refined = False
         while True:
             if not self.available.any():
