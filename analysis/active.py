@@ -45,17 +45,18 @@ level-set heuristics of Bryan et al., NeurIPS 2005):
    stepping (then bisecting) until the class flips: the crossing is where P crosses the
    level linearly between the last two probes either side. The walk goes both ways from
    the first crossing and ends where it comes back within s/2 of a crossing found
-   before (the boundary closed), at the region's edge, or after two stations in a row
-   found no flip (a misclassified or unclassified probe, or a wrong turn). Then the
-   next bracket farther than s from every crossing starts another trace (another part
-   of the boundary). When there is none, a *refinement pass* puts a station halfway
-   between each two neighbouring crossings of every trace (on the chord's midpoint,
-   across the chord), so that the boundary estimate between stations is measured, not
-   bridged by a chord that cuts a curved boundary short. After that the plan bisects
-   and explores as ``bisect`` does, exploring only farther than s from the traced
-   crossings. So most probes lie within w of the boundary, about two per station, and a
-   closed boundary of length L costs about 2.4 L / s probes to trace and as many again
-   to refine.
+   before (the boundary closed), at the region's edge (with a last station along the
+   edge itself, so that the estimate is pinned where the boundary leaves the region),
+   or after two stations in a row found no flip (a misclassified or unclassified
+   probe, or a wrong turn). Then the next bracket farther than s from every crossing
+   starts another trace (another part of the boundary). When there is none, a
+   *refinement pass* puts a station halfway between each two neighbouring crossings of
+   every trace (on the chord's midpoint, across the chord), so that the boundary
+   estimate between stations is measured, not bridged by a chord that cuts a curved
+   boundary short. After that the plan bisects and explores as ``bisect`` does,
+   exploring only farther than s from the traced crossings. So most probes lie within
+   w of the boundary, about two per station, and a closed boundary of length L costs
+   about 2.4 L / s probes to trace and as many again to refine.
 
    With acquisition ``straddle`` the target maximises the straddle score
    ``kappa*sigma - |mu - level|`` less the travel cost (probability units).
@@ -362,7 +363,12 @@ TRACE_MAX_COARSENING = 3.0
 TRACE_START_WIDTHS = 3.0
 """A trace starts from a bracket at most this many trace widths long."""
 TRACE_EDGE_MARGIN_MM = 0.25
-"""A trace's last station before the region's edge is this far inside it, mm."""
+"""A station predicted past the region's edge is moved back to this far inside it, mm,
+when the boundary runs along the edge (see ``TRACE_EDGE_MIN_COS``)."""
+TRACE_EDGE_MIN_COS = 0.35
+"""A trace that reaches the region's edge ends with a station along the edge itself
+(its probes on the edge) when the edge crosses the boundary's normal at least this
+steeply (the cosine between edge and normal); else with a station just inside it."""
 TRACE_FIRST_STEP_MM = 1.5
 """A trace's first station is this far from where it starts, the second twice as far
 (both at most the station spacing), mm: a path of one or two crossings cannot tell how
@@ -1071,13 +1077,14 @@ class ActiveSearch:
             if self._joins(path, target, step):
                 return
             last = points[-1]
-            final = False
+            final = on_rim = False
             if not shapely.intersects_xy(inner, target[0], target[1]):
-                target = _clip_to(inner, last, target)
-                if target is None or float(np.hypot(*(target - last))) < 0.4 * step:
+                edge = self._edge_station(last, target, normal, inner, step)
+                if edge is None:
                     return
+                target, normal, on_rim = edge
                 final = True
-            found = yield from self._station(target, normal)
+            found = yield from self._station(target, normal, on_rim=on_rim)
             if found is None:
                 failures += 1
                 if failures >= 2 or final:
@@ -1088,6 +1095,43 @@ class ActiveSearch:
             path.append(len(self.crossings) - 1)
             if final:
                 return
+
+    def _edge_station(
+        self,
+        last: np.ndarray,
+        target: np.ndarray,
+        normal: np.ndarray,
+        inner: Any,
+        step: float,
+    ) -> tuple[np.ndarray, np.ndarray, bool] | None:
+        """The last station of a trace whose next crossing (``target``, mm) lies past the
+        region's edge: where the move from the ``last`` crossing leaves the region, with
+        the edge's direction as the station's line and its probes on the edge (the flag
+        ``True``), so that the crossing is measured on the edge itself and the boundary
+        estimate is pinned there rather than left to the sparse probes along the edge.
+        When the boundary runs along the edge, a station just inside it across the
+        boundary (``False``); ``None`` for none (``last`` is on the edge already, or
+        the station just inside would be too close to it)."""
+        region = self._grid.region
+        rim = region.exterior
+        if float(rim.distance(shapely.Point(*last))) <= 0.5 * self.config.workspace.resolution_mm:
+            return None  # the last crossing is on the edge already
+        end = _clip_to(region, last, target)
+        if end is not None:
+            at = float(rim.project(shapely.Point(*end)))
+            ahead = np.asarray(rim.interpolate(min(at + 0.05, rim.length)).coords[0])
+            behind = np.asarray(rim.interpolate(max(at - 0.05, 0.0)).coords[0])
+            along = ahead - behind
+            size = float(np.hypot(*along))
+            if size > 1e-9:
+                along = along / size
+                cosine = float(along @ normal)
+                if abs(cosine) >= TRACE_EDGE_MIN_COS:
+                    return end, along if cosine > 0 else -along, True
+        end = _clip_to(inner, last, target)
+        if end is None or float(np.hypot(*(end - last))) < 0.4 * step:
+            return None
+        return end, normal, False
 
     def _joins(self, path: list[int], target: np.ndarray, step: float) -> bool:
         """Whether the move from the path's last crossing to ``target`` passes within half
@@ -1108,7 +1152,7 @@ class ActiveSearch:
         return bool(gap.min() < 0.5 * step)
 
     def _station(
-        self, point: np.ndarray, normal: np.ndarray
+        self, point: np.ndarray, normal: np.ndarray, *, on_rim: bool = False
     ) -> Generator[int, None, tuple[np.ndarray, bool] | None]:
         """Find where the boundary crosses the line through ``point`` along ``normal``
         (unit, inside to outside), both mm, to within the trace width w.
@@ -1118,7 +1162,9 @@ class ActiveSearch:
         flipped, further steps of w the same way (doubled after ``TRACE_PLAIN_STEPS``,
         at most ``TRACE_REACH_MM`` from ``point``), then bisection down to w. Steps are
         taken from where the last probe really was (the candidate grid moves it).
-        Earlier probes close to a wanted point are reused. Returns the crossing (2,) mm,
+        Earlier probes close to a wanted point are reused. With ``on_rim`` (a station
+        along the region's edge) only points on the edge are taken while there are any
+        near. Returns the crossing (2,) mm,
         where P crosses the level linearly between the last probe on either side, and
         whether the last probe was inside; ``None`` if a probe was unclassified, no
         candidate was near a wanted point, or the class never flipped.
@@ -1133,7 +1179,7 @@ class ActiveSearch:
             """Probe (or reuse) near ``point + offset * normal``: its real offset and
             index among the probes, ``None`` if there is none or it was unclassified."""
             nonlocal spent
-            choice = self._pick(point + offset * normal, normal, tangent, used)
+            choice = self._pick(point + offset * normal, normal, tangent, used, on_rim)
             if choice is None:
                 return None
             kind, index = choice
@@ -1188,14 +1234,25 @@ class ActiveSearch:
         return a + t * (b - a), inside(used[-1])
 
     def _pick(
-        self, wanted: np.ndarray, normal: np.ndarray, tangent: np.ndarray, used: list[int]
+        self,
+        wanted: np.ndarray,
+        normal: np.ndarray,
+        tangent: np.ndarray,
+        used: list[int],
+        on_rim: bool = False,
+        *,
+        rim_only: bool = False,
     ) -> tuple[str, int] | None:
         """The point to probe for ``wanted`` (mm): ``("probe", i)`` to reuse earlier
         classified probe i (not among ``used``), or ``("candidate", j)`` to probe free
         candidate j; whichever is closest within ``TRACE_SNAP`` trace widths (at least
         0.75 of the candidate grid), an offset along ``normal`` counting twice one along
-        ``tangent``. ``None`` if neither is near (off the region, or crowded by
-        unclassified probes)."""
+        ``tangent``; with ``on_rim`` points on the region's edge first. ``None`` if
+        neither is near (off the region, or crowded by unclassified probes)."""
+        if on_rim:
+            choice = self._pick(wanted, normal, tangent, used, rim_only=True)
+            if choice is not None:
+                return choice
         reach = max(TRACE_SNAP * self._trace_width_mm(), 0.75 * self.config.grid_mm)
         best: tuple[float, str, int] | None = None
         for kind, points, ids in (
@@ -1211,6 +1268,10 @@ class ActiveSearch:
                 continue
             offsets = points[ids] - wanted
             near = np.hypot(*offsets.T) <= reach
+            if rim_only:
+                rim = self._grid.region.exterior
+                gaps = shapely.distance(rim, shapely.points(points[ids]))
+                near &= gaps <= 0.5 * self.config.workspace.resolution_mm
             if not near.any():
                 continue
             ids, offsets = ids[near], offsets[near]

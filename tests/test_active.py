@@ -240,6 +240,27 @@ def test_tracing_a_boundary_across_the_roi_runs_to_both_edges_and_stays_inside()
     assert crossings[:, 1].min() < 90.0 + step and crossings[:, 1].max() > 110.0 - step
 
 
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_where_the_boundary_leaves_the_roi_the_trace_measures_it_on_the_edge(seed):
+    from analysis.maps import estimate_boundary, region_errors
+
+    # the slanted border leaves the square through its bottom and top edges
+    oracle = step_oracle(lambda x, y: x < 100.0 + 0.3 * (y - 100.0))
+    plan = active(SQUARE, "inner", budget=60, initial_probes=8, seed=seed)
+    search, points, results = run_search(plan, oracle)
+    width = plan.config.trace_width_mm
+    crossings = np.array(search.crossings)
+    for edge_y in (90.0, 110.0):
+        on_edge = crossings[np.abs(crossings[:, 1] - edge_y) < 1e-6]
+        assert on_edge.shape[0] == 1  # one last station, along the edge itself
+        assert abs(on_edge[0, 0] - (100.0 + 0.3 * (edge_y - 100.0))) <= width / 2.0
+    # so the estimate does not wander along the edge between sparse probes there
+    estimate = estimate_boundary(points, results, class_name="inner", roi_xy_mm=SQUARE)
+    truth = Polygon([(90.0, 90.0), (97.0, 90.0), (103.0, 110.0), (90.0, 110.0)])
+    errors = region_errors(estimate.regions["inner"], truth, Polygon(SQUARE))
+    assert errors.hausdorff_mm <= width and errors.mean_mm < 0.15
+
+
 def test_a_short_budget_spaces_the_stations_out_to_close_the_trace():
     oracle = step_oracle(lambda x, y: math.hypot(x - 100.0, y - 100.0) < 8.0)
     roomy = run_search(active(SQUARE, "inner", budget=120, initial_probes=8), oracle)[0]
