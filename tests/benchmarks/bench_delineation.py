@@ -399,6 +399,7 @@ def _plot(name: str, raster_row, spoke_rows, active_rows, path: Path) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import ScalarFormatter
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), constrained_layout=True)
     for ax, key, label in (
@@ -418,9 +419,15 @@ def _plot(name: str, raster_row, spoke_rows, active_rows, path: Path) -> None:
         ax.plot([raster_row[key]], [raster_row["mean_mm"]], "k*", ms=12, label="1 mm raster")
         ax.axhline(raster_row["mean_mm"], color="k", lw=0.8, ls=":")
         ax.set_xscale("log")
+        ax.set_yscale("log")  # the raster's mark and active's approach to it are small
+        ax.yaxis.set_major_formatter(ScalarFormatter())
+        ax.yaxis.set_minor_formatter(ScalarFormatter())
         ax.set_xlabel(label)
         ax.set_ylabel("mean boundary error (mm)")
         ax.grid(True, which="both", alpha=0.3)
+    axes[0].axvline(
+        raster_row["probes"] / 10, color="g", lw=0.8, ls="--", label="1/10 of the raster"
+    )
     axes[0].legend()
     fig.suptitle(f"{name}: boundary error against probes and scan time")
     fig.savefig(path, dpi=90)
