@@ -88,10 +88,19 @@ class ProbeSettings:
     start_height_mm: float | None = None
     """Height to start the seek from; ``None`` starts from the current height."""
 
-    def validate(self, *, force_limit_n: float) -> None:
-        """Raise ``ValueError`` naming the first setting that is out of range."""
+    def validate(self, *, force_limit_n: float, contact_floor_n: float = 0.0) -> None:
+        """Raise ``ValueError`` naming the first setting that is out of range.
+
+        ``force_limit_n``: the bench's force limit (N); ``contact_floor_n``: the smallest
+        contact threshold the bench accepts (N; the firmware's ``contact_threshold``).
+        """
         checks: list[tuple[bool, str]] = [
             (self.contact_threshold_n > 0, "contact_threshold_n must be > 0"),
+            (
+                self.contact_threshold_n >= contact_floor_n - 5e-5,  # the wire's 4 decimals
+                f"contact_threshold_n is below the bench's contact_threshold "
+                f"({contact_floor_n:g} N; SET contact_threshold to lower it)",
+            ),
             (
                 self.force_threshold_n > self.contact_threshold_n,
                 "force_threshold_n must be greater than contact_threshold_n",

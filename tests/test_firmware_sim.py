@@ -506,6 +506,27 @@ def test_garbage_truncated_and_bad_checksum_lines_give_errors_and_no_motion(mega
     assert mega.where() == before
 
 
+def test_a_contact_threshold_below_the_stored_one_is_refused_by_host_and_firmware(mega, bench):
+    assert bench.settings["contact_threshold"] == pytest.approx(0.05)
+    before = mega.where()
+    with pytest.raises(ValueError, match="below the bench's contact_threshold"):
+        bench.probe(ProbeSettings(contact_threshold_n=0.02))  # the host refuses first
+    port = bench.port
+    bench.close()
+    raw = serial.Serial(port, wire.BAUD, timeout=0.3)
+    raw.write(wire.frame(40, "PROBE", 1.0, 0.02, 0.1))  # and so does the firmware
+    mega.wait_sim(0.3)
+    assert mega.where() == before
+    raw.write(wire.frame(41, "PROBE", 1.0, 0.05, 0.1))  # the stored value itself is fine
+    mega.wait_sim(0.6)
+    lines = raw.read(65536).decode(errors="replace").splitlines()
+    raw.close()
+    assert "error:3 N40 bad_value" in lines
+    assert any(line.startswith("[PRB") and "depth" in line for line in lines)
+    assert "ok N41" in lines
+    assert mega.where()[2] == pytest.approx(before[2] - 0.1, abs=0.005)
+
+
 def test_a_port_that_disappears_mid_probe_gives_a_clear_error_and_recovers(mega, bench):
     bench.move_to(5.0, 5.0, 71.5)
     killer = when_below(mega, 71.3, bench._serial.close)  # the cable is pulled mid-probe

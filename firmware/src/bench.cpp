@@ -574,7 +574,11 @@ static void run_command(const Command& c) {
   float a[4] = {0, 0, 0, 0};
   if (!number_args(c, 0, c.argc, a)) return reply_error(c.seq, proto::E_BAD_VALUE);
   float feed = a[0], threshold = a[1], depth = a[2], dwell = a[3];
-  if (!(feed > 0 && feed <= cfg.v[settings::RATE_Z]) || !(threshold > 0) ||
+  // Compared in ADC counts, as the descent compares them: a threshold below the stored
+  // contact_threshold would let the sensor's noise stop the descent in the air.
+  float npc = cfg.v[settings::FORCE_N_PER_COUNT];
+  bool below_floor = ceilf(threshold / npc) < ceilf(cfg.v[settings::CONTACT_THRESHOLD] / npc);
+  if (!(feed > 0 && feed <= cfg.v[settings::RATE_Z]) || !(threshold > 0) || below_floor ||
       !(threshold < cfg.v[settings::FORCE_LIMIT]) || !(depth > 0) || !(dwell >= 0 && dwell <= 10))
     return reply_error(c.seq, proto::E_BAD_VALUE);
   float floor_mm = position_mm(AXIS_Z) - depth;

@@ -628,7 +628,8 @@ class SerialBench:
         """Guarded probe at the current (x, y): seek, back off, recorded descent (as the sim)."""
         settings = settings or ProbeSettings()
         force_limit = self.settings.get("force_limit", 4.5)
-        settings.validate(force_limit_n=force_limit)
+        floor = self.settings.get("contact_threshold", 0.0)  # the firmware refuses less
+        settings.validate(force_limit_n=force_limit, contact_floor_n=floor)
         here = self.position()
         if settings.start_height_mm is not None:
             here = self.move_to(here.x_mm, here.y_mm, settings.start_height_mm)
