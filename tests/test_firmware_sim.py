@@ -221,11 +221,11 @@ class _RawLink:
                     return
         raise AssertionError(f"the firmware sent no status report within {timeout_s} s")
 
-    def replay(self, line: str, timeout_s: float) -> list[str]:
+    def replay(self, line: str, timeout_s: float, *, statuses: bool = False) -> list[str]:
         """Send one framed line as bytes and return the firmware's lines up to its reply.
 
         A ``?`` goes out every 0.1 s as the heartbeat of a motion command; the status
-        reports it brings and ``[MSG:...]`` lines are left out.
+        reports it brings (unless ``statuses``) and ``[MSG:...]`` lines are left out.
         """
         seq = line.split(" ", 1)[0]
         self.serial.write(line.encode() + b"\n")
@@ -240,12 +240,24 @@ class _RawLink:
             while b"\n" in self._buffer:
                 text, self._buffer = self._buffer.split(b"\n", 1)
                 reply = text.decode().rstrip("\r")
-                if not reply or reply.startswith(("<", "[MSG:")):
+                if not reply or reply.startswith("[MSG:") or (reply[0] == "<" and not statuses):
                     continue
                 got.append(reply)
                 if reply == f"ok {seq}" or (reply.startswith("error:") and f" {seq} " in reply):
                     return got
         raise AssertionError(f"no reply to {line!r} within {timeout_s} s; got {got}")
+
+    def status(self, timeout_s: float = 5.0) -> str:
+        """Send ``?`` and return the next status report (lines before it are dropped)."""
+        self.serial.write(wire.STATUS)
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            self._buffer += self.serial.read(self.serial.in_waiting or 1)
+            while b"\n" in self._buffer:
+                text, self._buffer = self._buffer.split(b"\n", 1)
+                if text.startswith(b"<"):
+                    return text.decode().rstrip("\r")
+        raise AssertionError(f"no status report within {timeout_s} s")
 
 
 def test_the_firmware_answers_the_protocol_md_transcripts(built):
@@ -411,6 +423,30 @@ def test_overforce_latches_an_alarm_that_unlock_clears(mega, bench):
     bench.unlock()
     assert bench.alarm() is None
     bench.move_to(5.0, 5.0, 74.0)  # the force limit keeps the position: no re-homing
+
+
+def test_an_alarm_that_ends_a_probe_reaches_the_host_before_the_probe_reply(mega, bench):
+    """The driver reads a force-limited probe's alarm right after the probe's reply: the
+    ALARM line must come first, and no status report after it may show the bench clear
+    (an alarm raised just before the [PRB] line used to be latched one loop pass later,
+    so a heartbeat status answered in between reported A:0 and cleared the host's alarm)."""
+    bench.move_to(5.0, 5.0, 71.0)
+    port = bench.port
+    bench.close()
+    link = _RawLink(port)
+    spiker = when_below(mega, 70.9, lambda: mega.send("spike 6 40"))
+    probe = wire.frame(7, "PROBE", 0.5, 1.0, 3.0).decode().rstrip("\n")
+    got = link.replay(probe, timeout_s=60.0, statuses=True)
+    spiker.join()
+    lines = [g for g in got if not g.startswith("S ")]
+    assert lines[-1] == "error:5 N7 alarm", lines
+    ends = [i for i, g in enumerate(lines) if g.startswith("[PRB")]
+    assert len(ends) == 1 and "reason=force_limit" in lines[ends[0]], lines
+    raised = lines.index("ALARM:2 force_limit")
+    assert raised < ends[0]
+    assert all(g.endswith("|A:2>") for g in lines[raised:] if g.startswith("<")), lines
+    assert link.status().endswith("|A:2>")
+    link.serial.close()
 
 
 def test_losing_the_heartbeat_mid_move_stops_motion(mega, bench):

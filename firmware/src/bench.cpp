@@ -431,6 +431,8 @@ static void home_step() {
   home_start_phase();
 }
 
+static void report_alarm();
+
 static void probe_step() {
   // The descent's move is started by loop() once the tare is in; until then the idle
   // motor must not read as "the floor was reached". The timer ISR ends the tare
@@ -448,6 +450,10 @@ static void probe_step() {
     }
   }
   if (probe_phase != P_DONE || ring_tail != ring_head) return;
+  // An alarm that ended the descent may have been raised after this pass's
+  // report_alarm(): latch and report it now, so that it reaches the host before the
+  // probe's reply and every later status report carries it.
+  report_alarm();
   Serial.print(F("[PRB z="));
   Serial.print(position_mm(AXIS_Z), 3);
   Serial.print(F(" reason="));
@@ -607,11 +613,11 @@ static void run_command(const Command& c) {
 }
 
 // ---------------------------------------------------------------- main
-static void report_alarm();
 
 static void handle_realtime(uint8_t b) {
   switch (b) {
     case proto::RT_STATUS:
+      report_alarm();  // a status report never shows an alarm older than itself as clear
       report_status();
       break;
     case proto::RT_HOLD:
@@ -694,7 +700,7 @@ static void report_alarm() {
     Serial.println(safety::alarm_text(code));
   }
   if (cur.kind == K_MOVE || cur.kind == K_HOME) finish(proto::E_ALARM);
-  // a probe reports its [PRB] line first (probe_step)
+  // a probe ends with its [PRB] line and reply, from probe_step
 }
 
 static void setup_timers() {
