@@ -26,6 +26,24 @@ ARGS = [
 ]
 
 
+# Headless Chromium renders WebGL in software here (SwiftShader): one frame of the
+# console's scene with its live cloud takes about 0.2 s of a core, and viser renders a
+# frame for every scene change. A page shares two cores with the server, the simulated
+# bench and any other page, so its script can answer seconds late. These are bounds on
+# liveness, not on speed: a passing test never waits for them.
+LOAD_TIMEOUT_MS = 120_000  # a new page: the bundle, the whole scene, the first frames
+UI_TIMEOUT_MS = 60_000  # a change in a page that is already up
+
+
+def open_page(browser, url: str, ready_text: str, **page_options):
+    """A new page on ``url`` once ``ready_text`` shows in it (Playwright ``Page``)."""
+    page = browser.new_page(**page_options)
+    page.set_default_timeout(UI_TIMEOUT_MS)
+    page.goto(url, timeout=LOAD_TIMEOUT_MS)
+    page.wait_for_selector(f"text={ready_text}", timeout=LOAD_TIMEOUT_MS)
+    return page
+
+
 @pytest.fixture
 def page():
     from playwright.sync_api import sync_playwright
@@ -33,6 +51,7 @@ def page():
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
         page = browser.new_page(viewport={"width": 1000, "height": 700})
+        page.set_default_timeout(UI_TIMEOUT_MS)
         yield page
         browser.close()
 
@@ -46,8 +65,8 @@ def _screenshot(page) -> np.ndarray:
 def test_the_browser_shows_the_samples_in_their_colours(page):
     console = start_console(load_scene("concentric"), port=0)
     try:
-        page.goto(console.url)
-        page.wait_for_selector("text=concentric", timeout=30_000)
+        page.goto(console.url, timeout=LOAD_TIMEOUT_MS)
+        page.wait_for_selector("text=concentric", timeout=LOAD_TIMEOUT_MS)
         image = None
         for _ in range(30):
             time.sleep(0.5)

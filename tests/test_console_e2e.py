@@ -21,7 +21,7 @@ from app.config import SimBenchConfig
 from app.console.app import ConsoleApp, open_console
 from app.sim_model import train_scene_model
 from hardware.sim.scene import load_scene
-from tests.test_console_browser import ARGS, CHROMIUM
+from tests.test_console_browser import ARGS, CHROMIUM, open_page
 
 ARTIFACTS = Path(__file__).resolve().parents[1] / "test-artifacts" / "console"
 VIEWPORT = {"width": 1200, "height": 800}
@@ -91,7 +91,7 @@ def console_app(tmp_path, model):
     bench = build_bench(SimBenchConfig(scene="concentric", realtime=True, speed=15.0))
     bench.stage_from_camera = bench.camera.stage_from_camera  # type: ignore[attr-defined]
     app = open_console(
-        bench, load_scene("concentric"), tmp_path / "session", model=model, port=0, live_fps=2.0
+        bench, load_scene("concentric"), tmp_path / "session", model=model, port=0, live_fps=1.0
     )
     try:
         yield app
@@ -119,13 +119,11 @@ def test_operator_draws_runs_spokes_e_stops_sees_colours_observer_watches(consol
 
     with sync_playwright() as p:
         browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
-        operator = browser.new_page(viewport=VIEWPORT)
-        operator.goto(app.url)
-        operator.wait_for_selector("text=Become operator", timeout=30_000)
+        operator = open_page(browser, app.url, "Become operator", viewport=VIEWPORT)
         op_client = _wait(_client_of(app, set()), 20, "the operator's browser to connect")
         operator.get_by_role("textbox").first.fill(app.token)
         operator.get_by_role("button", name="Become operator").click()
-        operator.wait_for_selector("text=Close polygon", timeout=15_000)
+        operator.wait_for_selector("text=Close polygon")
         panel = _wait(lambda: app.panels.get(op_client.client_id), 10, "the operator panel")
         say("logged in")
         _look_down(op_client)
@@ -153,7 +151,7 @@ def test_operator_draws_runs_spokes_e_stops_sees_colours_observer_watches(consol
         say("drawn")
         operator.get_by_role("button", name="Close polygon").click()
         _wait(lambda: panel.preview is not None, 10, "the plan preview")
-        operator.wait_for_selector("text=probes", timeout=10_000)  # count and ETA shown
+        operator.wait_for_selector("text=probes")  # count and ETA shown
         planned = panel.preview.probe_count
 
         # Run, and E-stop it while it runs.
@@ -168,7 +166,7 @@ def test_operator_draws_runs_spokes_e_stops_sees_colours_observer_watches(consol
         assert alarm is not None and "estop" in alarm.code
         stopped_at = app.state.jobs[first].done
         assert stopped_at < planned
-        operator.wait_for_selector("text=press Home", timeout=15_000)
+        operator.wait_for_selector("text=press Home")
         _screenshot(operator, "operator-after-estop")
         time.sleep(1.0)
         assert app.state.jobs[first].done == stopped_at  # nothing moved on
@@ -198,9 +196,7 @@ def test_operator_draws_runs_spokes_e_stops_sees_colours_observer_watches(consol
         )
 
         # An observer joins and sees the same probes, and has no controls.
-        observer = browser.new_page(viewport=VIEWPORT)
-        observer.goto(app.url)
-        observer.wait_for_selector("text=Become operator", timeout=30_000)
+        observer = open_page(browser, app.url, "Become operator", viewport=VIEWPORT)
         ob_client = _wait(
             _client_of(app, {op_client.client_id}), 20, "the observer's browser to connect"
         )

@@ -21,7 +21,7 @@ from app.jobs import JobSpec
 from app.scan import start_scan
 from app.session import Session, SessionError
 from app.sim_model import train_scene_model
-from tests.test_console_browser import ARGS, CHROMIUM
+from tests.test_console_browser import ARGS, CHROMIUM, open_page
 from tests.test_console_logic import _trace
 
 
@@ -142,10 +142,10 @@ def test_two_reviewers_scrub_independently_in_the_browser(recorded):
             browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
             pages, panels = [], []
             for _ in range(2):
-                page = browser.new_page(viewport={"width": 1200, "height": 800})
                 known = set(app.panels)
-                page.goto(app.url)
-                page.wait_for_selector("text=Re-classify", timeout=30_000)
+                page = open_page(
+                    browser, app.url, "Re-classify", viewport={"width": 1200, "height": 800}
+                )
                 _wait(lambda known=known: set(app.panels) - known, 20, "the reviewer's panel")
                 (client_id,) = set(app.panels) - known
                 pages.append(page)
@@ -184,7 +184,7 @@ def test_two_reviewers_scrub_independently_in_the_browser(recorded):
             assert panels[1].view.probe_count() == 12
 
             # A reviewer hears the latest probe shown: an audio player with its recording.
-            pages[1].wait_for_selector("audio", state="attached", timeout=20_000)
+            pages[1].wait_for_selector("audio", state="attached")
             src = pages[1].locator("audio").first.get_attribute("src") or ""
             assert src.startswith("data:audio/wav;base64,") and len(src) > 10_000
 

@@ -11,7 +11,7 @@ from app.console.roles import MAX_ATTEMPTS, OperatorGate, Roles, estop_panel, ne
 from app.console.server import start_console
 from app.jobs import Worker
 from hardware.sim.bench import SimBench
-from tests.test_console_browser import ARGS, CHROMIUM
+from tests.test_console_browser import ARGS, CHROMIUM, open_page
 
 
 def test_one_operator_at_a_time_and_wrong_tokens_lock_a_browser():
@@ -42,18 +42,19 @@ def test_only_the_browser_with_the_token_gets_the_e_stop_and_it_stops_the_bench(
     try:
         with sync_playwright() as p:
             browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
-            operator = browser.new_page(viewport={"width": 1000, "height": 700})
-            observer = browser.new_page(viewport={"width": 1000, "height": 700})
-            for page in (operator, observer):
-                page.goto(console.url)
-                page.wait_for_selector("text=Become operator", timeout=30_000)
+            operator, observer = (
+                open_page(
+                    browser, console.url, "Become operator", viewport={"width": 1000, "height": 700}
+                )
+                for _ in range(2)
+            )
             observer.get_by_role("textbox").first.fill("not-the-token")
             observer.get_by_role("button", name="Become operator").click()
-            observer.wait_for_selector("text=wrong token", timeout=10_000)
+            observer.wait_for_selector("text=wrong token")
             operator.get_by_role("textbox").first.fill(token)
             operator.get_by_role("textbox").first.press("Enter")
             operator.get_by_role("button", name="Become operator").click()
-            operator.wait_for_selector("text=E-STOP", timeout=10_000)
+            operator.wait_for_selector("text=E-STOP")
             time.sleep(0.5)
             assert observer.get_by_role("button", name="E-STOP").count() == 0
             assert bench.alarm() is None
