@@ -1179,7 +1179,9 @@ class ActiveSearch:
             """Probe (or reuse) near ``point + offset * normal``: its real offset and
             index among the probes, ``None`` if there is none or it was unclassified."""
             nonlocal spent
-            choice = self._pick(point + offset * normal, normal, tangent, used, on_rim)
+            wanted = point + offset * normal
+            choice = on_rim and self._pick(wanted, normal, tangent, used, rim_only=True)
+            choice = choice or self._pick(wanted, normal, tangent, used)
             if choice is None:
                 return None
             kind, index = choice
@@ -1239,7 +1241,6 @@ class ActiveSearch:
         normal: np.ndarray,
         tangent: np.ndarray,
         used: list[int],
-        on_rim: bool = False,
         *,
         rim_only: bool = False,
     ) -> tuple[str, int] | None:
@@ -1247,12 +1248,8 @@ class ActiveSearch:
         classified probe i (not among ``used``), or ``("candidate", j)`` to probe free
         candidate j; whichever is closest within ``TRACE_SNAP`` trace widths (at least
         0.75 of the candidate grid), an offset along ``normal`` counting twice one along
-        ``tangent``; with ``on_rim`` points on the region's edge first. ``None`` if
+        ``tangent``; with ``rim_only`` only points on the region's edge. ``None`` if
         neither is near (off the region, or crowded by unclassified probes)."""
-        if on_rim:
-            choice = self._pick(wanted, normal, tangent, used, rim_only=True)
-            if choice is not None:
-                return choice
         reach = max(TRACE_SNAP * self._trace_width_mm(), 0.75 * self.config.grid_mm)
         best: tuple[float, str, int] | None = None
         for kind, points, ids in (
@@ -1268,13 +1265,14 @@ class ActiveSearch:
                 continue
             offsets = points[ids] - wanted
             near = np.hypot(*offsets.T) <= reach
-            if rim_only:
+            ids, offsets = ids[near], offsets[near]
+            if rim_only and ids.size:
                 rim = self._grid.region.exterior
                 gaps = shapely.distance(rim, shapely.points(points[ids]))
-                near &= gaps <= 0.5 * self.config.workspace.resolution_mm
-            if not near.any():
+                on = gaps <= 0.5 * self.config.workspace.resolution_mm
+                ids, offsets = ids[on], offsets[on]
+            if ids.size == 0:
                 continue
-            ids, offsets = ids[near], offsets[near]
             score = (offsets @ normal) ** 2 + 0.25 * (offsets @ tangent) ** 2
             if kind == "candidate":
                 score = score + self._jitter[ids]
