@@ -8,6 +8,7 @@ that follow the simulated axes and an E-stop input. Motions are kept short.
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import threading
 import time
@@ -227,8 +228,12 @@ class _RawLink:
         A ``?`` goes out every 0.1 s as the heartbeat of a motion command; the status
         reports it brings (unless ``statuses``) and ``[MSG:...]`` lines are left out.
         """
-        seq = line.split(" ", 1)[0]
         self.serial.write(line.encode() + b"\n")
+        return self.collect(line.split(" ", 1)[0], timeout_s, statuses=statuses)
+
+    def collect(self, seq: str, timeout_s: float, *, statuses: bool = False) -> list[str]:
+        """The firmware's lines up to its reply to the command ``seq`` (``"N8"``), with a
+        heartbeat ``?`` every 0.1 s; the lines left out are those :meth:`replay` leaves out."""
         got: list[str] = []
         deadline = time.monotonic() + timeout_s
         beat = 0.0
@@ -245,7 +250,7 @@ class _RawLink:
                 got.append(reply)
                 if reply == f"ok {seq}" or (reply.startswith("error:") and f" {seq} " in reply):
                     return got
-        raise AssertionError(f"no reply to {line!r} within {timeout_s} s; got {got}")
+        raise AssertionError(f"no reply to {seq} within {timeout_s} s; got {got}")
 
     def status(self, timeout_s: float = 5.0) -> str:
         """Send ``?`` and return the next status report (lines before it are dropped)."""
@@ -295,7 +300,10 @@ def test_the_firmware_answers_the_protocol_md_transcripts(built):
                 assert (end.reason, end.tare) == (want.reason, want.tare), got
                 assert end.z_mm == pytest.approx(want.z_mm, abs=2 / 400)
                 assert end.n == len(samples)
-                assert 0 <= end.stop_seq < end.n
+                # counters rise from 0; a sample lost to a full buffer leaves a gap
+                seqs = [int(s.split()[1], 16) for s in samples]
+                assert seqs == sorted(set(seqs)), title
+                assert 0 <= end.stop_seq <= seqs[-1]
         link.serial.close()
     finally:
         mega.process.kill()
@@ -446,6 +454,47 @@ def test_an_alarm_that_ends_a_probe_reaches_the_host_before_the_probe_reply(mega
     assert raised < ends[0]
     assert all(g.endswith("|A:2>") for g in lines[raised:] if g.startswith("<")), lines
     assert link.status().endswith("|A:2>")
+    link.serial.close()
+
+
+def test_a_host_that_stalls_and_catches_up_costs_the_sample_stream_nothing(mega, bench):
+    """A host that stops reading and writing for a while (a loaded machine, a busy USB
+    hub) sends its queued heartbeat ``?`` in one burst. The firmware answers a burst with
+    one status report, so the 1 kHz stream loses nothing (one report per ``?`` cost about
+    2.4 ms of the stream's time each, and a burst overflowed the 128-sample buffer)."""
+    bench.move_to(5.0, 5.0, 71.5)
+    port = bench.port
+    bench.close()
+    link = _RawLink(port)
+    link.serial.write(wire.frame(8, "PROBE", 0.5, 1.0, 3.0))  # 1.5 mm to the surface: 3 s
+    started = mega.sim_time()
+    while mega.sim_time() < started + 0.5:  # into the descent, with the heartbeat going
+        link.serial.write(wire.STATUS)
+        time.sleep(0.05)
+    os.kill(mega.process.pid, signal.SIGSTOP)
+    try:
+        link.serial.write(wire.STATUS * 200)  # queued while the bench is stalled
+    finally:
+        os.kill(mega.process.pid, signal.SIGCONT)
+    got = link.collect("N8", timeout_s=60.0, statuses=True)
+    samples = [int(g.split()[1], 16) for g in got if g.startswith("S ")]
+    assert got[-1] == "ok N8", got[-3:]
+    assert samples == list(range(len(samples))), "samples were lost"
+    link.serial.close()
+
+
+def test_status_requests_read_together_get_one_report(mega):
+    link = _RawLink(mega.port)
+    os.kill(mega.process.pid, signal.SIGSTOP)
+    try:
+        link.serial.write(wire.STATUS * 200)
+    finally:
+        os.kill(mega.process.pid, signal.SIGCONT)
+    mega.wait_sim(0.3)
+    time.sleep(0.3)
+    reports = link.serial.read(link.serial.in_waiting).count(b"<Idle|")
+    assert 1 <= reports <= 8, reports  # one per loop pass that found ? waiting, not 200
+    assert link.status().startswith("<Idle|")  # and the next ? is answered as ever
     link.serial.close()
 
 

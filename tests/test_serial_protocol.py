@@ -114,6 +114,8 @@ class ScriptedFirmware:
         lose_banner: bool = True,
         move_s: float = 0.0,
         stall_after_s: float | None = None,
+        lose_samples: frozenset[int] = frozenset(),
+        sample_period_s: float = 0.0,
     ) -> None:
         self.master, slave = os.openpty()
         self.path = os.ttyname(slave)
@@ -125,6 +127,8 @@ class ScriptedFirmware:
         self.z = 78.0
         self.move_s = move_s  # how long a MOVE takes, whatever the driver expects
         self.stall_after_s = stall_after_s  # a MOVE's axes stop here and it never ends
+        self.lose_samples = lose_samples  # sample counters lost to a full buffer (gaps)
+        self.sample_period_s = sample_period_s  # wall time between a PROBE's samples
         self._stop = False
         self.thread = threading.Thread(target=self._run, daemon=True)
         self.thread.start()
@@ -190,14 +194,18 @@ class ScriptedFirmware:
             self.z = float(args[0])
         elif command == "PROBE":
             threshold = float(args[1])
+            sent = 0
             for i in range(400):
                 z_steps = round((self.z - 0.0025 * i) * 400)
                 adc = 118 + max(0, i - 10) * 5
-                self.send(f"S {i:04X} {1000 * i:08X} {z_steps & 0xFFFFFF:06X} {adc:03X}")
+                time.sleep(self.sample_period_s)
+                if i not in self.lose_samples:
+                    self.send(f"S {i:04X} {1000 * i:08X} {z_steps & 0xFFFFFF:06X} {adc:03X}")
+                    sent += 1
                 if (adc - 118) * 0.006782 >= threshold:
                     break
             self.z = z_steps / 400
-            self.send(f"[PRB z={self.z:.3f} reason=threshold n={i + 1} tare=118 stop={i}]")
+            self.send(f"[PRB z={self.z:.3f} reason=threshold n={sent} tare=118 stop={i}]")
         self.send(f"ok N{n}")
 
     def _slow_move(self, n: str, target: float) -> None:
@@ -263,6 +271,34 @@ def test_driver_turns_the_sample_stream_into_a_trace(firmware):
         assert trace.force_n[trace.stop_index] >= 1.0
         assert trace.meta["dropped_samples"] == 0
         assert (trace.tool_z_mm[:-1] >= trace.tool_z_mm[1:]).all()  # descending
+
+
+def test_samples_the_firmware_lost_are_counted_and_the_stop_found_around_them():
+    # the 1 N threshold is reached at sample 40 (adc 118 + 30 * 5 counts): lose it too
+    peer = ScriptedFirmware(lose_samples=frozenset({5, 6, 25, 40}))
+    try:
+        with SerialBench(peer.path, connect_timeout_s=3.0) as bench:
+            bench.home()
+            trace = bench.probe()
+    finally:
+        peer.close()
+    assert trace.time_s.size == 37
+    assert trace.meta["dropped_samples"] == 4  # the lost stop sample counts as well
+    assert trace.stop_index == trace.time_s.size - 1  # sample 39, the last before the stop
+    assert trace.time_s[5] - trace.time_s[4] == pytest.approx(0.003)  # the gap stays in time
+    assert trace.tool_z_mm[4] - trace.tool_z_mm[5] == pytest.approx(0.0025 * 3)
+
+
+def test_a_probe_slower_than_its_feed_promises_is_waited_for_while_samples_stream():
+    # 41 samples 0.15 s apart: 6 s, past the 5.01 s a 0.1 mm descent at 10 mm/s gets
+    peer = ScriptedFirmware(sample_period_s=0.15)
+    try:
+        with SerialBench(peer.path, connect_timeout_s=3.0) as bench:
+            bench.home()
+            run = bench._run_probe(10.0, 1.0, 0.1, 0.0)
+    finally:
+        peer.close()
+    assert run.end.reason == "threshold" and len(run.samples) == 41
 
 
 def test_a_move_slower_than_the_settings_promise_is_waited_for_while_the_axes_move():

@@ -207,7 +207,7 @@ ISR(TIMER3_COMPA_vect) {
   if (mv.active) {
     uint32_t done;
     ATOMIC_BLOCK(ATOMIC_RESTORESTATE) { done = mv.done; }
-    uint32_t v = planner::update(&prof, done, SAMPLE_TICK_HZ);
+    uint32_t v = planner::update(&prof, done);
     uint32_t q = planner::rate_q16(v, STEP_TICK_HZ);
     ATOMIC_BLOCK(ATOMIC_RESTORESTATE) { mv.rate_q16 = q; }
   }
@@ -223,6 +223,11 @@ static int32_t position_steps(uint8_t axis) {
 }
 
 static float position_mm(uint8_t axis) { return position_steps(axis) / steps_per_mm(axis); }
+
+// The position in µm, rounded half away from zero (as the float printing it replaces).
+static int32_t position_um(uint8_t axis) {
+  return lroundf((float)position_steps(axis) * (1000.0f / steps_per_mm(axis)));
+}
 
 static void reply_ok(int32_t seq) {
   Serial.print(F("ok N"));
@@ -242,6 +247,16 @@ static void reply_error(int32_t seq, uint8_t code) {
   Serial.println(proto::error_text(code));
 }
 
+static char* append(char* p, const char* s) {
+  while (*s) *p++ = *s++;
+  return p;
+}
+
+static char* append_P(char* p, const char* flash) {
+  for (char c; (c = (char)pgm_read_byte(flash)) != 0; ++flash) *p++ = c;
+  return p;
+}
+
 static void report_status() {
   const char* state = "Idle";
   if (safe.alarm != safety::A_NONE) state = "Alarm";
@@ -249,22 +264,26 @@ static void report_status() {
   else if (probe_phase != P_OFF) state = "Probe";
   else if (mv.active && prof.hold) state = "Hold";
   else if (busy) state = "Run";
-  Serial.print('<');
-  Serial.print(state);
-  Serial.print(F("|MPos:"));
+  // One buffer, one write: the report costs a fraction of a sample period.
+  char line[80];
+  char* p = line;
+  *p++ = '<';
+  p = append(p, state);
+  p = append_P(p, PSTR("|MPos:"));
   for (uint8_t i = 0; i < N_AXES; ++i) {
-    Serial.print(position_mm(i), 3);
-    if (i < 2) Serial.print(',');
+    p = proto::format_fixed3(p, position_um(i));
+    if (i < 2) *p++ = ',';
   }
   uint16_t adc;
   ATOMIC_BLOCK(ATOMIC_RESTORESTATE) { adc = adc_latest; }
-  Serial.print(F("|F:"));
-  Serial.print(adc);
-  Serial.print(F("|H:"));
-  Serial.print(safe.homed ? 1 : 0);
-  Serial.print(F("|A:"));
-  Serial.print(safe.alarm);
-  Serial.println('>');
+  p = append_P(p, PSTR("|F:"));
+  p = proto::format_uint(p, adc);
+  p = append_P(p, PSTR("|H:"));
+  *p++ = safe.homed ? '1' : '0';
+  p = append_P(p, PSTR("|A:"));
+  p = proto::format_uint(p, safe.alarm);
+  p = append_P(p, PSTR(">\r\n"));
+  Serial.write((const uint8_t*)line, (size_t)(p - line));
 }
 
 // ---------------------------------------------------------------- commands
@@ -454,8 +473,10 @@ static void probe_step() {
   // report_alarm(): latch and report it now, so that it reaches the host before the
   // probe's reply and every later status report carries it.
   report_alarm();
+  char z[16];
+  proto::format_fixed3(z, position_um(AXIS_Z));
   Serial.print(F("[PRB z="));
-  Serial.print(position_mm(AXIS_Z), 3);
+  Serial.print(z);
   Serial.print(F(" reason="));
   Serial.print(REASONS[probe_reason]);
   Serial.print(F(" n="));
@@ -614,11 +635,21 @@ static void run_command(const Command& c) {
 
 // ---------------------------------------------------------------- main
 
+// Several ? that arrive together (a host that stalled and caught up) get one report, as
+// each report costs sample-stream time.
+static bool status_requested = false;
+
+static void answer_status_request() {
+  if (!status_requested) return;
+  status_requested = false;
+  report_alarm();  // a status report never shows an alarm older than itself as clear
+  report_status();
+}
+
 static void handle_realtime(uint8_t b) {
   switch (b) {
     case proto::RT_STATUS:
-      report_alarm();  // a status report never shows an alarm older than itself as clear
-      report_status();
+      status_requested = true;  // answered once for all the ? read in this pass
       break;
     case proto::RT_HOLD:
       if (probe_phase != P_OFF) {
@@ -643,18 +674,12 @@ static void handle_realtime(uint8_t b) {
 }
 
 static void handle_line(const char* line) {
+  answer_status_request();  // a ? sent before this line is answered before it runs
   report_alarm();  // an alarm raised since the last pass is latched before this line runs
   Command c;
   uint8_t e = proto::parse_line(line, &c);
   if (e) return reply_error(c.seq, e);
   run_command(c);
-}
-
-static char* put_hex(char* p, uint32_t value, uint8_t digits) {
-  static const char HEX_DIGITS[] = "0123456789ABCDEF";
-  for (int8_t shift = (int8_t)(4 * (digits - 1)); shift >= 0; shift -= 4)
-    *p++ = HEX_DIGITS[(value >> shift) & 0xF];
-  return p;
 }
 
 static void drain_samples() {
@@ -673,13 +698,13 @@ static void drain_samples() {
     char* p = line;
     *p++ = 'S';
     *p++ = ' ';
-    p = put_hex(p, s.seq, 4);
+    p = proto::format_hex(p, s.seq, 4);
     *p++ = ' ';
-    p = put_hex(p, s.t_us, 8);
+    p = proto::format_hex(p, s.t_us, 8);
     *p++ = ' ';
-    p = put_hex(p, (uint32_t)s.z & 0xFFFFFFUL, 6);
+    p = proto::format_hex(p, (uint32_t)s.z & 0xFFFFFFUL, 6);
     *p++ = ' ';
-    p = put_hex(p, s.adc, 3);
+    p = proto::format_hex(p, s.adc, 3);
     *p++ = '\n';
     Serial.write((const uint8_t*)line, (size_t)(p - line));
     ++samples_sent;
@@ -773,6 +798,7 @@ void loop() {
         break;
     }
   }
+  answer_status_request();
   report_alarm();
   drain_samples();
   switch (cur.kind) {

@@ -116,6 +116,53 @@ uint8_t parse_line(const char* line, Command* cmd) {
   return E_NONE;
 }
 
+char* format_uint(char* out, uint32_t value) {
+  char digits[10];
+  uint8_t n = 0;
+  while (value > 0xFFFFUL) {  // 32-bit division only while the value needs it
+    uint32_t q = value / 10;
+    digits[n++] = (char)('0' + (uint8_t)(value - q * 10));
+    value = q;
+  }
+  uint16_t small = (uint16_t)value;
+  do {
+    uint16_t q = small / 10;
+    digits[n++] = (char)('0' + (uint8_t)(small - q * 10));
+    small = q;
+  } while (small);
+  while (n) *out++ = digits[--n];
+  *out = 0;
+  return out;
+}
+
+char* format_fixed3(char* out, int32_t thousandths) {
+  uint32_t magnitude = (uint32_t)thousandths;
+  if (thousandths < 0) {
+    *out++ = '-';
+    magnitude = 0UL - magnitude;
+  }
+  uint32_t whole = magnitude / 1000;
+  uint16_t fraction = (uint16_t)(magnitude - whole * 1000);
+  out = format_uint(out, whole);
+  *out++ = '.';
+  out[2] = (char)('0' + fraction % 10);
+  fraction /= 10;
+  out[1] = (char)('0' + fraction % 10);
+  out[0] = (char)('0' + fraction / 10);
+  out += 3;
+  *out = 0;
+  return out;
+}
+
+char* format_hex(char* out, uint32_t value, uint8_t digits) {
+  static const char HEX_DIGITS[] = "0123456789ABCDEF";
+  for (uint8_t i = digits; i > 0; --i) {  // least significant digit first
+    out[i - 1] = HEX_DIGITS[(uint8_t)value & 0xF];
+    value >>= 4;
+  }
+  return out + digits;
+}
+
 bool parse_number(const char* text, float* out) {
   const char* s = text;
   bool negative = false;

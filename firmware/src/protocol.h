@@ -65,6 +65,17 @@ struct Command {
 // cmd->seq is set whenever the sequence number parsed.
 uint8_t parse_line(const char* line, Command* cmd);
 
+// Write `thousandths` / 1000 as decimal text with three decimals ("-57.498", "0.000"),
+// NUL-terminated; returns the end (the NUL). Integer arithmetic only: AVR's float printing
+// costs about a millisecond per number, which the 1 kHz sample stream cannot spare.
+char* format_fixed3(char* out, int32_t thousandths);
+
+// Write `value` in decimal, NUL-terminated; returns the end (the NUL).
+char* format_uint(char* out, uint32_t value);
+
+// Write the low `digits` hex digits of `value`, upper case, not terminated; returns the end.
+char* format_hex(char* out, uint32_t value, uint8_t digits);
+
 // Strict decimal number ("-12.5", "3", "1e-3" not allowed). Returns false if malformed.
 bool parse_number(const char* text, float* out);
 

@@ -66,6 +66,34 @@ static void test_numbers() {
   CHECK(!proto::parse_number("nan", &v));
 }
 
+static void test_formatting() {
+  char text[24];
+  const int32_t values[] = {0, 5, -5, 999, 1000, 57498, -500, -1000, 200000, 2147483647, -2147483647};
+  for (int32_t v : values) {
+    char want[24];
+    snprintf(want, sizeof want, "%s%ld.%03ld", v < 0 ? "-" : "", labs((long)v) / 1000,
+             labs((long)v) % 1000);
+    char* end = proto::format_fixed3(text, v);
+    CHECK(strcmp(text, want) == 0 && end == text + strlen(want));
+  }
+  CHECK(strcmp(proto::format_fixed3(text, 57500) - 6, "57.500") == 0);
+  const uint32_t plain[] = {0, 9, 10, 65535, 65536, 4294967295UL};
+  for (uint32_t v : plain) {
+    char want[24];
+    snprintf(want, sizeof want, "%lu", (unsigned long)v);
+    proto::format_uint(text, v);
+    CHECK(strcmp(text, want) == 0);
+  }
+  memset(text, 0, sizeof text);
+  CHECK(proto::format_hex(text, 0xABC, 3) == text + 3 && strcmp(text, "ABC") == 0);
+  memset(text, 0, sizeof text);
+  proto::format_hex(text, 0x12345678UL, 8);
+  CHECK(strcmp(text, "12345678") == 0);
+  memset(text, 0, sizeof text);
+  proto::format_hex(text, 0xFFFFFFFFUL, 6);  // the low digits only (a 24-bit Z position)
+  CHECK(strcmp(text, "FFFFFF") == 0);
+}
+
 static void test_line_reader() {
   proto::LineReader r;
   const char* text = "N1 V?ER*1E\r\n";
@@ -104,7 +132,7 @@ static uint32_t simulate(planner::Profile* p, uint32_t tick_hz, uint32_t step_hz
         ++done;
       }
     }
-    uint32_t v = planner::update(p, done, tick_hz);
+    uint32_t v = planner::update(p, done);
     if (v > *peak) *peak = v;
     rate = planner::rate_q16(v, step_hz);
     ++*ticks;
@@ -130,15 +158,39 @@ static void test_planner() {
 
   // Feed hold decelerates to zero and waits.
   planner::start(&p, 1000000, 8000, 64000, 1000);
-  for (int i = 0; i < 200; ++i) planner::update(&p, 100, 1000);
+  for (int i = 0; i < 200; ++i) planner::update(&p, 100);
   CHECK(p.v == 8000);
   p.hold = true;
   int n = 0;
-  while (planner::update(&p, 200, 1000) > 0 && n < 1000) ++n;
+  while (planner::update(&p, 200) > 0 && n < 1000) ++n;
   CHECK(p.v == 0 && n < 200);
   p.hold = false;
-  CHECK(planner::update(&p, 200, 1000) > 0);
+  CHECK(planner::update(&p, 200) > 0);
 
+  // The interrupt-friendly arithmetic gives the division-based profile, step for step.
+  bool same = true;
+  const uint32_t accels[] = {1, 999, 64000, 160000};
+  for (uint32_t accel : accels) {
+    planner::start(&p, 5000, 8000, accel, 1000);
+    uint32_t ref_v = p.v;
+    for (uint32_t done = 0; done <= 5000 && same; done += 7) {
+      uint32_t dv = accel / 1000 ? accel / 1000 : 1;
+      uint32_t remaining = done >= 5000 ? 0 : 5000 - done;
+      uint64_t decel = (uint64_t)ref_v * ref_v / (2ULL * accel);
+      if (remaining <= decel + 1)
+        ref_v = ref_v > p.v_start + dv ? ref_v - dv : p.v_start;
+      else if (ref_v < 8000)
+        ref_v = ref_v + dv < 8000 ? ref_v + dv : 8000;
+      same = planner::update(&p, done) == ref_v;
+    }
+  }
+  CHECK(same);
+  bool exact = true;
+  for (uint32_t v = 0; v < 70000 && exact; v += 13) {
+    uint64_t q = ((uint64_t)v << 16) / 20000;
+    exact = planner::rate_q16(v, 20000) == (q > 65536 ? 65536 : q);
+  }
+  CHECK(exact && planner::rate_q16(100000, 200000) == 32768);
   CHECK(planner::rate_q16(20000, 20000) == 65536);
   CHECK(planner::rate_q16(10000, 20000) == 32768);
   uint32_t delta[3] = {3200, 100, 0}, limit[3] = {8000, 8000, 4000};
@@ -196,6 +248,7 @@ static void test_settings() {
 int main() {
   test_checksum_and_parse();
   test_numbers();
+  test_formatting();
   test_line_reader();
   test_planner();
   test_safety();

@@ -309,6 +309,7 @@ class SerialBench:
             if pending is not None:
                 pending.samples.append((received_s, message))
                 self._report_sample(pending, received_s, message)
+                self._moved_s = received_s  # a probe's stream is its progress, dwell included
             return
         if isinstance(message, wire.Status):
             if self._status is not None and message.position_mm != self._status.position_mm:
@@ -434,8 +435,9 @@ class SerialBench:
 
     def _await_reply(self, pending: _Pending, timeout_s: float, motion: bool) -> bool:
         """Wait for ``pending``'s reply: ``timeout_s``, and for a motion command also while
-        the heartbeat's status reports show the axes still moving (a slower bench than its
-        settings promise, or a simulated Mega behind real time), up to
+        the heartbeat's status reports show the axes still moving, or a probe's samples
+        still stream (a slower bench than its settings promise, or a simulated Mega behind
+        real time), up to
         ``MOTION_TIMEOUT_STRETCH`` times ``timeout_s``. False when it never came."""
         start = time.monotonic()
         deadline = start + timeout_s
@@ -664,9 +666,10 @@ class SerialBench:
         steps = self.settings["steps_z"]
         if not run.samples:
             raise ProtocolError("the bench streamed no samples for the probe")
-        seqs = np.array([s.seq for _, s in run.samples], dtype=np.int64)
-        expected = (seqs[0] + np.arange(seqs.size)) % 65536
-        dropped = int(np.count_nonzero(seqs != expected))
+        seqs = _unwrapped_sequence([s.seq for _, s in run.samples])
+        stop = _stop_count(seqs, run.end.stop_seq)
+        stop_index = max(int(np.searchsorted(seqs, stop, side="right")) - 1, 0)
+        dropped = max(int(seqs[-1]), stop) + 1 - seqs.size  # counted from 0 at each PROBE
         t_us = np.unwrap(
             np.array([s.t_us for _, s in run.samples], dtype=np.float64), period=2.0**32
         )
@@ -675,8 +678,6 @@ class SerialBench:
         tool_z = np.array([s.z_steps for _, s in run.samples], dtype=np.float64) / steps
         adc = np.array([s.adc for _, s in run.samples], dtype=np.int32)
         force = (adc - run.end.tare).astype(np.float64) * npc
-        where = np.flatnonzero(seqs == run.end.stop_seq)
-        stop_index = int(where[0]) if where.size else int(seqs.size - 1)
         contact = np.flatnonzero(force[: stop_index + 1] >= settings.contact_threshold_n)
         contact_index = int(contact[0]) if contact.size else None
         reason = reason_override or _REASONS[run.end.reason]
@@ -703,3 +704,18 @@ class SerialBench:
                 "firmware": self.firmware_version,
             },
         )
+
+
+def _unwrapped_sequence(wrapped: list[int]) -> np.ndarray:
+    """The firmware's 16-bit sample counters, shape (n,), made monotonic: a counter that
+    wrapped past 65535 keeps counting. Gaps (samples the firmware lost) are kept."""
+    raw = np.asarray(wrapped, dtype=np.int64)
+    steps = np.diff(raw) % 65536
+    return raw[0] + np.concatenate(([0], np.cumsum(steps)))
+
+
+def _stop_count(seqs: np.ndarray, stop_seq: int) -> int:
+    """The ``[PRB stop=...]`` counter (16-bit) as a count of ``seqs`` (unwrapped counters):
+    the one nearest the last sample, as the dwell after the stop is far shorter than 32 s.
+    The firmware may have lost that sample; the trace's stop is then the one before it."""
+    return stop_seq + 65536 * round((int(seqs[-1]) - stop_seq) / 65536)
