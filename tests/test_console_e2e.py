@@ -126,6 +126,9 @@ def test_operator_draws_runs_spokes_e_stops_sees_colours_observer_watches(consol
         operator.wait_for_selector("text=Close polygon")
         panel = _wait(lambda: app.panels.get(op_client.client_id), 10, "the operator panel")
         say("logged in")
+        # Clicks meet the live cloud; before its first frame they fall back to the table
+        # plane (z = 0), which a slow machine showed for the first vertex.
+        _wait(lambda: panel.cloud.points() is not None, 60, "the first live cloud")
         _look_down(op_client)
         time.sleep(1.5)  # let the browser report its new camera
         canvas = operator.locator("canvas").first.bounding_box()

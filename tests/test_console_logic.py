@@ -47,6 +47,20 @@ def test_a_click_picks_the_nearest_surface_point_along_the_ray():
     assert abs(pick(origin_m, tuple(off), cloud).xyz_mm[2]) < 1e-9
 
 
+def test_a_click_into_a_small_depth_hole_picks_its_rim_not_the_table():
+    # a 1.5 mm grid (the live cloud's decimation) on a 20 mm top, with a 4 mm hole
+    x, y = np.meshgrid(np.arange(80, 120, 1.5), np.arange(80, 120, 1.5))
+    top = np.column_stack([x.ravel(), y.ravel(), np.full(x.size, 20.0)])
+    centre = np.array([100.25, 100.25])
+    top = top[np.hypot(*(top[:, :2] - centre).T) > 2.0]
+    hit = pick((0.10025, 0.10025, 0.300), (0.0, 0.0, -1.0), top)
+    assert hit.source == "cloud" and hit.xyz_mm[2] == pytest.approx(20.0)
+    assert np.hypot(hit.xyz_mm[0] - 100.25, hit.xyz_mm[1] - 100.25) < 3.0
+    # a large hole is still a hole: the table plane
+    far = top[np.hypot(*(top[:, :2] - centre).T) > 10.0]
+    assert pick((0.10025, 0.10025, 0.300), (0.0, 0.0, -1.0), far).source == "plane"
+
+
 def test_without_cloud_points_a_click_meets_the_plane_and_a_bad_ray_is_refused():
     hit = pick((0.1, 0.1, 0.3), (0.0, 0.0, -1.0), None, plane_z_mm=5.0)
     assert hit.source == "plane" and hit.xyz_mm == pytest.approx((100.0, 100.0, 5.0))

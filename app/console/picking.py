@@ -3,8 +3,10 @@
 viser reports a click as a ray (origin and unit direction, world frame, metres); it
 does not pick point clouds. The console's world frame is the stage frame shown in
 metres, so a ray is scaled to mm and met against the live cloud: the hit is the
-nearest point (along the ray) of those within a small cone around it. Where the
-cloud has no points (a depth hole, no camera) the ray meets a fallback plane instead.
+nearest point (along the ray) of those within a small cone around it. A click into a
+small depth hole (or between the decimated cloud's points) looks again in a cone three
+times as wide, so it picks the hole's rim; where the cloud has no points at all (a large
+hole, no camera frame yet) the ray meets a fallback plane instead.
 """
 
 from __future__ import annotations
@@ -95,6 +97,8 @@ def pick(
     """The stage-frame point (mm) a browser click means: the cloud, else the plane."""
     origin, d = ray_to_mm(origin_m, direction)
     hit = pick_cloud(origin, d, points_mm)
+    if hit is None:
+        hit = pick_cloud(origin, d, points_mm, cone_rad=3 * 0.006, min_radius_mm=3.0)
     if hit is not None:
         return Pick((float(hit[0]), float(hit[1]), float(hit[2])), "cloud")
     hit = pick_plane(origin, d, plane_z_mm)
