@@ -18,6 +18,9 @@ import numpy as np
 import numpy.typing as npt
 
 MM_PER_M = 1000.0
+CONE_RAD = 0.006  # a click's cone half-angle around its ray, rad
+MIN_RADIUS_MM = 1.0  # the cone's radius near the origin, mm
+WIDER = 3.0  # the second look into a depth hole widens the cone this much
 
 
 @dataclass(frozen=True)
@@ -51,8 +54,8 @@ def pick_cloud(
     direction: npt.NDArray[np.float64],
     points_mm: npt.NDArray[np.floating] | None,
     *,
-    cone_rad: float = 0.006,
-    min_radius_mm: float = 1.0,
+    cone_rad: float = CONE_RAD,
+    min_radius_mm: float = MIN_RADIUS_MM,
     depth_window_mm: float = 3.0,
 ) -> npt.NDArray[np.float64] | None:
     """The cloud point a ray hits, mm, or ``None``.
@@ -98,7 +101,9 @@ def pick(
     origin, d = ray_to_mm(origin_m, direction)
     hit = pick_cloud(origin, d, points_mm)
     if hit is None:
-        hit = pick_cloud(origin, d, points_mm, cone_rad=3 * 0.006, min_radius_mm=3.0)
+        hit = pick_cloud(
+            origin, d, points_mm, cone_rad=WIDER * CONE_RAD, min_radius_mm=WIDER * MIN_RADIUS_MM
+        )
     if hit is not None:
         return Pick((float(hit[0]), float(hit[1]), float(hit[2])), "cloud")
     hit = pick_plane(origin, d, plane_z_mm)
