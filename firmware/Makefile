@@ -71,15 +71,11 @@ $(BUILD)/host-test: test/test_logic.cpp $(HOST_SRC) $(wildcard src/*.h)
 host-test: $(BUILD)/host-test
 	./$(BUILD)/host-test
 
-# simavrparts.pc lists GL among its private requirements (for parts this harness does not
-# use), so `pkg-config --cflags simavrparts` fails without GL's development files: take
-# its include directory by variable instead.
-SIMAVR_CFLAGS = $(shell pkg-config --cflags simavr) \
-	-I$(shell pkg-config --variable=includedir simavrparts)/simavr/parts
+SIMAVR_CFLAGS = $(shell pkg-config --cflags simavr)
 
 $(BUILD)/bench-sim: sim/bench_sim.c
 	@mkdir -p $(BUILD)
-	gcc -O2 -Wall -o $@ $< $(SIMAVR_CFLAGS) -lsimavrparts -lsimavr -lelf -lpthread -lutil -lm
+	gcc -O2 -Wall -o $@ $< $(SIMAVR_CFLAGS) -lsimavr -lelf -lpthread -lutil -lm
 
 harness: $(BUILD)/bench-sim $(BUILD)/bench.hex
 

@@ -1,14 +1,79 @@
-"""Shared fixtures: simulated benches and a paper-style raster."""
+"""Shared fixtures: per-run isolation, the firmware build, simulated benches and a
+paper-style raster.
+
+Tests run in parallel (pytest-xdist, one worker per core). Nothing a test writes goes
+into the repository tree: the numba cache, the data home and the firmware build live in
+this run's temporary folder (see docs/TESTING.md).
+"""
 
 from __future__ import annotations
 
+import os
+import shutil
+import subprocess
+import tempfile
 from collections.abc import Iterator
+from pathlib import Path
 
 import numpy as np
 import pytest
+from filelock import FileLock
 
 from hardware.interfaces import ProbeSettings, ProbeTrace
 from hardware.sim.bench import SimBench
+
+FIRMWARE = Path(__file__).resolve().parents[1] / "firmware"
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """Point the numba cache and the data home of this run (and of every xdist worker
+    and subprocess it starts, which inherit the environment) at a folder of its own."""
+    if hasattr(config, "workerinput"):
+        return  # a worker: the controller has set the environment it inherited
+    run = Path(tempfile.mkdtemp(prefix="delineate-tests-"))
+    os.environ.setdefault("NUMBA_CACHE_DIR", str(run / "numba-cache"))
+    os.environ["XDG_DATA_HOME"] = str(run / "data-home")
+    os.environ["DELINEATE_TEST_RUN_DIR"] = str(run)
+
+
+def pytest_unconfigure(config: pytest.Config) -> None:
+    if not hasattr(config, "workerinput") and "DELINEATE_TEST_RUN_DIR" in os.environ:
+        shutil.rmtree(os.environ.pop("DELINEATE_TEST_RUN_DIR"), ignore_errors=True)
+
+
+def run_dir() -> Path:
+    """The folder shared by every worker of this run (made in ``pytest_configure``)."""
+    return Path(os.environ["DELINEATE_TEST_RUN_DIR"])
+
+
+@pytest.fixture(scope="session")
+def firmware_build() -> Path:
+    """The firmware, its host unit tests and the simavr harness, built once per run into
+    the run's folder (the first worker to get here builds; the others wait on the lock).
+
+    Returns the build folder: ``bench.elf``, ``bench.hex``, ``bench-sim``, ``host-test``.
+    """
+    build = run_dir() / "firmware-build"
+    with FileLock(str(run_dir() / "firmware-build.lock")):
+        done = build / ".built"
+        if not done.exists():
+            made = subprocess.run(
+                [
+                    "make",
+                    "-s",
+                    "-C",
+                    str(FIRMWARE),
+                    f"BUILD={build}",
+                    "harness",
+                    f"{build}/host-test",
+                ],
+                capture_output=True,
+                text=True,
+            )
+            if made.returncode != 0:
+                pytest.fail(f"the firmware did not build:\n{made.stdout}\n{made.stderr}")
+            done.touch()
+    return build
 
 
 def raster_points(center_xy: tuple[float, float], n: int = 10, step_mm: float = 1.0) -> np.ndarray:
@@ -42,3 +107,27 @@ def concentric_bench() -> Iterator[SimBench]:
     bench = SimBench("concentric", seed=0)
     bench.home()
     yield bench
+
+
+@pytest.fixture(scope="session")
+def concentric_model_path() -> Path:
+    """A classifier of the concentric stack's materials (``train_scene_model`` with 8
+    whole contacts per material), trained once per run and saved as a ``.skops`` file
+    that every worker loads; the tests that use it are about what it drives, not about
+    training (``test_sim_model.py`` tests that)."""
+    from analysis.models import save
+    from app.sim_model import train_scene_model
+
+    path = run_dir() / "concentric-svm.skops"
+    with FileLock(str(run_dir() / "concentric-svm.lock")):
+        if not path.exists():
+            save(train_scene_model("concentric", per_material=8), path)
+    return path
+
+
+@pytest.fixture(scope="session")
+def concentric_model(concentric_model_path: Path):
+    """The run's concentric classifier (``analysis.models.Model``), loaded."""
+    from analysis.models import load
+
+    return load(concentric_model_path)

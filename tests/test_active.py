@@ -435,13 +435,6 @@ def test_a_saved_plan_of_a_kind_nobody_registered_is_refused_not_run_empty():
 # -- through the worker on the simulated bench ----------------------------------------------
 
 
-@pytest.fixture(scope="module")
-def concentric_model():
-    from app.sim_model import train_scene_model
-
-    return train_scene_model("concentric", per_material=8)
-
-
 def test_an_active_scan_runs_through_the_worker_into_a_session_and_resumes(
     tmp_path, concentric_model
 ):

@@ -57,6 +57,9 @@ import pytest
 
 from hardware.audio import AudioRing, AudioWindowError
 
+# One worker: its tests share one PulseAudio daemon.
+pytestmark = pytest.mark.xdist_group("audio")
+
 RATE = 48_000
 TONES_HZ = (500.0, 1250.0)
 TONE_PEAK = 0.3
@@ -640,13 +643,26 @@ def _scenario_capture() -> dict[str, Any]:
     return result
 
 
+def _wait_for_audio(mic: Any, seconds: float, timeout_s: float = 30.0) -> None:
+    """Wait until ``seconds`` of host time separate the first block after this call from
+    the newest (a loaded machine delivers blocks late; the test needs the audio, not the
+    wall time)."""
+    first = mic.last_block_s
+    deadline = time.monotonic() + timeout_s
+    while mic.last_block_s is None or first is None or mic.last_block_s - first < seconds:
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"{seconds} s of audio did not arrive within {timeout_s} s")
+        first = first if first is not None else mic.last_block_s
+        time.sleep(0.02)
+
+
 def _scenario_file() -> dict[str, Any]:
     from hardware.audio import MicrophoneInput
 
     expected = file_signal(4 * RATE)
     with MicrophoneInput("benchcap", dtype="int16") as mic:
         mic.wait_ready()
-        time.sleep(0.8)
+        _wait_for_audio(mic, 0.8)
         newest = mic.last_block_s
         assert newest is not None
         clip = mic.clip(newest - 0.6, newest - 0.1)
@@ -670,11 +686,13 @@ def _scenario_disconnect(pid: str) -> dict[str, Any]:
 
     mic = MicrophoneInput("pulse")
     mic.wait_ready()
-    time.sleep(0.6)
+    _wait_for_audio(mic, 0.6)
     newest = mic.last_block_s
     assert newest is not None
     os.kill(int(pid), signal.SIGKILL)  # the daemon the test started: the "device" goes away
-    time.sleep(0.3)
+    deadline = time.monotonic() + 30.0
+    while mic._dead() is None and time.monotonic() < deadline:  # the stream notices
+        time.sleep(0.02)
     result: dict[str, Any] = {"before": mic.clip(newest - 0.4, newest - 0.1).samples.shape[0]}
     now = time.monotonic()
     result["after"] = _error(lambda: mic.clip(now - 0.1, now))

@@ -37,8 +37,8 @@ def test_bench_sim_prints_one_json_line():
     assert set(figures["probes_per_s_by_material"]) == {"pla15", "pla5", "tpu", "porcine"}
 
 
-def test_bench_serial_prints_one_json_line():
-    figures = one_json_line("bench_serial.py")
+def test_bench_serial_prints_one_json_line(firmware_build):
+    figures = one_json_line("bench_serial.py", "--build", str(firmware_build))
     assert figures["round_trip_ms_median"] > 0
     assert figures["sample_rate_hz"] > 500
     assert figures["uart_limit_lines_per_s"] > figures["sample_rate_hz"]

@@ -25,6 +25,10 @@ from hardware.sim.bench import SimBench
 from hardware.sim.camera import SimCamera
 from hardware.sim.scene import load_scene
 
+pytestmark = pytest.mark.xdist_group(
+    "calibration"
+)  # one worker: its tests share one calibration run
+
 
 def _bench(camera_position=(70.0, 10.0, 350.0), look_at=(105.0, 110.0, 10.0), noise=0.7):
     scene = load_scene("calibration")

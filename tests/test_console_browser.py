@@ -68,7 +68,8 @@ def test_the_browser_shows_the_samples_in_their_colours(page):
         page.goto(console.url, timeout=LOAD_TIMEOUT_MS)
         page.wait_for_selector("text=concentric", timeout=LOAD_TIMEOUT_MS)
         image = None
-        for _ in range(30):
+        deadline = time.monotonic() + LOAD_TIMEOUT_MS / 1000  # rendering in software
+        while time.monotonic() < deadline:
             time.sleep(0.5)
             image = _screenshot(page)
             h, w, _ = image.shape

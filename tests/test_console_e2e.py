@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import io
 import math
+import threading
 import time
 from pathlib import Path
 
@@ -19,7 +20,6 @@ import viser.transforms as vtf
 from app.benches import build_bench
 from app.config import SimBenchConfig
 from app.console.app import ConsoleApp, open_console
-from app.sim_model import train_scene_model
 from hardware.sim.scene import load_scene
 from tests.test_console_browser import ARGS, CHROMIUM, open_page
 
@@ -51,11 +51,22 @@ def _screenshot(page, name: str) -> np.ndarray:
 
 
 def _look_down(client) -> None:
-    """Put a browser's camera straight above the sample (stage frame in metres)."""
+    """Put a browser's camera straight above the sample (stage frame in metres), and wait
+    until the browser reports that camera back: from then on it draws from there, and
+    ``client.camera`` holds its real aspect ratio."""
+    target = (0.100, 0.100, 0.15)
+    reported = threading.Event()
+
+    def seen(camera) -> None:
+        if np.allclose(camera.position, target, atol=1e-4):
+            reported.set()
+
+    client.camera.on_update(seen)
     with client.atomic():
-        client.camera.position = (0.100, 0.100, 0.15)
+        client.camera.position = target
         client.camera.look_at = (0.100, 0.100, 0.0)
         client.camera.up_direction = (0.0, 1.0, 0.0)
+    assert reported.wait(60), "the browser never reported the camera it was given"
 
 
 def _screen_of(client, point_mm, box) -> tuple[float, float]:
@@ -81,17 +92,17 @@ def _coloured_pixels(image: np.ndarray, box, centre_px, radius_px: float) -> int
     return int(((blue | red) & near).sum())
 
 
-@pytest.fixture(scope="module")
-def model():
-    return train_scene_model("concentric", per_material=8)
-
-
 @pytest.fixture
-def console_app(tmp_path, model):
+def console_app(tmp_path, concentric_model):
     bench = build_bench(SimBenchConfig(scene="concentric", realtime=True, speed=15.0))
     bench.stage_from_camera = bench.camera.stage_from_camera  # type: ignore[attr-defined]
     app = open_console(
-        bench, load_scene("concentric"), tmp_path / "session", model=model, port=0, live_fps=1.0
+        bench,
+        load_scene("concentric"),
+        tmp_path / "session",
+        model=concentric_model,
+        port=0,
+        live_fps=1.0,
     )
     try:
         yield app
@@ -130,7 +141,6 @@ def test_operator_draws_runs_spokes_e_stops_sees_colours_observer_watches(consol
         # plane (z = 0), which a slow machine showed for the first vertex.
         _wait(lambda: panel.cloud.points() is not None, 60, "the first live cloud")
         _look_down(op_client)
-        time.sleep(1.5)  # let the browser report its new camera
         canvas = operator.locator("canvas").first.bounding_box()
         assert canvas is not None
 
@@ -204,7 +214,6 @@ def test_operator_draws_runs_spokes_e_stops_sees_colours_observer_watches(consol
             _client_of(app, {op_client.client_id}), 20, "the observer's browser to connect"
         )
         _look_down(ob_client)
-        time.sleep(2.0)
         centre_mm = (*ROI_CENTRE_MM, TOP_Z_MM)
         edge_mm = (ROI_CENTRE_MM[0] + ROI_RADIUS_MM, ROI_CENTRE_MM[1], TOP_Z_MM)
         for page, client, name in (
@@ -215,12 +224,13 @@ def test_operator_draws_runs_spokes_e_stops_sees_colours_observer_watches(consol
             centre = _screen_of(client, centre_mm, box)
             radius = 1.6 * math.dist(centre, _screen_of(client, edge_mm, box))
             coloured = 0
-            for _ in range(20):
+            deadline = time.monotonic() + 90  # a page renders in software, maybe late
+            while time.monotonic() < deadline:
                 image = _screenshot(page, f"{name}-after-scan")
                 coloured = _coloured_pixels(image, box, centre, radius)
                 if coloured > 300:
                     break
-                time.sleep(1.0)
+                time.sleep(0.5)
             assert coloured > 300, f"no probability colours in the {name}'s view ({coloured} px)"
         say("colours seen by both")
         assert observer.get_by_role("button", name="E-STOP").count() == 0

@@ -48,10 +48,12 @@ if TYPE_CHECKING:
     from app.console.app import ConsoleApp
     from app.console.operator import OperatorPanel
 
-pytestmark = pytest.mark.filterwarnings(
+pytestmark = [
+    # One worker: its tests read one attack, in order, on one console.
+    pytest.mark.xdist_group("console_security"),
     # views built for browsers that already left (the vanishing-browser tests)
-    "ignore:Queued a .* on a closed connection:UserWarning"
-)
+    pytest.mark.filterwarnings("ignore:Queued a .* on a closed connection:UserWarning"),
+]
 ROOT = Path(__file__).resolve().parents[1]
 MM = 0.001
 ROI_CENTRE_MM = (100.0, 100.0)
@@ -607,17 +609,16 @@ def _leftovers(app: ConsoleApp) -> str:
 
 
 @pytest.fixture(scope="module")
-def rig(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Rig]:
+def rig(tmp_path_factory: pytest.TempPathFactory, concentric_model: Any) -> Iterator[Rig]:
     from app.benches import build_bench
     from app.bus import CloudFrame, ToolMoved
     from app.config import SimBenchConfig
     from app.console.app import open_console
-    from app.sim_model import train_scene_model
     from hardware.sim.scene import load_scene
 
     directory = tmp_path_factory.mktemp("security")
     attacker = AttackerProcess(directory / "attacker-stderr.txt")  # starts while we set up
-    model = train_scene_model("concentric", per_material=8)
+    model = concentric_model
     bench = build_bench(SimBenchConfig(scene="concentric", realtime=True, speed=15.0))
     bench.stage_from_camera = bench.camera.stage_from_camera  # type: ignore[attr-defined]
     app = open_console(

@@ -1,8 +1,8 @@
 """The serial driver against the real firmware running under simavr.
 
-The harness (``firmware/build/bench-sim``) runs ``bench.elf`` on a simulated
-ATmega2560 at about real time, with a spring surface under the tool, limit switches
-that follow the simulated axes and an E-stop input. Motions are kept short.
+The harness (``bench-sim``, built once per run by the ``firmware_build`` fixture) runs
+``bench.elf`` on a simulated ATmega2560 at about real time, with a spring surface under
+the tool, limit switches that follow the simulated axes and an E-stop input. Motions are kept short.
 """
 
 from __future__ import annotations
@@ -33,15 +33,13 @@ from hardware.errors import (
 from hardware.interfaces import LiveForce, Motion, ProbeSettings, StopReason
 from tests.test_serial_protocol import ScriptedFirmware, transcripts
 
-FIRMWARE = Path(__file__).resolve().parents[1] / "firmware"
-HARNESS = FIRMWARE / "build" / "bench-sim"
 WATCHDOG_S = (2048 << 6) / 128_000  # WDTO_1S: 128 k cycles of the 128 kHz watchdog clock
 
 
 @pytest.fixture(scope="session")
-def built() -> Path:
-    subprocess.run(["make", "-C", str(FIRMWARE), "harness"], check=True, capture_output=True)
-    return HARNESS
+def built(firmware_build: Path) -> Path:
+    """The simavr harness; ``bench.elf`` lies beside it."""
+    return firmware_build / "bench-sim"
 
 
 @dataclass
@@ -89,6 +87,20 @@ class Mega:
         line = self.process.stdout.readline().split()
         assert line and line[0] == answer, (command, line)
         return line
+
+    def link(self) -> dict[str, int]:
+        """The harness's serial link counters (bytes): SENT to the pty, QUEUED for it,
+        DISCARDED while no host had the port open, DROPPED (a full 1 MiB buffer), and
+        RECEIVED from the host."""
+        line = self._ask("link", "LINK")
+        return {k: int(v) for k, v in (f.split("=") for f in line[1:-1])}
+
+    def wait_link_drained(self, timeout_s: float = 60.0) -> None:
+        """Wait until everything the firmware sent has been handed to the pty."""
+        deadline = time.monotonic() + timeout_s
+        while self.link()["QUEUED"]:
+            assert time.monotonic() < deadline, f"the link did not drain: {self.link()}"
+            time.sleep(0.02)
 
     def drivers_disabled(self) -> bool:
         """The level of the drivers' EN pin: HIGH (True) leaves the motors unpowered."""
@@ -181,17 +193,15 @@ def bench(mega: Mega) -> Iterator[SerialBench]:
     b.close()
 
 
-def test_firmware_host_unit_tests_pass():
-    result = subprocess.run(
-        ["make", "-s", "-C", str(FIRMWARE), "host-test"], capture_output=True, text=True
-    )
+def test_firmware_host_unit_tests_pass(firmware_build):
+    result = subprocess.run([str(firmware_build / "host-test")], capture_output=True, text=True)
     assert result.returncode == 0, result.stdout + result.stderr
     assert " passed, 0 failed" in result.stdout
 
 
-def test_firmware_builds_for_the_mega(built):
-    elf = FIRMWARE / "build" / "bench.elf"
-    assert (FIRMWARE / "build" / "bench.hex").stat().st_size > 0
+def test_firmware_builds_for_the_mega(firmware_build):
+    elf = firmware_build / "bench.elf"
+    assert (firmware_build / "bench.hex").stat().st_size > 0
     sizes = subprocess.run(["avr-size", str(elf)], capture_output=True, text=True).stdout
     text, data, bss = (int(v) for v in sizes.splitlines()[1].split()[:3])
     assert text + data < 256 * 1024 and data + bss < 8 * 1024 - 1024  # leave stack room
@@ -483,6 +493,29 @@ def test_a_host_that_stalls_and_catches_up_costs_the_sample_stream_nothing(mega,
     link.serial.close()
 
 
+def test_a_host_that_reads_late_loses_no_byte_of_the_sample_stream(mega, bench):
+    """A host that keeps its heartbeat going but reads nothing for 2 s of a descent (a
+    loaded machine): the firmware's lines wait for it, as in a host's tty buffer behind a
+    real USB serial port, and arrive whole and in order, none lost."""
+    bench.move_to(5.0, 5.0, 71.5)
+    port = bench.port
+    bench.close()
+    link = _RawLink(port)
+    link.serial.write(wire.frame(8, "PROBE", 0.5, 1.0, 3.0))  # 1.5 mm to the surface: 3 s
+    stop_reading = time.monotonic() + 2.0
+    while time.monotonic() < stop_reading:  # the heartbeat goes on, nothing is read
+        link.serial.write(wire.STATUS)
+        time.sleep(0.1)
+    assert mega.link()["QUEUED"] + link.serial.in_waiting > 4096  # more than a pty holds
+    got = link.collect("N8", timeout_s=60.0)
+    samples = [wire.parse_line(g) for g in got if g.startswith("S ")]
+    assert [s.seq for s in samples] == list(range(len(samples))), "samples were lost"
+    assert all(isinstance(wire.parse_line(g), wire.Message) for g in got)  # none cut
+    assert got[-2].startswith("[PRB ") and "reason=threshold" in got[-2], got[-3:]
+    assert mega.link()["DROPPED"] == 0
+    link.serial.close()
+
+
 def test_status_requests_read_together_get_one_report(mega):
     link = _RawLink(mega.port)
     os.kill(mega.process.pid, signal.SIGSTOP)
@@ -491,7 +524,7 @@ def test_status_requests_read_together_get_one_report(mega):
     finally:
         os.kill(mega.process.pid, signal.SIGCONT)
     mega.wait_sim(0.3)
-    time.sleep(0.3)
+    mega.wait_link_drained()
     reports = link.serial.read(link.serial.in_waiting).count(b"<Idle|")
     assert 1 <= reports <= 8, reports  # one per loop pass that found ? waiting, not 200
     assert link.status().startswith("<Idle|")  # and the next ? is answered as ever
@@ -724,9 +757,10 @@ def test_an_estop_byte_followed_by_unlock_in_one_write_is_still_reported(mega, b
     assert mega.where() == first  # the move stayed stopped
 
 
-def stop_program_address() -> int:
-    """Where avr-libc's ``__stop_program`` (``rjmp .``, after ``_exit``'s ``cli``) is."""
-    elf = FIRMWARE / "build" / "bench.elf"
+def stop_program_address(built: Path) -> int:
+    """Where avr-libc's ``__stop_program`` (``rjmp .``, after ``_exit``'s ``cli``) is in
+    the ``bench.elf`` beside the harness ``built``."""
+    elf = built.with_name("bench.elf")
     listing = subprocess.run(["avr-nm", str(elf)], capture_output=True, text=True, check=True)
     for line in listing.stdout.splitlines():
         fields = line.split()
@@ -735,7 +769,7 @@ def stop_program_address() -> int:
     raise AssertionError(f"no __stop_program in {elf}")
 
 
-def test_a_firmware_hung_mid_probe_is_reset_by_the_watchdog_and_stays_in_alarm(mega, bench):
+def test_a_firmware_hung_mid_probe_is_reset_by_the_watchdog_and_stays_in_alarm(built, mega, bench):
     """A hang with the interrupts off (``cli; rjmp .``): the descent stops at once, the
     watchdog resets the Mega 1.024 s later, and the driver fails the probe at once with
     the ``watchdog`` alarm, which holds off motion until UNLOCK and HOME."""
@@ -753,7 +787,7 @@ def test_a_firmware_hung_mid_probe_is_reset_by_the_watchdog_and_stays_in_alarm(m
     while mega.where()[2] > 72.8 and worker.is_alive():
         time.sleep(0.02)
     loop_at, hung_at = mega.hang()
-    assert loop_at == stop_program_address()
+    assert loop_at == stop_program_address(built)
     frozen, _ = mega.steps_at()
     mega.wait_sim(0.6)
     steps, now = mega.steps_at()

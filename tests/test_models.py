@@ -10,6 +10,9 @@ from analysis.models import ModelError, feature_names, load, save, train
 from hardware.sim.bench import SimBench
 from tests.conftest import probe_at, raster_points
 
+# One worker: its tests share the trained models.
+pytestmark = pytest.mark.xdist_group("models")
+
 MATERIALS = ("pla15", "tpu", "porcine")
 
 

@@ -5,13 +5,13 @@ reviewers scrub independently."""
 from __future__ import annotations
 
 import math
+import shutil
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from analysis.models import save
 from analysis.planning import spokes
 from app.benches import build_bench
 from app.config import SimBenchConfig
@@ -20,16 +20,19 @@ from app.console.review_app import open_review, sessions_at
 from app.jobs import JobSpec
 from app.scan import start_scan
 from app.session import Session, SessionError
-from app.sim_model import train_scene_model
 from tests.test_console_browser import ARGS, CHROMIUM, open_page
 from tests.test_console_logic import _trace
 
+# One worker: its tests share one recorded scan.
+pytestmark = pytest.mark.xdist_group("review")
+
 
 @pytest.fixture(scope="module")
-def recorded(tmp_path_factory) -> tuple[Path, Path]:
+def recorded(tmp_path_factory, concentric_model_path) -> tuple[Path, Path]:
     """A spokes scan of the concentric stack, classified, with a keyframe."""
     root = tmp_path_factory.mktemp("review")
-    model_path = save(train_scene_model("concentric", per_material=8), root / "svm.skops")
+    model_path = root / "svm.skops"
+    shutil.copyfile(concentric_model_path, model_path)
     bench = build_bench(SimBenchConfig(scene="concentric"))
     bench.stage_from_camera = bench.camera.stage_from_camera  # type: ignore[attr-defined]
     roi = [

@@ -17,6 +17,9 @@ import pytest
 
 from app.session import Session, SessionReader
 
+# One worker: its tests share one recorded scan.
+pytestmark = pytest.mark.xdist_group("scan_cli")
+
 EXE = str(Path(sys.executable).with_name("delineate"))
 
 

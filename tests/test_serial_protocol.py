@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import re
+import select
 import threading
 import time
 from pathlib import Path
@@ -129,16 +130,27 @@ class ScriptedFirmware:
         self.stall_after_s = stall_after_s  # a MOVE's axes stop here and it never ends
         self.lose_samples = lose_samples  # sample counters lost to a full buffer (gaps)
         self.sample_period_s = sample_period_s  # wall time between a PROBE's samples
-        self._stop = False
+        self._stop = threading.Event()
+        self._write_lock = threading.Lock()  # no write after close (the fd may be reused)
+        self._movers: list[threading.Thread] = []
         self.thread = threading.Thread(target=self._run, daemon=True)
         self.thread.start()
 
     def send(self, text: str) -> None:
-        os.write(self.master, (text + "\n").encode())
+        with self._write_lock:
+            if self._stop.is_set():
+                return
+            try:
+                os.write(self.master, (text + "\n").encode())
+            except OSError:
+                return  # the driver side went away: nobody reads any more
 
     def _run(self) -> None:
         buffer = b""
-        while not self._stop:
+        while not self._stop.is_set():
+            readable, _, _ = select.select([self.master], [], [], 0.05)
+            if not readable:
+                continue
             try:
                 chunk = os.read(self.master, 256)
             except OSError:
@@ -188,7 +200,9 @@ class ScriptedFirmware:
                 return self.send(f"error:4 N{n} soft_limit")
             if self.move_s > 0:
                 target = float(args[0])
-                threading.Thread(target=self._slow_move, args=(n, target), daemon=True).start()
+                mover = threading.Thread(target=self._slow_move, args=(n, target), daemon=True)
+                self._movers.append(mover)
+                mover.start()
                 return
         elif command == "RETRACT":
             self.z = float(args[0])
@@ -198,7 +212,8 @@ class ScriptedFirmware:
             for i in range(400):
                 z_steps = round((self.z - 0.0025 * i) * 400)
                 adc = 118 + max(0, i - 10) * 5
-                time.sleep(self.sample_period_s)
+                if self._stop.wait(self.sample_period_s):
+                    return
                 if i not in self.lose_samples:
                     self.send(f"S {i:04X} {1000 * i:08X} {z_steps & 0xFFFFFF:06X} {adc:03X}")
                     sent += 1
@@ -214,12 +229,17 @@ class ScriptedFirmware:
             if self.stall_after_s is not None and elapsed >= self.stall_after_s:
                 return  # the axes stop and no reply ever comes
             self.x = begin + (target - begin) * elapsed / self.move_s
-            time.sleep(0.02)
+            if self._stop.wait(0.02):
+                return
         self.x = target
         self.send(f"ok N{n}")
 
     def close(self) -> None:
-        self._stop = True
+        """Stop answering, wait for the peer's threads, then close both ends of the pty."""
+        with self._write_lock:
+            self._stop.set()
+        for thread in (self.thread, *self._movers):
+            thread.join(timeout=10)
         os.close(self.master)
         os.close(self._slave)
 

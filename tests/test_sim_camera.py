@@ -12,6 +12,10 @@ from hardware.sim.clock import SimClock
 from hardware.sim.scene import load_scene
 from hardware.sim.world import World
 
+pytestmark = pytest.mark.xdist_group(
+    "sim_camera"
+)  # one worker: its tests share one rendered camera
+
 QUIET = SimCameraParams(dropout=0.0, color_noise=0.0, depth_unit_mm=0.001)
 
 

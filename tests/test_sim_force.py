@@ -12,6 +12,9 @@ from hardware.sim.force_sensor import ForceChainParams, ForceSensorChain
 from hardware.sim.materials import bundled_materials
 from tests.conftest import probe_at, raster_points
 
+# One worker: its tests share the rasters.
+pytestmark = pytest.mark.xdist_group("sim_force")
+
 # Table I of the paper: mean ± SD stiffness, N/mm.
 PAPER_TABLE_I = {
     "pla15": (30.3875, 0.2283),

@@ -8,6 +8,9 @@ import pytest
 from app.sim_model import _probe_row, edge_points, train_scene_model
 from hardware.sim.bench import SimBench
 
+# One worker: its tests share the trained models.
+pytestmark = pytest.mark.xdist_group("sim_model")
+
 TPU_EDGE_MM = 14.0  # the concentric scene's TPU disc, centred on (100, 100)
 
 

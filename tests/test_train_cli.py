@@ -12,6 +12,9 @@ import pytest
 
 from app.session import SessionReader
 
+# One worker: its tests share the recorded sessions.
+pytestmark = pytest.mark.xdist_group("train_cli")
+
 EXE = str(Path(sys.executable).with_name("delineate"))
 
 

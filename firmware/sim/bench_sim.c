@@ -9,16 +9,20 @@
 #define _GNU_SOURCE
 #endif
 #include <errno.h>
+#include <fcntl.h>
 #include <getopt.h>
 #include <libgen.h>
 #include <limits.h>
 #include <math.h>
+#include <poll.h>
 #include <pthread.h>
+#include <pty.h>
 #include <signal.h>
 #include <stdarg.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <termios.h>
 #include <time.h>
 #include <unistd.h>
 
@@ -29,7 +33,6 @@
 #include "avr_adc.h"
 #include "avr_ioport.h"
 #include "avr_uart.h"
-#include "uart_pty.h"
 
 #define F_CPU_HZ    16000000u
 #define POLL_CYCLES 1000            /* stdin queue / limits / pacing period */
@@ -43,7 +46,6 @@
 #define PULSE_MIN_CYCLES  35        /* 2.2 us: TB6600 minimum step pulse */
 
 static avr_t *avr;
-static uart_pty_t pty;
 
 /* ---- physical model ---------------------------------------------------- */
 static double steps_per_mm[3] = { 320, 320, 400 };
@@ -214,6 +216,176 @@ static void note_reset(void)
 
 static double sim_s(avr_cycle_count_t c) { return avr_cycles_to_nsec(avr, c) / 1e9; }
 
+static void die(const char *fmt, ...);
+
+/* ---- UART0 <-> pseudo-terminal ------------------------------------------
+ * Like a Mega's USB serial port seen from the host. simavr's uart_pty part keeps
+ * 512-byte FIFOs, overwrites them when they overflow and ignores short writes, so
+ * a host that was slow to read (a loaded machine) lost bytes in mid-line. Here
+ * nothing the firmware sends is lost while the host has the port open: it waits in
+ * a 1 MiB buffer (37 s of the full sample stream) until the pty takes it, as in a
+ * host kernel's tty buffer. While no host has the port open it is discarded, as a
+ * closed serial port does. Bytes from the host reach the UART from the simulation
+ * thread, only while its receive FIFO has room (its XON/XOFF). */
+#define TX_CAP (1u << 20)
+#define RX_CAP (1u << 16)
+static int pty_master = -1;
+static char pty_name[128];
+static uint8_t tx_buf[TX_CAP], rx_buf[RX_CAP];
+static size_t tx_head, tx_tail, rx_head, rx_tail;   /* running counts, index % CAP */
+static unsigned long long tx_sent, tx_discarded, tx_dropped, rx_received;
+static pthread_mutex_t link_lock = PTHREAD_MUTEX_INITIALIZER;
+static pthread_cond_t tx_waiting = PTHREAD_COND_INITIALIZER;
+static pthread_cond_t rx_room = PTHREAD_COND_INITIALIZER;
+static int uart_xon = 1;
+static avr_irq_t *uart_rx_irq;                      /* bytes into the UART */
+
+/* A byte the firmware sent (simulation thread). */
+static void uart_tx_hook(struct avr_irq_t *irq, uint32_t value, void *param)
+{
+	(void)irq; (void)param;
+	pthread_mutex_lock(&link_lock);
+	if (tx_head - tx_tail < TX_CAP) {
+		tx_buf[tx_head++ % TX_CAP] = (uint8_t)value;
+		pthread_cond_signal(&tx_waiting);
+	} else {
+		tx_dropped++;   /* the host kept the port open but read nothing for 37 s */
+	}
+	pthread_mutex_unlock(&link_lock);
+}
+
+/* Hand the host's bytes to the UART while it has room (simulation thread). */
+static void feed_uart(void)
+{
+	pthread_mutex_lock(&link_lock);
+	while (uart_xon && rx_tail != rx_head) {
+		uint8_t byte = rx_buf[rx_tail++ % RX_CAP];
+		pthread_mutex_unlock(&link_lock);
+		avr_raise_irq(uart_rx_irq, byte);   /* may call uart_xoff_hook */
+		pthread_mutex_lock(&link_lock);
+	}
+	pthread_cond_signal(&rx_room);
+	pthread_mutex_unlock(&link_lock);
+}
+
+static void uart_xon_hook(struct avr_irq_t *irq, uint32_t value, void *param)
+{
+	(void)irq; (void)value; (void)param;
+	uart_xon = 1;
+	feed_uart();
+}
+
+static void uart_xoff_hook(struct avr_irq_t *irq, uint32_t value, void *param)
+{
+	(void)irq; (void)value; (void)param;
+	uart_xon = 0;
+}
+
+/* No host has the port open: POLLHUP on the master. */
+static int host_absent(void)
+{
+	struct pollfd p = { .fd = pty_master, .events = 0 };
+	return poll(&p, 1, 0) == 1 && (p.revents & POLLHUP);
+}
+
+static void *pty_writer(void *arg)
+{
+	uint8_t chunk[4096];
+	(void)arg;
+	for (;;) {
+		pthread_mutex_lock(&link_lock);
+		while (tx_head == tx_tail)
+			pthread_cond_wait(&tx_waiting, &link_lock);
+		size_t at = tx_tail % TX_CAP, n = tx_head - tx_tail;
+		if (n > TX_CAP - at) n = TX_CAP - at;
+		if (n > sizeof(chunk)) n = sizeof(chunk);
+		memcpy(chunk, tx_buf + at, n);
+		pthread_mutex_unlock(&link_lock);
+		size_t done = 0;
+		while (done < n) {
+			if (host_absent()) {
+				pthread_mutex_lock(&link_lock);
+				tx_discarded += n - done;
+				pthread_mutex_unlock(&link_lock);
+				done = n;
+				break;
+			}
+			struct pollfd p = { .fd = pty_master, .events = POLLOUT };
+			if (poll(&p, 1, 10) <= 0 || !(p.revents & POLLOUT))
+				continue;                    /* the host is slow to read: wait */
+			ssize_t w = write(pty_master, chunk + done, n - done);
+			if (w > 0)
+				done += (size_t)w;
+			else if (w < 0 && errno != EAGAIN && errno != EINTR && errno != EIO)
+				die("writing to the pty: %s\n", strerror(errno));
+		}
+		pthread_mutex_lock(&link_lock);
+		tx_tail += n;
+		tx_sent += n;
+		pthread_mutex_unlock(&link_lock);
+	}
+	return NULL;
+}
+
+static void *pty_reader(void *arg)
+{
+	uint8_t chunk[4096];
+	(void)arg;
+	for (;;) {
+		struct pollfd p = { .fd = pty_master, .events = POLLIN };
+		int ready = poll(&p, 1, 100);
+		if (ready <= 0)
+			continue;
+		if (!(p.revents & POLLIN)) {         /* POLLHUP: no host; look again soon */
+			usleep(5000);
+			continue;
+		}
+		pthread_mutex_lock(&link_lock);
+		while (rx_head - rx_tail == RX_CAP)  /* full: the host's writes wait in the pty */
+			pthread_cond_wait(&rx_room, &link_lock);
+		size_t room = RX_CAP - (rx_head - rx_tail);
+		pthread_mutex_unlock(&link_lock);
+		if (room > sizeof(chunk)) room = sizeof(chunk);
+		ssize_t r = read(pty_master, chunk, room);
+		if (r <= 0)
+			continue;
+		pthread_mutex_lock(&link_lock);
+		for (ssize_t i = 0; i < r; i++)
+			rx_buf[rx_head++ % RX_CAP] = chunk[i];
+		rx_received += (unsigned long long)r;
+		pthread_mutex_unlock(&link_lock);
+	}
+	return NULL;
+}
+
+static void open_link(void)
+{
+	int slave;
+	if (openpty(&pty_master, &slave, pty_name, NULL, NULL) < 0)
+		die("cannot make a pseudo-terminal: %s\n", strerror(errno));
+	struct termios tio;
+	tcgetattr(slave, &tio);
+	cfmakeraw(&tio);
+	tcsetattr(slave, TCSANOW, &tio);
+	close(slave);                 /* the host opens it by name */
+	fcntl(pty_master, F_SETFL, fcntl(pty_master, F_GETFL) | O_NONBLOCK);
+
+	uint32_t f = 0;
+	avr_ioctl(avr, AVR_IOCTL_UART_GET_FLAGS('0'), &f);
+	f &= ~(AVR_UART_FLAG_STDIO | AVR_UART_FLAG_POLL_SLEEP);
+	avr_ioctl(avr, AVR_IOCTL_UART_SET_FLAGS('0'), &f);
+	avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_OUTPUT),
+		uart_tx_hook, NULL);
+	avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_OUT_XON),
+		uart_xon_hook, NULL);
+	avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_OUT_XOFF),
+		uart_xoff_hook, NULL);
+	uart_rx_irq = avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_INPUT);
+	pthread_t writer, reader;
+	pthread_create(&writer, NULL, pty_writer, NULL);
+	pthread_create(&reader, NULL, pty_reader, NULL);
+}
+
 /* ---- stdin commands (read by a thread, applied in the sim thread) ------ */
 #define QLEN 64
 static char queue[QLEN][128];
@@ -296,6 +468,12 @@ static void command(char *line)
 		printf("CPU PC=0x%05x I=%d HUNG=%d RESETS=%d CAUSE=%s AT=%.6f T=%.6f\n",
 			(unsigned)avr->pc, avr->sreg[S_I], hung, resets, reset_cause,
 			sim_s(reset_cycle), sim_s(avr->cycle));
+	} else if (!strcmp(w[0], "link") && n == 1) {
+		pthread_mutex_lock(&link_lock);
+		printf("LINK SENT=%llu QUEUED=%zu DISCARDED=%llu DROPPED=%llu RECEIVED=%llu T=%.6f\n",
+			tx_sent, tx_head - tx_tail, tx_discarded, tx_dropped, rx_received,
+			sim_s(avr->cycle));
+		pthread_mutex_unlock(&link_lock);
 	} else if (!strcmp(w[0], "quit") && n == 1) {
 		fflush(stdout);
 		_exit(0);
@@ -431,24 +609,8 @@ int main(int argc, char **argv)
 	avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_ADC_GETIRQ, ADC_IRQ_OUT_TRIGGER),
 		adc_hook, NULL);
 
-	/* the pty part chats on stdout: keep that on stderr */
-	unsetenv("SIMAVR_UART_XTERM");
-	unsetenv("SIMAVR_UART_TAP");
-	fflush(stdout);
-	int saved = dup(1);
-	dup2(2, 1);
-	uart_pty_init(avr, &pty);
-	uart_pty_connect(&pty, '0');
-	fflush(stdout);
-	dup2(saved, 1);
-	close(saved);
-	uint32_t f = 0;
-	avr_ioctl(avr, AVR_IOCTL_UART_GET_FLAGS('0'), &f);
-	f &= ~AVR_UART_FLAG_POLL_SLEEP;
-	avr_ioctl(avr, AVR_IOCTL_UART_SET_FLAGS('0'), &f);
-	if (!pty.pty.slavename[0])
-		die("no pseudo-terminal\n");
-	printf("PORT %s\n", pty.pty.slavename);
+	open_link();
+	printf("PORT %s\n", pty_name);
 	fflush(stdout);
 
 	signal(SIGTERM, on_signal);
@@ -473,6 +635,7 @@ int main(int argc, char **argv)
 		if (avr->cycle < next_poll)
 			continue;
 		next_poll = avr->cycle + POLL_CYCLES;
+		feed_uart();
 		char line[sizeof(queue[0])];
 		while (dequeue(line))
 			command(line);

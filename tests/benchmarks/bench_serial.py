@@ -6,7 +6,7 @@ in the same run: 10 bits per byte (8N1), so 500000 baud carries 50000 bytes/s, i
 ceiling is a little lower). Round-trip latency is measured with ``VER`` commands
 (host frame, firmware parse and reply, host parse).
 
-    .venv/bin/python tests/benchmarks/bench_serial.py [--quick]
+    .venv/bin/python tests/benchmarks/bench_serial.py [--quick] [--build DIR]
 """
 
 from __future__ import annotations
@@ -30,13 +30,23 @@ SAMPLE_LINE_BYTES = 27
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer round trips, a short probe")
+    parser.add_argument(
+        "--build",
+        type=Path,
+        default=FIRMWARE / "build",
+        help="the firmware build folder (made or brought up to date; default firmware/build)",
+    )
     args = parser.parse_args()
-    subprocess.run(["make", "-s", "-C", str(FIRMWARE), "harness"], check=True, capture_output=True)
+    subprocess.run(
+        ["make", "-s", "-C", str(FIRMWARE), f"BUILD={args.build.resolve()}", "harness"],
+        check=True,
+        capture_output=True,
+    )
     # A soft spring makes a long recorded descent: 1 N at 0.4 N/mm is 2.5 mm at 1 mm/s.
     stiffness = 1.0 if args.quick else 0.4
     harness = subprocess.Popen(
         [
-            str(FIRMWARE / "build" / "bench-sim"),
+            str(args.build / "bench-sim"),
             "--stiffness",
             str(stiffness),
             "--surface-mm",
