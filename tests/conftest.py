@@ -131,3 +131,37 @@ def concentric_model(concentric_model_path: Path):
     from analysis.models import load
 
     return load(concentric_model_path)
+
+
+@pytest.fixture(scope="session")
+def quick_report() -> tuple[dict, Path]:
+    """``bench_report.py --quick --out DIR`` run once per run: its JSON figures and the
+    quick report's folder (``delineate report --quick --json``: the figures, metrics,
+    report.md and ``printed.json``, what the command printed). The benchmark's smoke
+    test and the report's own test read the same run."""
+    import json
+    import sys
+
+    out = run_dir() / "quick-report"
+    figures_file = out / "figures.json"
+    with FileLock(str(run_dir() / "quick-report.lock")):
+        if not figures_file.exists():
+            done = subprocess.run(
+                [
+                    sys.executable,
+                    str(Path(__file__).parent / "benchmarks" / "bench_report.py"),
+                    "--quick",
+                    "--out",
+                    str(out),
+                ],
+                capture_output=True,
+                text=True,
+                timeout=900,
+                cwd=Path(__file__).resolve().parents[1],
+            )
+            if done.returncode != 0:
+                pytest.fail(f"bench_report.py --quick failed:\n{done.stdout}\n{done.stderr}")
+            lines = done.stdout.strip().splitlines()
+            assert len(lines) == 1, lines
+            figures_file.write_text(lines[0])
+    return json.loads(figures_file.read_text()), out / "quick"

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 BENCHMARKS = Path(__file__).resolve().parent / "benchmarks"
 
@@ -51,8 +52,9 @@ def test_bench_scan_prints_one_json_line():
     assert figures["raster25_wall_s"] > 0
 
 
-def test_bench_report_prints_one_json_line():
-    figures = one_json_line("bench_report.py", timeout_s=900)
+@pytest.mark.xdist_group("quick_report")  # with test_report.py: one report for both
+def test_bench_report_prints_one_json_line(quick_report):
+    figures, _ = quick_report
     assert figures["quick_s"] > 0 and figures["quick_cpu_s"] > 0
     assert figures["quick_probes"] > 100  # four rasters, the spokes and the polyline
     assert "full_s" not in figures and figures["goal_quick_s"] == 120
@@ -99,6 +101,7 @@ def test_bench_delineation_prints_one_json_line_per_scene(tmp_path):
                 sys.executable,
                 str(BENCHMARKS / "bench_delineation.py"),
                 "--quick",
+                "--smoke",
                 "--plot-dir",
                 str(tmp_path),
             ],

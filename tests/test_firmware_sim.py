@@ -137,11 +137,11 @@ def start_mega(built: Path, *, stiffness: float = 5.0, surface_mm: float = 70.0)
             "--surface-mm",
             str(surface_mm),
             "--start-x",
-            "3",
+            "1",
             "--start-y",
-            "3",
+            "1",
             "--start-z",
-            "76",
+            "79",
         ],
         stdin=subprocess.PIPE,
         stdout=subprocess.PIPE,
@@ -171,8 +171,12 @@ def when_below(mega: Mega, z_mm: float, action: Callable[[], None]) -> threading
 
 
 def fast_homing(bench: SerialBench) -> None:
-    bench._command("SET", "home_slow", 5.0, timeout_s=2.0)
-    bench._command("SET", "home_pulloff", 1.0, timeout_s=2.0)
+    """Homing in about 1 s of simulated time instead of 4 (the Mega starts 1 mm from
+    its switches): the fastest seek and approach the firmware accepts for Z, the
+    shortest pull-off."""
+    bench._command("SET", "home_feed", 10.0, timeout_s=2.0)
+    bench._command("SET", "home_slow", 10.0, timeout_s=2.0)
+    bench._command("SET", "home_pulloff", 0.5, timeout_s=2.0)
     bench._load_settings()
 
 
@@ -391,7 +395,10 @@ def test_home_then_move_arrives_where_asked(mega, bench):
     assert isinstance(bench, Motion) and isinstance(bench, LiveForce)  # as the sim bench
     assert bench.homed
     x, y, z = mega.where()
-    assert (x, y, z) == pytest.approx((1.0, 1.0, 79.0), abs=0.01)  # pulled off the switches
+    pulloff = bench.settings["home_pulloff"]
+    assert (x, y, z) == pytest.approx(
+        (pulloff, pulloff, 80 - pulloff), abs=0.01
+    )  # off the switches
     bench.move_to(6.0, 4.5, 74.0)
     assert bench.position().x_mm == pytest.approx(6.0, abs=0.01)
     assert mega.where() == pytest.approx((6.0, 4.5, 74.0), abs=0.005)
@@ -494,19 +501,20 @@ def test_a_host_that_stalls_and_catches_up_costs_the_sample_stream_nothing(mega,
 
 
 def test_a_host_that_reads_late_loses_no_byte_of_the_sample_stream(mega, bench):
-    """A host that keeps its heartbeat going but reads nothing for 2 s of a descent (a
-    loaded machine): the firmware's lines wait for it, as in a host's tty buffer behind a
-    real USB serial port, and arrive whole and in order, none lost."""
+    """A host that keeps its heartbeat going but reads nothing for a while during a
+    descent (a loaded machine), until 8 kB more than the pty holds wait for it: the
+    firmware's lines wait, as in a host's tty buffer behind a real USB serial port, and
+    arrive whole and in order, none lost."""
     bench.move_to(5.0, 5.0, 71.5)
     port = bench.port
     bench.close()
     link = _RawLink(port)
     link.serial.write(wire.frame(8, "PROBE", 0.5, 1.0, 3.0))  # 1.5 mm to the surface: 3 s
-    stop_reading = time.monotonic() + 2.0
-    while time.monotonic() < stop_reading:  # the heartbeat goes on, nothing is read
-        link.serial.write(wire.STATUS)
+    deadline = time.monotonic() + 60.0
+    while mega.link()["QUEUED"] < 8192:  # the pty is full and 300 samples more wait
+        assert time.monotonic() < deadline, mega.link()
+        link.serial.write(wire.STATUS)  # the heartbeat goes on; nothing is read
         time.sleep(0.1)
-    assert mega.link()["QUEUED"] + link.serial.in_waiting > 4096  # more than a pty holds
     got = link.collect("N8", timeout_s=60.0)
     samples = [wire.parse_line(g) for g in got if g.startswith("S ")]
     assert [s.seq for s in samples] == list(range(len(samples))), "samples were lost"
@@ -810,7 +818,7 @@ def test_a_firmware_hung_mid_probe_is_reset_by_the_watchdog_and_stays_in_alarm(b
     assert "position is lost" in alarm.message
     assert mega.drivers_disabled()  # the rebooted firmware starts with the motors off
     assert not bench.homed
-    assert bench.settings["home_slow"] == 5.0  # reloaded from the rebooted bench's EEPROM
+    assert bench.settings["home_slow"] == 10.0  # reloaded from the rebooted bench's EEPROM
 
     with pytest.raises(AlarmError, match="alarm 'watchdog'"):
         bench.move_to(5.0, 5.0, 74.0)

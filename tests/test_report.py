@@ -3,23 +3,15 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
-import time
-from pathlib import Path
+
+import pytest
 
 
-def test_quick_report_writes_every_artifact(tmp_path):
-    exe = str(Path(sys.executable).with_name("delineate"))
-    started = time.monotonic()
-    printed = subprocess.run(
-        [exe, "report", "--out", str(tmp_path), "--quick", "--json"],
-        check=True,
-        capture_output=True,
-        text=True,
-        timeout=600,
-    ).stdout
-    wall_s = time.monotonic() - started  # its speed goal is checked by bench_report.py
+@pytest.mark.xdist_group("quick_report")  # with test_benchmarks_run.py: one report for both
+def test_quick_report_writes_every_artifact(quick_report):
+    figures, tmp_path = quick_report
+    printed = (tmp_path / "printed.json").read_text()  # what `report --json` printed
+    wall_s = figures["quick_s"]  # its speed goal is checked by bench_report.py
     for name in ("fig_pca.png", "fig_confusion_mlp.png", "fig_boundary.png", "fig_tissue.png"):
         assert (tmp_path / name).read_bytes()[:4] == b"\x89PNG", name
     metrics = json.loads((tmp_path / "metrics.json").read_text())

@@ -1,6 +1,6 @@
 """Boundary error against probes: the 1 mm raster, spokes and the active search.
 
-    .venv/bin/python tests/benchmarks/bench_delineation.py [--scene FILE ...] [--quick]
+    .venv/bin/python tests/benchmarks/bench_delineation.py [--scene FILE ...] [--quick [--smoke]]
         [--plot-dir DIR] [--jobs N]
 
 For each scene (the bundled ``concentric`` and ``porcine``, then any scene files given)
@@ -57,7 +57,9 @@ below it), ``probe_ratio_raster_over_active``, whether active beats spokes at ea
 spokes probe count, and ``goal_met`` (ratio >= 10 and active better at every equal
 count). Saves ``delineation_<scene>.png`` (error against probes and against scan time)
 in ``--plot-dir`` (default: a new temporary directory). ``--quick`` uses smaller ROIs
-across the boundary and fewer densities and budgets (about two minutes on 2 cores).
+across the boundary and fewer densities and budgets (about two minutes on 2 cores);
+``--smoke`` adds a classifier trained on a third of the probes, for the test suite, which
+checks that every path runs, not the figures.
 """
 
 from __future__ import annotations
@@ -70,7 +72,7 @@ import platform
 import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -98,6 +100,8 @@ class Setup:
     n_spokes: list[int]
     seeds: list[int]
     initial_probes: int = 12
+    training_probes: tuple[int, int] = (12, 36)
+    """Whole contacts per material and edge probes per sample the classifier learns from."""
 
 
 def _circle(cx: float, cy: float, r: float, n: int = 32) -> list[tuple[float, float]]:
@@ -152,10 +156,12 @@ class SimulatedClassifier:
     """Real probes on a headless ``SimBench``, classified by a scene-trained SVM; cached
     by position (stage steps). ``__call__(x, y)`` gives ``{class: p}`` or ``None``."""
 
-    def __init__(self, scene: str, roi: Polygon, seed: int = 1) -> None:
+    def __init__(
+        self, scene: str, roi: Polygon, seed: int = 1, training: tuple[int, int] = (12, 36)
+    ) -> None:
         from app.sim_model import train_scene_model
 
-        self.model = train_scene_model(scene)
+        self.model = train_scene_model(scene, per_material=training[0], per_edge=training[1])
         self.bench = SimBench(scene, seed=seed)
         self.bench.home()
         minx, miny, maxx, maxy = roi.bounds
@@ -281,7 +287,7 @@ def evaluate(setup: Setup, quick: bool, plot_dir: Path) -> dict[str, Any]:
 
     wall = time.perf_counter()
     roi = Polygon(setup.roi)
-    oracle = SimulatedClassifier(setup.scene, roi)
+    oracle = SimulatedClassifier(setup.scene, roi, training=setup.training_probes)
     travel = oracle.bench.params
     workspace = Workspace(x_mm=(0.0, travel.x.travel_mm), y_mm=(0.0, travel.y.travel_mm))
     roi = roi.intersection(box(0.0, 0.0, travel.x.travel_mm, travel.y.travel_mm))
@@ -438,12 +444,19 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--scene", action="append", default=[], help="a scene file (repeatable)")
     parser.add_argument("--quick", action="store_true", help="small ROIs, few densities")
+    parser.add_argument(
+        "--smoke",
+        action="store_true",
+        help="with --quick: a classifier trained on a third of the probes (the test suite's)",
+    )
     parser.add_argument("--plot-dir", type=Path, default=None, help="where the PNGs go")
     parser.add_argument("--jobs", type=int, default=2, help="scenes evaluated in parallel")
     args = parser.parse_args()
     plot_dir = args.plot_dir or Path(tempfile.mkdtemp(prefix="bench_delineation-"))
     plot_dir.mkdir(parents=True, exist_ok=True)
     setups = bundled_setups(args.quick) + [file_setup(p, args.quick) for p in args.scene]
+    if args.smoke:
+        setups = [replace(s, training_probes=(4, 12)) for s in setups]
     if args.jobs > 1 and len(setups) > 1:
         with ProcessPoolExecutor(max_workers=min(args.jobs, len(setups))) as pool:
             futures = [pool.submit(evaluate, s, args.quick, plot_dir) for s in setups]
