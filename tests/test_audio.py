@@ -382,7 +382,16 @@ def run_scenario(name: str, env: dict[str, str], *args: str) -> dict[str, Any]:
 
 @pytest.fixture(scope="module")
 def capture(pulse: Pulse) -> dict[str, Any]:
-    return run_scenario("capture", pulse.env)
+    """The capture scenario's results. On a loaded machine the test's own player can be
+    late, and the sound server then plays silence into the sink: the clicks come back
+    further apart than they were written (the capture cannot add frames; a capture that
+    lost some would bring them closer). That run says nothing about the driver, so it
+    is played again, up to three times in all."""
+    for _ in range(3):
+        result = run_scenario("capture", pulse.env)
+        if all(gap <= CLICK_SPACING + 1 for gap in result["clicks"]["gaps"]):
+            break
+    return result
 
 
 # --------------------------------------------------------------------------------------
