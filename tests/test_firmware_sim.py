@@ -691,6 +691,8 @@ def test_cli_probe_on_the_serial_bench(built):
 
     mega = start_mega(built, stiffness=8.0, surface_mm=74.0)
     try:
+        with SerialBench(mega.port, connect_timeout_s=10.0) as setup:
+            fast_homing(setup)  # kept in the Mega's EEPROM: the command homes in 1 s
         exe = Path(sys.executable).with_name("delineate")
         result = subprocess.run(
             [
