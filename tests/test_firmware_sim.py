@@ -22,7 +22,7 @@ import serial
 
 from analysis.features import force_features
 from hardware.arduino import protocol as wire
-from hardware.arduino.driver import SerialBench
+from hardware.arduino.driver import MOTION_GRACE_S, SerialBench
 from hardware.errors import (
     AlarmError,
     BenchError,
@@ -344,12 +344,16 @@ def test_the_step_generator_reaches_10_000_steps_per_second(mega, bench):
 
 
 def test_feed_hold_decelerates_and_holds_and_resume_finishes_the_move(mega, bench):
+    """A hold longer than the move's own timeout (the operator paused it) does not fail
+    the move: it finishes once resumed."""
     finished = threading.Event()
+    timeout_s = bench._move_timeout((60.0, 1.0, bench.position().z_mm))
 
     def move() -> None:
         bench.move_to(60.0, 1.0)
         finished.set()
 
+    started = time.monotonic()
     worker = threading.Thread(target=move)
     worker.start()
     while mega.where()[0] < 10.0 and worker.is_alive():
@@ -357,7 +361,8 @@ def test_feed_hold_decelerates_and_holds_and_resume_finishes_the_move(mega, benc
     bench.stop()  # "!": decelerate at 200 mm/s² (25 mm/s stops in 1.6 mm) and hold
     mega.wait_sim(0.25)
     held = mega.where()
-    mega.wait_sim(0.2)
+    while time.monotonic() < started + timeout_s + 2 * MOTION_GRACE_S:  # past its timeout
+        time.sleep(0.1)
     assert mega.where() == held
     assert 10.0 < held[0] < 20.0
     assert bench._refresh_status().state == "Hold" and not finished.is_set()

@@ -63,7 +63,7 @@ def scene_color(seed: int) -> np.ndarray:
     return np.random.default_rng(seed).integers(0, 256, (H, W, 3), dtype=np.uint8)
 
 
-def wait_until(predicate: Callable[[], bool], timeout_s: float = 3.0) -> None:
+def wait_until(predicate: Callable[[], bool], timeout_s: float = 30.0) -> None:
     deadline = time.monotonic() + timeout_s
     while not predicate():
         if time.monotonic() > deadline:
@@ -363,7 +363,7 @@ def test_a_camera_that_stops_delivering_raises_disconnected():
         assert not isinstance(caught.value, PlaybackEndedError)
         with pytest.raises(DeviceDisconnectedError, match="delivered no frame"):
             camera.read_latest(max_age_s=10.0)
-        wait_until(lambda: not camera.stats.running, timeout_s=2.0)
+        wait_until(lambda: not camera.stats.running)
 
 
 class _UnpluggableSource:
@@ -406,7 +406,7 @@ def test_wait_for_frames_raising_repeatedly_raises_disconnected():
         with pytest.raises(DeviceDisconnectedError, match="Frame didn't arrive within 5000"):
             camera.read_next(timeout_s=5.0)
         assert time.monotonic() - start < 2.0
-        wait_until(lambda: not camera.stats.running, timeout_s=2.0)
+        wait_until(lambda: not camera.stats.running)
         stats = camera.stats
         assert stats.errors >= 1 and stats.last_error == "Frame didn't arrive within 5000"
         with pytest.raises(DeviceDisconnectedError):

@@ -142,6 +142,8 @@ class SerialBench:
         self._status: wire.Status | None = None
         self._status_event = threading.Event()
         self._moved_s = -math.inf  # time.monotonic() of the last report with a new position
+        self._status_s = -math.inf  # time.monotonic() of the last status report
+        self._held_s = 0.0  # seconds the bench has reported a feed hold, in all
         self._alarm: AlarmState | None = None
         self._connected = False
         self._closing = False
@@ -312,9 +314,13 @@ class SerialBench:
                 self._moved_s = received_s  # a probe's stream is its progress, dwell included
             return
         if isinstance(message, wire.Status):
-            if self._status is not None and message.position_mm != self._status.position_mm:
-                self._moved_s = time.monotonic()
-            self._status = message
+            now = time.monotonic()
+            if self._status is not None and self._status.state == "Hold":
+                self._held_s += now - self._status_s
+            moved = self._status is not None and message.position_mm != self._status.position_mm
+            if moved or message.state == "Hold":  # a hold is the operator's pause
+                self._moved_s = now
+            self._status, self._status_s = message, now
             if message.alarm == 0:
                 self._alarm = None
             else:
@@ -438,12 +444,15 @@ class SerialBench:
         the heartbeat's status reports show the axes still moving, or a probe's samples
         still stream (a slower bench than its settings promise, or a simulated Mega behind
         real time), up to
-        ``MOTION_TIMEOUT_STRETCH`` times ``timeout_s``. False when it never came."""
+        ``MOTION_TIMEOUT_STRETCH`` times ``timeout_s``. Time the bench spends in a feed
+        hold (``stop()`` until ``resume()``) does not count: a motion waits as long as
+        the operator holds it. False when it never came."""
         start = time.monotonic()
+        held_before = self._held_s
         deadline = start + timeout_s
-        limit = start + timeout_s * MOTION_TIMEOUT_STRETCH
         while not pending.done.wait(max(0.0, deadline - time.monotonic())):
             now = time.monotonic()
+            limit = start + timeout_s * MOTION_TIMEOUT_STRETCH + (self._held_s - held_before)
             if not motion or now >= limit or now - self._moved_s > MOTION_GRACE_S:
                 return False
             deadline = min(self._moved_s + MOTION_GRACE_S, limit)
