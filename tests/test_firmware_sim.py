@@ -760,7 +760,9 @@ def test_an_estop_byte_followed_by_unlock_in_one_write_is_still_reported(mega, b
     bench.close()
     raw = serial.Serial(port, wire.BAUD, timeout=0.2)
     raw.write(wire.frame(200, "MOVE", 60.0, 5.0, 74.0))
-    mega.wait_sim(0.4)
+    start_x = mega.where()[0]
+    while mega.where()[0] == start_x:  # moving: well inside its 500 ms without a heartbeat
+        time.sleep(0.01)
     raw.write(wire.ESTOP + wire.frame(201, "UNLOCK"))
     mega.wait_sim(0.5)
     first = mega.where()
