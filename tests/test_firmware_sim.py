@@ -1085,6 +1085,8 @@ def test_serve_on_the_serial_bench_prints_the_url_and_token_and_stops_on_ctrl_c(
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+        # a serve that does not stop is made to print every thread's stack (SIGABRT)
+        env={**os.environ, "PYTHONFAULTHANDLER": "1"},
     )
     try:
         assert process.stdout is not None
@@ -1102,7 +1104,13 @@ def test_serve_on_the_serial_bench_prints_the_url_and_token_and_stops_on_ctrl_c(
         assert "operator token:" in text and "serial bench" in text
         assert "classifier: none" in text
         process.send_signal(signal.SIGINT)
-        assert process.wait(timeout=60) == 0
+        try:
+            code = process.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            process.send_signal(signal.SIGABRT)
+            _, stderr = process.communicate(timeout=30)
+            pytest.fail(f"serve did not stop within 60 s of Ctrl-C; its threads:\n{stderr}")
+        assert code == 0
         assert (tmp_path / "session").is_dir()
     finally:
         if process.poll() is None:
