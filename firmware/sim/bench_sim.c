@@ -433,7 +433,9 @@ static uint64_t wall_ns(void)
 	clock_gettime(CLOCK_MONOTONIC, &t);
 	return (uint64_t)t.tv_sec * 1000000000u + t.tv_nsec;
 }
-static uint64_t wall_start;
+static uint64_t wall_start;   /* the wall time the simulated clock is paced against */
+static uint64_t wall_origin;  /* the wall time the harness started */
+#define MAX_LAG_NS 20000000u  /* how far behind the wall clock the firmware may catch up */
 
 static void command(char *line)
 {
@@ -451,7 +453,7 @@ static void command(char *line)
 			avr_cycles_to_nsec(avr, avr->cycle) / 1e9);
 	} else if (!strcmp(w[0], "time") && n == 1) {
 		printf("TIME %.6f %.6f\n", avr_cycles_to_nsec(avr, avr->cycle) / 1e9,
-			(wall_ns() - wall_start) / 1e9);
+			(wall_ns() - wall_origin) / 1e9);
 	} else if (!strcmp(w[0], "hang") && (n == 1 || (n == 2 && !strcmp(w[1], "loop")))
 			&& stop_program) {
 		/* A firmware bug that never returns: "hang" jumps to "cli; rjmp ." (nothing
@@ -618,7 +620,7 @@ int main(int argc, char **argv)
 	pthread_t th;
 	pthread_create(&th, NULL, stdin_thread, NULL);
 
-	wall_start = wall_ns();
+	wall_start = wall_origin = wall_ns();
 	avr_cycle_count_t next_poll = 0;
 	for (;;) {
 		int st = avr_run(avr);
@@ -641,9 +643,15 @@ int main(int argc, char **argv)
 			command(line);
 		update_inputs();
 		sync_pin_registers();
-		/* never run ahead of the wall clock (the firmware's ms are real ms) */
+		/* Never run ahead of the wall clock (the firmware's ms are real ms), and never
+		 * race to catch up with it: time the harness lost (a loaded machine, a stopped
+		 * process) is lost to the firmware too, as if the world had paused. Catching up
+		 * at full speed would bring a host's bytes further apart in the firmware's time
+		 * than they were sent, and trip its heartbeat on a host that kept its beat. */
 		uint64_t sim = avr_cycles_to_nsec(avr, avr->cycle), wall = wall_ns() - wall_start;
 		if (sim > wall + 2000000)
 			usleep((sim - wall) / 1000);
+		else if (wall > sim + MAX_LAG_NS)
+			wall_start += wall - sim - MAX_LAG_NS;
 	}
 }
