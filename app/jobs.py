@@ -316,10 +316,16 @@ class Worker:
         final, message = JobState.COMPLETED, ""
         try:
             if job.spec.kind == "home":
-                if self.motion.alarm() is not None:
+                alarm = self.motion.alarm()
+                if alarm is not None and alarm.code == "force_limit":
+                    # the tool may still press into the sample: lift it out first
+                    self.motion.relieve()
+                if alarm is not None:
                     self.motion.unlock()
                 self.motion.home()
                 message = "homed"
+                if alarm is not None and alarm.code == "force_limit":
+                    message = "lifted the tool out of the sample, then homed"
             else:
                 message = self._calibrate(job)
         except JobCancelled:

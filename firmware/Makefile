@@ -66,7 +66,8 @@ upload: $(BUILD)/bench.hex
 HOST_SRC := src/protocol.cpp src/planner.cpp src/safety.cpp src/settings.cpp
 $(BUILD)/host-test: test/test_logic.cpp $(HOST_SRC) $(wildcard src/*.h)
 	@mkdir -p $(BUILD)
-	g++ -std=c++11 -O1 -g -Wall -Wextra -Isrc -o $@ test/test_logic.cpp $(HOST_SRC)
+	g++ -std=c++11 -O1 -g -Wall -Wextra -fsanitize=address,undefined -fno-sanitize-recover=all \
+	    -Isrc -o $@ test/test_logic.cpp $(HOST_SRC)
 
 host-test: $(BUILD)/host-test
 	./$(BUILD)/host-test

@@ -44,3 +44,11 @@ class ProtocolError(BenchError, ValueError):
 
 class SceneError(ValueError):
     """A scene file is malformed; the message names the offending field."""
+
+
+class BenchTimeoutError(BenchError, TimeoutError):
+    """A device did not answer within the bound of what was asked of it."""
+
+
+class BenchSettingsError(BenchError):
+    """The bench's stored settings cannot be used (e.g. 0 steps/mm); nothing was moved."""

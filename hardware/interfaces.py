@@ -249,6 +249,11 @@ class Motion(Protocol):
         """Lift the tool to ``z_mm`` (default: the safe height)."""
         ...
 
+    def relieve(self) -> StagePosition:
+        """Lift the tool straight up until it is off the sample, in any state (alarm and
+        not homed included; a latched alarm stays latched). Never moves down or sideways."""
+        ...
+
     def stop(self) -> None:
         """Decelerate and stop the current motion (a feed hold, not an alarm)."""
         ...

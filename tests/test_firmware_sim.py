@@ -255,14 +255,18 @@ class _RawLink:
             if time.monotonic() - beat >= 0.1:
                 self.serial.write(wire.STATUS)
                 beat = time.monotonic()
-            self._buffer += self.serial.read(self.serial.in_waiting or 1)
-            while b"\n" in self._buffer:
-                text, self._buffer = self._buffer.split(b"\n", 1)
+            # split once per read: a backlog of thousands of lines (the firmware ran on
+            # while this host stalled) costs linear time, and the beat keeps its pace
+            *lines, self._buffer = (
+                self._buffer + self.serial.read(self.serial.in_waiting or 1)
+            ).split(b"\n")
+            for k, text in enumerate(lines):
                 reply = text.decode().rstrip("\r")
                 if not reply or reply.startswith("[MSG:") or (reply[0] == "<" and not statuses):
                     continue
                 got.append(reply)
                 if reply == f"ok {seq}" or (reply.startswith("error:") and f" {seq} " in reply):
+                    self._buffer = b"\n".join([*lines[k + 1 :], self._buffer])
                     return got
         raise AssertionError(f"no reply to {seq} within {timeout_s} s; got {got}")
 
@@ -485,6 +489,10 @@ def test_a_host_that_stalls_and_catches_up_costs_the_sample_stream_nothing(mega,
     one status report, so the 1 kHz stream loses nothing (one report per ``?`` cost about
     2.4 ms of the stream's time each, and a burst overflowed the 128-sample buffer)."""
     bench.move_to(5.0, 5.0, 71.5)
+    # This test's own host is a Python loop on a machine that may be loaded, and a
+    # second-long stall of it (seen on a 2-core VM) would trip the 500 ms heartbeat,
+    # which is not what is tested here (the heartbeat has tests of its own).
+    bench._command("SET", "heartbeat_ms", 3000.0, timeout_s=2.0)
     port = bench.port
     bench.close()
     link = _RawLink(port)
@@ -500,7 +508,7 @@ def test_a_host_that_stalls_and_catches_up_costs_the_sample_stream_nothing(mega,
         os.kill(mega.process.pid, signal.SIGCONT)
     got = link.collect("N8", timeout_s=60.0, statuses=True)
     samples = [int(g.split()[1], 16) for g in got if g.startswith("S ")]
-    assert got[-1] == "ok N8", got[-3:]
+    assert got[-1] == "ok N8", " | ".join(got[-6:])
     assert samples == list(range(len(samples))), "samples were lost"
     link.serial.close()
 
@@ -511,6 +519,10 @@ def test_a_host_that_reads_late_loses_no_byte_of_the_sample_stream(mega, bench):
     firmware's lines wait, as in a host's tty buffer behind a real USB serial port, and
     arrive whole and in order, none lost."""
     bench.move_to(5.0, 5.0, 71.5)
+    # This test's own host is a Python loop on a machine that may be loaded, and a
+    # second-long stall of it (seen on a 2-core VM) would trip the 500 ms heartbeat,
+    # which is not what is tested here (the heartbeat has tests of its own).
+    bench._command("SET", "heartbeat_ms", 3000.0, timeout_s=2.0)
     port = bench.port
     bench.close()
     link = _RawLink(port)
@@ -917,7 +929,7 @@ def test_a_main_loop_stuck_with_interrupts_on_is_stopped_by_the_heartbeat_then_r
         reset_at, cause = mega.wait_reset(hung_at)
         assert (cause, reset_at - hung_at) == ("watchdog", pytest.approx(WATCHDOG_S, abs=0.01))
         lines = host.wait_for("ALARM:6 watchdog")
-        banner = lines.index("[MSG:bench 1.0.0 ready]")
+        banner = lines.index("[MSG:bench 2.0.0 ready]")
         assert lines[banner + 1] == "ALARM:6 watchdog"
         assert "[MSG:settings reset to defaults]" not in lines  # the EEPROM kept them
         # the reboot starts with a line break: the banner never sticks to a line cut short
@@ -973,11 +985,11 @@ class _RebootingFirmware(ScriptedFirmware):
         os.write(self.master, b"<Run|MPos:12.3")  # the line the reset cut short
         if self.watchdog:  # a garbled banner, then the alarm (a board flashed by ISP)
             self.alarm = 6
-            self.send("[MSG:bench 1.0.0 ready]")
+            self.send("[MSG:bench 2.0.0 ready]")
             self.send("ALARM:6 watchdog")
         else:  # a stock bootloader clears the reset cause: a plain boot, no alarm
             self.send("")
-            self.send("[MSG:bench 1.0.0 ready]")
+            self.send("[MSG:bench 2.0.0 ready]")
 
 
 @pytest.mark.parametrize("watchdog", [False, True], ids=["banner only", "alarm only"])

@@ -7,13 +7,20 @@ import re
 import select
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
 
 from hardware.arduino import protocol as wire
 from hardware.arduino.driver import SerialBench
-from hardware.errors import DeviceMissingError, NotHomedError, OutOfWorkspaceError, ProtocolError
+from hardware.errors import (
+    BenchTimeoutError,
+    DeviceMissingError,
+    NotHomedError,
+    OutOfWorkspaceError,
+    ProtocolError,
+)
 from hardware.interfaces import StopReason
 
 PROTOCOL_MD = Path(__file__).resolve().parents[1] / "firmware" / "PROTOCOL.md"
@@ -46,7 +53,7 @@ def test_frames_match_the_transcripts_bytes(title):
         body, _, check = line.partition("*")
         seq_text, command, *args = body.split(" ")
         framed = wire.frame(int(seq_text[1:]), command, *(float(a) for a in args))
-        if check == f"{wire.checksum(body):02X}":
+        if check == f"{wire.checksum(body):08X}":
             assert framed == (line + "\n").encode()
         else:  # the transcript shows a corrupted checksum on purpose
             assert framed != (line + "\n").encode()
@@ -105,8 +112,28 @@ def test_frame_refuses_what_it_cannot_encode(args, message):
         wire.frame(*args)
 
 
+SCRIPTED_SETTINGS = {
+    "steps_z": 400.0,
+    "force_n_per_count": 0.006782,
+    "travel_z": 80.0,
+    "home_pulloff": 2.0,
+    "force_limit": 4.5,
+    "rate_x": 25.0,
+    "rate_y": 25.0,
+    "rate_z": 10.0,
+}
+
+Handler = Callable[["ScriptedFirmware", str, str, list[str]], bool]
+"""A test's own answer to a command: (peer, seq, command, args) -> True if it answered."""
+
+
 class ScriptedFirmware:
-    """A peer on the other end of a pty that answers like the firmware's transcripts."""
+    """A peer on the other end of a pty that answers like the firmware's transcripts.
+
+    It checks each frame as the firmware does (``protocol`` 1: the old XOR, 2: CRC-32)
+    and records the realtime bytes it receives; ``handler`` lets a test answer commands
+    its own (misbehaving) way, and ``answer_status = False`` makes it ignore ``?``.
+    """
 
     def __init__(
         self,
@@ -117,6 +144,9 @@ class ScriptedFirmware:
         stall_after_s: float | None = None,
         lose_samples: frozenset[int] = frozenset(),
         sample_period_s: float = 0.0,
+        protocol: int = 2,
+        settings: dict[str, float] | None = None,
+        handler: Handler | None = None,
     ) -> None:
         self.master, slave = os.openpty()
         self.path = os.ttyname(slave)
@@ -130,6 +160,11 @@ class ScriptedFirmware:
         self.stall_after_s = stall_after_s  # a MOVE's axes stop here and it never ends
         self.lose_samples = lose_samples  # sample counters lost to a full buffer (gaps)
         self.sample_period_s = sample_period_s  # wall time between a PROBE's samples
+        self.protocol = protocol
+        self.settings = {**SCRIPTED_SETTINGS, **(settings or {})}
+        self.handler = handler
+        self.answer_status = True
+        self.realtime: list[bytes] = []  # the realtime bytes received, in order
         self._stop = threading.Event()
         self._write_lock = threading.Lock()  # no write after close (the fd may be reused)
         self._movers: list[threading.Thread] = []
@@ -157,39 +192,41 @@ class ScriptedFirmware:
                 return
             for byte in chunk:
                 if byte == ord("?"):
-                    self.send(
-                        f"<Idle|MPos:{self.x:.3f},20.000,{self.z:.3f}|F:118|"
-                        f"H:{int(self.homed)}|A:0>"
-                    )
+                    if self.answer_status:
+                        self.send(
+                            f"<Idle|MPos:{self.x:.3f},20.000,{self.z:.3f}|F:118|"
+                            f"H:{int(self.homed)}|A:0>"
+                        )
+                elif bytes([byte]) in (wire.FEED_HOLD, wire.RESUME, wire.ESTOP):
+                    self.realtime.append(bytes([byte]))
                 elif byte == ord("\n"):
                     self._line(buffer.decode())
                     buffer = b""
                 else:
                     buffer += bytes([byte])
 
+    def _checks(self, body: str, check: str) -> bool:
+        if self.protocol == 1:
+            return check == f"{wire.legacy_checksum(body):02X}"
+        return check == f"{wire.checksum(body):08X}"
+
     def _line(self, line: str) -> None:
         self.received.append(line)
-        body, _, _ = line.partition("*")
+        body, _, check = line.partition("*")
         seq, command, *args = body.split(" ")
         n = seq[1:]
-        if self.corrupt_first:
+        if self.corrupt_first or not self._checks(body, check):
             self.corrupt_first = False
             self.send("S 1 garbage")  # a malformed line must not break the reader
             self.send(f"error:1 N{n} checksum")
             return
+        if self.handler is not None and self.handler(self, n, command, args):
+            return
         if command == "VER":
-            self.send("[VER bench 1.0.0 proto 1]")
+            version = "2.0.0" if self.protocol == 2 else "1.0.0"
+            self.send(f"[VER bench {version} proto {self.protocol}]")
         elif command == "SETTINGS":
-            for name, value in (
-                ("steps_z", 400),
-                ("force_n_per_count", 0.006782),
-                ("travel_z", 80),
-                ("home_pulloff", 2),
-                ("force_limit", 4.5),
-                ("rate_x", 25),
-                ("rate_y", 25),
-                ("rate_z", 10),
-            ):
+            for name, value in self.settings.items():
                 self.send(f"[SET {name}={value:.6f}]")
         elif command == "HOME":
             self.homed = True
@@ -253,9 +290,9 @@ def firmware():
 
 def test_driver_connects_asks_the_version_and_reads_settings(firmware):
     with SerialBench(firmware.path, connect_timeout_s=3.0) as bench:
-        assert bench.firmware_version == "1.0.0"
+        assert bench.firmware_version == "2.0.0"
         assert bench.settings["steps_z"] == 400.0
-        assert firmware.received[0] == "N1 VER*1E"  # byte for byte as PROTOCOL.md
+        assert firmware.received[0] == "N1 VER*D8B92D2D"  # byte for byte as PROTOCOL.md
         assert bench.position().z_mm == 78.0
 
 
@@ -274,7 +311,7 @@ def test_driver_resends_after_a_checksum_error_and_survives_garbage():
     peer = ScriptedFirmware(corrupt_first=True)
     try:
         with SerialBench(peer.path, connect_timeout_s=3.0) as bench:
-            assert bench.firmware_version == "1.0.0"
+            assert bench.firmware_version == "2.0.0"
             assert bench.malformed_lines == 1
             assert peer.received[0].split("*")[0].split(" ")[1] == "VER"
             assert peer.received[1].split(" ")[1].startswith("VER")
@@ -341,7 +378,7 @@ def test_a_move_whose_axes_stop_times_out_soon_after_they_stop():
         with SerialBench(peer.path, connect_timeout_s=3.0) as bench:
             bench.home()
             start = time.monotonic()
-            with pytest.raises(TimeoutError, match=r"MOVE within 4.8 s \(waited \d.\d s while"):
+            with pytest.raises(BenchTimeoutError, match=r"within 4.8 s \(waited \d.\d s while"):
                 bench.move_to(40.0, 20.0, 78.0)
             # fails ~1 s after the axes stopped, not at 4x the timeout
             assert 6.5 <= time.monotonic() - start <= 8.5

@@ -78,6 +78,36 @@ def test_a_force_spike_trips_the_force_limit_and_latches(materials_bench):
         bench.probe()
 
 
+def test_relieve_lifts_the_tool_straight_out_in_alarm_and_a_home_job_uses_it(materials_bench):
+    from app.bus import EventBus
+    from app.jobs import Job, JobSpec, JobState, Worker
+
+    bench = materials_bench
+    bench.faults.spike_at_probe = 0
+    x, y = bench.scene.sample("tpu").center_xy_mm
+    probe_at(bench, x, y)
+    assert bench.alarm() is not None and bench.alarm().code == "force_limit"  # type: ignore[union-attr]
+    outcome = bench.last_outcome
+    assert outcome is not None and outcome.true_contact_z_mm is not None
+    stopped = bench.position()
+    lifted = bench.relieve()  # in alarm
+    assert (lifted.x_mm, lifted.y_mm) == (stopped.x_mm, stopped.y_mm)
+    assert lifted.z_mm == pytest.approx(
+        max(stopped.z_mm, outcome.true_contact_z_mm) + 2.0, abs=0.01
+    )
+    assert bench.alarm() is not None  # still latched
+    assert bench.relieve().z_mm == pytest.approx(lifted.z_mm + 2.0, abs=0.01)  # in the air: up
+
+    worker = Worker(bench, bench.audio, EventBus())
+    try:
+        home = worker.submit(Job(id=1, spec=JobSpec(plan={}, kind="home")))
+        assert home.wait(30) == JobState.COMPLETED, home.message
+        assert home.message == "lifted the tool out of the sample, then homed"
+        assert bench.alarm() is None and bench.homed
+    finally:
+        worker.shutdown()
+
+
 def test_a_dead_force_sensor_ends_in_no_contact_at_the_depth_limit(materials_bench):
     bench = materials_bench
     bench.faults.no_contact_after = 0

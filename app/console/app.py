@@ -73,7 +73,10 @@ def what_to_do(message: str) -> str:
     if "e-stop" in text or "estop" in text:
         return "Check the sample and the tool, then press Home to clear the alarm."
     if "force limit" in text or "force_limit" in text:
-        return "The force limit tripped: lift the tool clear, check the sample, then press Home."
+        return (
+            "The force limit tripped: press Home to lift the tool straight out of the sample "
+            "and home, then check the sample."
+        )
     if "limit" in text:
         return "A limit tripped: check the stage is clear, then press Home."
     if "heartbeat" in text or "disconnect" in text or "port" in text:

@@ -287,7 +287,7 @@ static void report_status() {
 }
 
 // ---------------------------------------------------------------- commands
-enum Kind : uint8_t { K_NONE, K_MOVE, K_HOME, K_PROBE };
+enum Kind : uint8_t { K_NONE, K_MOVE, K_HOME, K_PROBE, K_RELIEVE };
 struct Running {
   Kind kind;
   int32_t seq;
@@ -300,8 +300,10 @@ static float probe_floor_mm = 0;   // the descent's lowest point, mm
 static float probe_feed_mm_s = 0;
 
 // Start a straight move to target (steps). rate/accel limits in steps/s, steps/s^2
-// per axis are applied to the dominant axis. Returns false for a zero-length move.
-static bool start_move(const int32_t* target, float feed_mm_s, uint8_t stop_on_limit) {
+// per axis are applied to the dominant axis. Returns false for a zero-length move, or when
+// an alarm came first (a latched one too, unless `in_alarm`: RELIEVE lifts in alarm).
+static bool start_move(const int32_t* target, float feed_mm_s, uint8_t stop_on_limit,
+                       bool in_alarm = false) {
   uint32_t delta[N_AXES], rate[N_AXES], accel[N_AXES];
   int8_t dir[N_AXES];
   uint32_t total = 0;
@@ -319,9 +321,9 @@ static bool start_move(const int32_t* target, float feed_mm_s, uint8_t stop_on_l
   if (total == 0) return false;
   uint32_t v = planner::limit_dominant(delta, rate, N_AXES, total);
   if (feed_mm_s > 0) {
-    float path = sqrtf(path2);
-    uint32_t v_feed = (uint32_t)(feed_mm_s * (float)total / path);
-    if (v_feed < v) v = v_feed;
+    // In float until it is known to be below v: a huge feed must not wrap a uint32_t.
+    float v_feed = feed_mm_s * (float)total / sqrtf(path2);
+    if (v_feed < (float)v) v = (uint32_t)v_feed;
   }
   if (v > STEP_TICK_HZ / 2) v = STEP_TICK_HZ / 2;
   if (v < 1) v = 1;
@@ -342,7 +344,7 @@ static bool start_move(const int32_t* target, float feed_mm_s, uint8_t stop_on_l
   bool started = false;
   ATOMIC_BLOCK(ATOMIC_RESTORESTATE) {
     // An alarm raised since the command was accepted wins: nothing starts.
-    if (isr_alarm != safety::A_NONE || safe.alarm != safety::A_NONE) return false;
+    if (isr_alarm != safety::A_NONE || (safe.alarm != safety::A_NONE && !in_alarm)) return false;
     if (cur.kind == K_PROBE && probe_phase != P_DESCENT) return false;
     prof = next;
     mv.relieving = relieving;
@@ -364,11 +366,20 @@ static bool start_move(const int32_t* target, float feed_mm_s, uint8_t stop_on_l
   return started;
 }
 
-static bool start_axis_move(uint8_t axis, float distance_mm, float feed, uint8_t stop_on_limit) {
+static bool start_axis_move(uint8_t axis, float distance_mm, float feed, uint8_t stop_on_limit,
+                            bool in_alarm = false) {
   int32_t target[N_AXES];
   for (uint8_t i = 0; i < N_AXES; ++i) target[i] = position_steps(i);
   target[axis] += (int32_t)lroundf(distance_mm * steps_per_mm(axis));
-  return start_move(target, feed, stop_on_limit);
+  return start_move(target, feed, stop_on_limit, in_alarm);
+}
+
+// The fastest feed a MOVE may ask for: the highest axis rate setting, mm/s.
+static float fastest_rate_mm_s() {
+  float fastest = 0;
+  for (uint8_t i = 0; i < N_AXES; ++i)
+    if (cfg.v[settings::RATE_X + i] > fastest) fastest = cfg.v[settings::RATE_X + i];
+  return fastest;
 }
 
 static bool within_soft_limits(const float* mm) {
@@ -450,6 +461,46 @@ static void home_step() {
   home_start_phase();
 }
 
+// ---------------------------------------------------------------- relief
+// RELIEVE lifts the tool straight up at home_slow, in any state (a latched alarm too):
+// first until the force is back below the contact threshold, then one pull-off more.
+// It never moves down or sideways, so the force can only fall while it runs; the top
+// switch ends it (not as a hard-limit alarm), and a homed stage stops at its soft top.
+enum ReliefPhase : uint8_t { RL_LIFT, RL_CLEAR };
+
+static bool tool_unloaded() {
+  uint16_t adc;
+  ATOMIC_BLOCK(ATOMIC_RESTORESTATE) { adc = adc_latest; }
+  uint16_t offset = (uint16_t)cfg.v[settings::FORCE_OFFSET];
+  uint16_t reference = (tared && tare < offset) ? tare : offset;
+  float contact = ceilf(cfg.v[settings::CONTACT_THRESHOLD] / cfg.v[settings::FORCE_N_PER_COUNT]);
+  return adc < 1020 && (adc <= reference || (float)(adc - reference) < contact);
+}
+
+// How far Z may still rise, mm: to the soft top once homed, else up to the switch.
+static float relief_room_mm() {
+  float travel = cfg.v[settings::TRAVEL_Z];
+  if (!safe.homed) return travel * 1.5f;
+  return travel - SOFT_MARGIN_MM - position_mm(AXIS_Z);
+}
+
+static bool relief_lift(float distance_mm) {
+  if (distance_mm <= 0) return false;
+  return start_axis_move(AXIS_Z, distance_mm, cfg.v[settings::HOME_SLOW], LIMIT_BIT(AXIS_Z), true);
+}
+
+static void relieve_step() {
+  if (cur.phase == RL_LIFT && (!mv.active || tool_unloaded())) {
+    ATOMIC_BLOCK(ATOMIC_RESTORESTATE) { halt_now(); }
+    cur.phase = RL_CLEAR;
+    float room = relief_room_mm();
+    float pulloff = cfg.v[settings::HOME_PULLOFF];
+    if (mv.limit_hit || !relief_lift(pulloff < room ? pulloff : room)) finish(proto::E_NONE);
+    return;
+  }
+  if (!mv.active) finish(proto::E_NONE);  // the pull-off is done, or the top was reached
+}
+
 static void report_alarm();
 
 static void probe_step() {
@@ -500,7 +551,8 @@ static bool number_args(const Command& c, uint8_t first, uint8_t n, float* out) 
 
 static void run_command(const Command& c) {
   bool motion = strcmp(c.name, "MOVE") == 0 || strcmp(c.name, "HOME") == 0 ||
-                strcmp(c.name, "PROBE") == 0 || strcmp(c.name, "RETRACT") == 0;
+                strcmp(c.name, "PROBE") == 0 || strcmp(c.name, "RETRACT") == 0 ||
+                strcmp(c.name, "RELIEVE") == 0;
   if (motion && cur.kind != K_NONE) return reply_error(c.seq, proto::E_BUSY);
 
   if (strcmp(c.name, "VER") == 0) {
@@ -549,6 +601,20 @@ static void run_command(const Command& c) {
   }
   if (!motion) return reply_error(c.seq, proto::E_SYNTAX);
 
+  if (strcmp(c.name, "RELIEVE") == 0) {
+    if (c.argc) return reply_error(c.seq, proto::E_SYNTAX);
+    if (estop_pin_active()) return reply_error(c.seq, proto::E_ESTOP_ACTIVE);
+    cur = {K_RELIEVE, c.seq, 0, RL_LIFT, true};
+    mv.relieving = true;  // before `busy`: the force limit stays off while it only lifts
+    busy = true;
+    homing_mask = LIMIT_BIT(AXIS_Z);  // the top switch ends the lift
+    if (!relief_lift(relief_room_mm())) {  // already at the top (or a new alarm came first)
+      cur.phase = RL_CLEAR;
+      finish(isr_alarm != safety::A_NONE ? proto::E_ALARM : proto::E_NONE);
+    }
+    return;
+  }
+
   if (strcmp(c.name, "HOME") == 0) {
     if (c.argc) return reply_error(c.seq, proto::E_SYNTAX);
     if (estop_pin_active()) return reply_error(c.seq, proto::E_ESTOP_ACTIVE);
@@ -557,7 +623,11 @@ static void run_command(const Command& c) {
     safe.alarm = safety::A_NONE;
     safe.homed = false;
     cur = {K_HOME, c.seq, 0, H_SEEK, false};
-    mv.relieving = false;
+    // Homing starts with Z seeking its top switch, a pure lift-off: marked as one before
+    // `busy` arms the force limit, so HOME lifts a tool left pressing into the sample
+    // after a force-limit stop (start_move keeps it so for the Z seek, and clears it
+    // for the phases that move down or sideways).
+    mv.relieving = true;
     busy = true;
     homing = true;
     home_start_phase();
@@ -572,7 +642,8 @@ static void run_command(const Command& c) {
     if (c.name[0] == 'M') {
       if (c.argc < 3 || c.argc > 4) return reply_error(c.seq, proto::E_SYNTAX);
       if (!number_args(c, 0, 3, mm)) return reply_error(c.seq, proto::E_BAD_VALUE);
-      if (c.argc == 4 && (!proto::parse_number(c.args[3], &feed) || feed <= 0))
+      if (c.argc == 4 &&
+          (!proto::parse_number(c.args[3], &feed) || !(feed > 0 && feed <= fastest_rate_mm_s())))
         return reply_error(c.seq, proto::E_BAD_VALUE);
     } else {
       if (c.argc > 1) return reply_error(c.seq, proto::E_SYNTAX);
@@ -606,7 +677,8 @@ static void run_command(const Command& c) {
   float npc = cfg.v[settings::FORCE_N_PER_COUNT];
   bool below_floor = ceilf(threshold / npc) < ceilf(cfg.v[settings::CONTACT_THRESHOLD] / npc);
   if (!(feed > 0 && feed <= cfg.v[settings::RATE_Z]) || !(threshold > 0) || below_floor ||
-      !(threshold < cfg.v[settings::FORCE_LIMIT]) || !(depth > 0) || !(dwell >= 0 && dwell <= 10))
+      !(threshold < cfg.v[settings::FORCE_LIMIT]) || !(depth > 0 && depth <= cfg.v[settings::TRAVEL_Z]) ||
+      !(dwell >= 0 && dwell <= 10))
     return reply_error(c.seq, proto::E_BAD_VALUE);
   float floor_mm = position_mm(AXIS_Z) - depth;
   uint8_t floor_reason = R_DEPTH;
@@ -724,7 +796,7 @@ static void report_alarm() {
     Serial.print(' ');
     Serial.println(safety::alarm_text(code));
   }
-  if (cur.kind == K_MOVE || cur.kind == K_HOME) finish(proto::E_ALARM);
+  if (cur.kind == K_MOVE || cur.kind == K_HOME || cur.kind == K_RELIEVE) finish(proto::E_ALARM);
   // a probe ends with its [PRB] line and reply, from probe_step
 }
 
@@ -807,6 +879,9 @@ void loop() {
       break;
     case K_HOME:
       if (safe.alarm == safety::A_NONE && isr_alarm == safety::A_NONE) home_step();
+      break;
+    case K_RELIEVE:
+      if (isr_alarm == safety::A_NONE) relieve_step();
       break;
     case K_PROBE:
       if (probe_phase == P_DESCENT && !cur.move_started) {

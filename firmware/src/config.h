@@ -3,8 +3,8 @@
 #pragma once
 #include <stdint.h>
 
-#define FIRMWARE_VERSION "1.0.0"
-#define PROTOCOL_VERSION 1
+#define FIRMWARE_VERSION "2.0.0"
+#define PROTOCOL_VERSION 2
 #define SERIAL_BAUD 500000UL
 
 // Step generation tick (Timer1) and force sampling / safety tick (Timer3).

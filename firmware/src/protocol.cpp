@@ -21,10 +21,19 @@ const char* error_text(uint8_t code) {
   }
 }
 
-uint8_t checksum(const char* s, size_t n) {
-  uint8_t x = 0;
-  for (size_t i = 0; i < n; ++i) x ^= (uint8_t)s[i];
-  return x;
+uint32_t crc32(const char* s, size_t n) {
+  // Four bits at a time with a 16-entry table: a 96-byte line costs ~0.2 ms on the AVR.
+  static const uint32_t NIBBLE[16] = {
+      0x00000000UL, 0x1DB71064UL, 0x3B6E20C8UL, 0x26D930ACUL, 0x76DC4190UL, 0x6B6B51F4UL,
+      0x4DB26158UL, 0x5005713CUL, 0xEDB88320UL, 0xF00F9344UL, 0xD6D6A3E8UL, 0xCB61B38CUL,
+      0x9B64C2B0UL, 0x86D3D2D4UL, 0xA00AE278UL, 0xBDBDF21CUL};
+  uint32_t crc = 0xFFFFFFFFUL;
+  for (size_t i = 0; i < n; ++i) {
+    crc ^= (uint8_t)s[i];
+    crc = (crc >> 4) ^ NIBBLE[crc & 0x0F];
+    crc = (crc >> 4) ^ NIBBLE[crc & 0x0F];
+  }
+  return crc ^ 0xFFFFFFFFUL;
 }
 
 bool is_realtime(uint8_t byte) {
@@ -82,10 +91,14 @@ uint8_t parse_line(const char* line, Command* cmd) {
   // The sequence number is echoed even when the checksum is bad, if it parses.
   int32_t seq = -1;
   if (parse_seq(line, line + (star ? (size_t)(star - line) : n), &seq)) cmd->seq = seq;
-  if (star == nullptr || (size_t)(star - line) + 3 != n) return E_CHECKSUM;
-  int hi = hex_value(star[1]), lo = hex_value(star[2]);
-  if (hi < 0 || lo < 0) return E_CHECKSUM;
-  if (checksum(line, (size_t)(star - line)) != (uint8_t)(hi * 16 + lo)) return E_CHECKSUM;
+  if (star == nullptr || (size_t)(star - line) + 1 + CHECK_DIGITS != n) return E_CHECKSUM;
+  uint32_t sent = 0;
+  for (uint8_t i = 1; i <= CHECK_DIGITS; ++i) {
+    int digit = hex_value(star[i]);
+    if (digit < 0) return E_CHECKSUM;
+    sent = (sent << 4) | (uint32_t)digit;
+  }
+  if (crc32(line, (size_t)(star - line)) != sent) return E_CHECKSUM;
   if (cmd->seq < 0) return E_SYNTAX;
 
   const char* p = strchr(line, ' ') + 1;  // after "N<seq> "
@@ -172,23 +185,23 @@ bool parse_number(const char* text, float* out) {
   }
   if (*s == 0) return false;
   float value = 0.0f;
-  bool digits = false;
+  uint8_t whole = 0, fraction = 0;
   while (*s >= '0' && *s <= '9') {
+    if (++whole > NUMBER_INT_DIGITS) return false;
     value = value * 10.0f + (float)(*s - '0');
-    digits = true;
     ++s;
   }
   if (*s == '.') {
     ++s;
     float scale = 0.1f;
     while (*s >= '0' && *s <= '9') {
+      if (++fraction > NUMBER_FRAC_DIGITS) return false;
       value += scale * (float)(*s - '0');
       scale *= 0.1f;
-      digits = true;
       ++s;
     }
   }
-  if (*s != 0 || !digits) return false;
+  if (*s != 0 || whole + fraction == 0) return false;
   *out = negative ? -value : value;
   return true;
 }

@@ -31,8 +31,13 @@ enum Error : uint8_t {
 
 const char* error_text(uint8_t code);
 
-// XOR of all bytes of s[0..n).
-uint8_t checksum(const char* s, size_t n);
+// The frame check: CRC-32 (IEEE 802.3, reflected polynomial 0xEDB88320, initial value and
+// final XOR 0xFFFFFFFF; zlib's crc32) of s[0..n). "123456789" -> 0xCBF43926. Unlike the
+// XOR of protocol 1 it sees swapped bytes: PROTOCOL.md says what it is shown to catch.
+uint32_t crc32(const char* s, size_t n);
+
+// Hex digits of the frame check after the '*'.
+#define CHECK_DIGITS 8
 
 bool is_realtime(uint8_t byte);
 
@@ -61,8 +66,9 @@ struct Command {
   char args[MAX_ARGS][16];
 };
 
-// Parse "N<seq> NAME args...*HH". Returns E_NONE or the error to report;
-// cmd->seq is set whenever the sequence number parsed.
+// Parse "N<seq> NAME args...*HHHHHHHH". Returns E_NONE or the error to report;
+// cmd->seq is set whenever the sequence number parsed. Nothing of a line whose frame
+// check fails is used but its sequence number (for the refusal).
 uint8_t parse_line(const char* line, Command* cmd);
 
 // Write `thousandths` / 1000 as decimal text with three decimals ("-57.498", "0.000"),
@@ -76,7 +82,11 @@ char* format_uint(char* out, uint32_t value);
 // Write the low `digits` hex digits of `value`, upper case, not terminated; returns the end.
 char* format_hex(char* out, uint32_t value, uint8_t digits);
 
-// Strict decimal number ("-12.5", "3", "1e-3" not allowed). Returns false if malformed.
+// Strict decimal number ("-12.5", "3", ".5"; "1e-3", "+1", "nan" not allowed), at most
+// NUMBER_INT_DIGITS digits before the point and NUMBER_FRAC_DIGITS after it. Returns
+// false if malformed or too long.
+#define NUMBER_INT_DIGITS 6
+#define NUMBER_FRAC_DIGITS 6
 bool parse_number(const char* text, float* out);
 
 }  // namespace proto

@@ -21,13 +21,34 @@ static int passed = 0, failed = 0;
   } while (0)
 
 static void framed(const char* body, char* out) {
-  sprintf(out, "%s*%02X", body, proto::checksum(body, strlen(body)));
+  sprintf(out, "%s*%08lX", body, (unsigned long)proto::crc32(body, strlen(body)));
+}
+
+// The frame check computed the slow way (bit by bit), to hold the table version to.
+static uint32_t reference_crc32(const char* s, size_t n) {
+  uint32_t crc = 0xFFFFFFFFUL;
+  for (size_t i = 0; i < n; ++i) {
+    crc ^= (uint8_t)s[i];
+    for (int b = 0; b < 8; ++b) crc = (crc & 1) ? (crc >> 1) ^ 0xEDB88320UL : crc >> 1;
+  }
+  return ~crc;
+}
+
+// xorshift32: the fuzz cases are the same on every run.
+static uint32_t rng_state = 2463534242UL;
+static uint32_t next_random() {
+  rng_state ^= rng_state << 13;
+  rng_state ^= rng_state >> 17;
+  rng_state ^= rng_state << 5;
+  return rng_state;
 }
 
 static void test_checksum_and_parse() {
   char line[128];
+  CHECK(proto::crc32("123456789", 9) == 0xCBF43926UL);  // the CRC-32 check value
+  CHECK(proto::crc32("", 0) == 0);
   framed("N1 VER", line);
-  CHECK(strcmp(line, "N1 VER*1E") == 0);  // the PROTOCOL.md transcript
+  CHECK(strcmp(line, "N1 VER*D8B92D2D") == 0);  // the PROTOCOL.md transcript
   proto::Command c;
   CHECK(proto::parse_line(line, &c) == proto::E_NONE);
   CHECK(c.seq == 1 && strcmp(c.name, "VER") == 0 && c.argc == 0);
@@ -36,9 +57,19 @@ static void test_checksum_and_parse() {
   CHECK(proto::parse_line(line, &c) == proto::E_NONE);
   CHECK(c.seq == 42 && c.argc == 3 && strcmp(c.args[1], "20.5") == 0);
 
-  CHECK(proto::parse_line("N2 MOVE 10 10 50*00", &c) == proto::E_CHECKSUM);
+  CHECK(proto::parse_line("N2 MOVE 10 10 50*00000000", &c) == proto::E_CHECKSUM);
   CHECK(c.seq == 2);  // echoed even though the checksum is wrong
   CHECK(proto::parse_line("N2 MOVE 10 10 50", &c) == proto::E_CHECKSUM);
+  CHECK(proto::parse_line("N2 MOVE 10 10 50*af5a8d02", &c) == proto::E_CHECKSUM);  // upper case
+  CHECK(proto::parse_line("N2 MOVE 10 10 50*AF5A8D02", &c) == proto::E_NONE);
+  CHECK(proto::parse_line("N2 MOVE 10 10 50*AF5A8D0", &c) == proto::E_CHECKSUM);  // 7 digits
+  // Two adjacent digits swapped: protocol 1's XOR let this one through and the stage
+  // drove to a target nobody sent.
+  framed("N675 MOVE 17.446 84.08 44.1", line);
+  line[14] = '6';
+  line[15] = '4';  // 17.446 -> 17.464
+  CHECK(strncmp(line, "N675 MOVE 17.464 84.08 44.1*", 28) == 0);
+  CHECK(proto::parse_line(line, &c) == proto::E_CHECKSUM);
   CHECK(proto::parse_line("garbage", &c) == proto::E_CHECKSUM && c.seq == -1);
   // a corrupted byte flips the checksum
   framed("N5 MOVE 20 30 60", line);
@@ -64,6 +95,108 @@ static void test_numbers() {
   CHECK(!proto::parse_number("-", &v));
   CHECK(!proto::parse_number("1.2.3", &v));
   CHECK(!proto::parse_number("nan", &v));
+  CHECK(proto::parse_number("999999.999999", &v));
+  CHECK(!proto::parse_number("1000000", &v));  // seven digits before the point
+  CHECK(!proto::parse_number("999999999999999", &v));  // the feed that crawled
+  CHECK(!proto::parse_number("1.0000001", &v));
+  CHECK(proto::parse_number(".5", &v) && fabsf(v - 0.5f) < 1e-6f);
+  CHECK(!proto::parse_number("+1", &v));
+}
+
+// Every single-byte error, every pair of byte errors and every swap of two different
+// adjacent bytes, in the longest frames the host sends: none passes the frame check.
+static void test_frame_check_catches_byte_errors() {
+  const char* bodies[] = {"N65535 MOVE 199.9999 199.9999 79.4999 31.2499",
+                          "N12 PROBE 0.5 1.25 12.5 2", "N7 HOME"};
+  char line[128];
+  long undetected = 0, tried = 0;
+  for (const char* body : bodies) {
+    framed(body, line);
+    size_t n = strlen(line);
+    proto::Command c;
+    CHECK(proto::parse_line(line, &c) == proto::E_NONE);
+    char bad[128];
+    for (size_t i = 0; i < n; ++i) {
+      for (int e = 1; e < 256; ++e) {
+        memcpy(bad, line, n + 1);
+        bad[i] = (char)(bad[i] ^ e);
+        if (bad[i] == 0) continue;  // a NUL ends the string: that is a shorter line
+        ++tried;
+        if (proto::parse_line(bad, &c) == proto::E_NONE) ++undetected;
+      }
+      if (i + 1 < n && line[i] != line[i + 1]) {
+        memcpy(bad, line, n + 1);
+        bad[i] = line[i + 1];
+        bad[i + 1] = line[i];
+        ++tried;
+        if (proto::parse_line(bad, &c) == proto::E_NONE) ++undetected;
+      }
+    }
+    // pairs: the CRC is linear, so a pair is missed only if two single errors have the
+    // same syndrome; checked over the body (the check digits are compared directly)
+    size_t body_n = strlen(body);
+    static uint32_t syndromes[128 * 255];
+    size_t k = 0;
+    for (size_t i = 0; i < body_n; ++i) {
+      for (int e = 1; e < 256; ++e) {
+        memcpy(bad, body, body_n + 1);
+        bad[i] = (char)(bad[i] ^ e);
+        syndromes[k++] = reference_crc32(bad, body_n) ^ reference_crc32(body, body_n);
+      }
+    }
+    for (size_t a = 0; a < k; ++a) {
+      if (syndromes[a] == 0) ++undetected;
+      for (size_t b = a + 1; b < k; ++b)
+        if (syndromes[a] == syndromes[b] && a / 255 != b / 255) ++undetected;
+    }
+    tried += (long)(k * (k - 1) / 2);
+  }
+  CHECK(tried > 1000000);
+  CHECK(undetected == 0);
+}
+
+// Random lines and damaged frames: the parser never reads out of bounds (the test is
+// built with the address and undefined-behaviour sanitizers) and accepts nothing whose
+// frame check, computed independently, does not match.
+static void test_parser_fuzz() {
+  char line[256];
+  proto::Command c;
+  int accepted_bad = 0, accepted_damaged = 0;
+  char original[256] = "";
+  const char* bodies[] = {"N1 MOVE 10 20 30", "N2 PROBE 1 1 5", "N3 HOME", "N4 RETRACT 70",
+                          "N5 SET rate_x 20", "N6 RELIEVE"};
+  for (int round = 0; round < 200000; ++round) {
+    size_t n;
+    if (round % 2 == 0) {  // random printable noise, with '*' and hex digits common
+      n = next_random() % 120;
+      const char alphabet[] = "N0123456789ABCDEF *.-MOVEPRB\x01\xff";
+      for (size_t i = 0; i < n; ++i) line[i] = alphabet[next_random() % (sizeof(alphabet) - 1)];
+      line[n] = 0;
+      original[0] = 0;
+    } else {  // a valid frame with one to four bytes damaged, dropped or duplicated
+      framed(bodies[next_random() % 6], line);
+      strcpy(original, line);
+      n = strlen(line);
+      int damage = 1 + (int)(next_random() % 4);
+      for (int d = 0; d < damage && n > 2; ++d) {
+        size_t at = next_random() % n;
+        switch (next_random() % 3) {
+          case 0: line[at] = (char)(1 + next_random() % 255); break;
+          case 1: memmove(line + at, line + at + 1, n - at); --n; break;
+          default: memmove(line + at + 1, line + at, n - at + 1); ++n; break;
+        }
+      }
+      line[n] = 0;
+      n = strlen(line);
+    }
+    if (proto::parse_line(line, &c) != proto::E_NONE) continue;
+    if (original[0] && strcmp(line, original) != 0) ++accepted_damaged;
+    const char* star = strrchr(line, '*');
+    unsigned long sent = strtoul(star + 1, nullptr, 16);
+    if (reference_crc32(line, (size_t)(star - line)) != sent) ++accepted_bad;
+  }
+  CHECK(accepted_bad == 0);
+  CHECK(accepted_damaged == 0);  // a damaged frame that still checks: a 2^-32 chance
 }
 
 static void test_formatting() {
@@ -250,6 +383,8 @@ int main() {
   test_numbers();
   test_formatting();
   test_line_reader();
+  test_frame_check_catches_byte_errors();
+  test_parser_fuzz();
   test_planner();
   test_safety();
   test_settings();

@@ -29,6 +29,8 @@ from hardware.arduino import protocol as wire
 from hardware.errors import (
     AlarmError,
     BenchError,
+    BenchSettingsError,
+    BenchTimeoutError,
     DeviceDisconnectedError,
     DeviceMissingError,
     NotHomedError,
@@ -55,9 +57,22 @@ MOTION_GRACE_S = 1.0
 that showed the axes moving (they are still on their way), s."""
 MOTION_TIMEOUT_STRETCH = 4.0
 """A motion command fails after at most this many times its timeout, moving or not."""
+STATUS_SILENCE_S = 3.0
+"""A motion command fails when the bench has sent nothing that parses for this long while
+the heartbeat asked for status, s: the firmware answers ``?`` on every pass of its loop
+(30 heartbeats unanswered), and streams a probe's samples at 1 kHz."""
+FIRMWARE_SAMPLE_RING = 128
+"""Samples the firmware buffers before it must drop some (``SAMPLE_RING`` in config.h)."""
+PROBE_SAMPLE_RATE_HZ = 1000.0
+"""The firmware streams one force sample per millisecond of a probe's descent and dwell."""
 _MOVING_STATES = frozenset({"Run", "Hold", "Home", "Probe"})
 _BOOT_BANNER = re.compile(r"bench \S+ ready")  # [MSG:bench <version> ready], sent by setup()
 _WATCHDOG = 6  # alarm code the firmware latches at boot after a watchdog reset
+_POSITIVE_SETTINGS = frozenset(
+    {f"{kind}_{axis}" for kind in ("steps", "rate", "accel", "travel") for axis in "xyz"}
+    | {"force_n_per_count", "force_limit", "heartbeat_ms", "home_feed", "home_slow"}
+)
+"""Settings that only make sense above 0 (a 0 steps/mm makes every height NaN)."""
 _ALARM_HINTS = {
     "watchdog": "the bench's watchdog reset the firmware (it hung for over 1 s): motion "
     "stopped and the position is lost; unlock() and home() before moving",
@@ -75,12 +90,24 @@ _REASONS = {
 @dataclass
 class _Pending:
     seq: int
+    name: str = ""
+    max_samples: int = 0
+    """A PROBE's most samples (its longest descent and dwell at 1 kHz); 0: none expected."""
     done: threading.Event = field(default_factory=threading.Event)
     reply: wire.Ok | wire.Error | None = None
     collected: list[wire.Message] = field(default_factory=list)
     samples: list[tuple[float, wire.Sample]] = field(default_factory=list)
+    last_count: int = -1  # the last accepted sample's counter, unwrapped
+    stray_samples: int = 0
+    stray_replies: list[str] = field(default_factory=list)
+    malformed: list[str] = field(default_factory=list)
     disconnected: bool = False
     rebooted: bool = False
+    runaway: bool = False
+
+
+class _ChecksumRefused(ProtocolError):
+    """The bench refused a frame's check every time it was sent."""
 
 
 @dataclass(frozen=True)
@@ -128,6 +155,8 @@ class SerialBench:
         self.connect_timeout_s = connect_timeout_s
         self.clock = clock
         self.malformed_lines = 0
+        self.stray_samples = 0
+        """Sample lines that belonged to no PROBE in flight, or broke its counter's rise."""
         self.reboots = 0
         """Reboots of the bench seen mid-session (its boot banner after the handshake)."""
         self.firmware_version = ""
@@ -143,6 +172,7 @@ class SerialBench:
         self._status_event = threading.Event()
         self._moved_s = -math.inf  # time.monotonic() of the last report with a new position
         self._status_s = -math.inf  # time.monotonic() of the last status report
+        self._heard_s = -math.inf  # time.monotonic() of the last line that parsed
         self._held_s = 0.0  # seconds the bench has reported a feed hold, in all
         self._alarm: AlarmState | None = None
         self._connected = False
@@ -178,9 +208,16 @@ class SerialBench:
         # The Mega resets when the port opens and its banner may be lost: ask until it answers.
         deadline = time.monotonic() + self.connect_timeout_s
         last: Exception | None = None
+        refusals = 0
         while time.monotonic() < deadline:
             try:
                 messages = self._command("VER", timeout_s=0.6, retries=1)
+            except _ChecksumRefused as error:
+                last = error
+                refusals += 1
+                if refusals >= 2:  # a firmware that refuses every frame: an older protocol?
+                    self._refuse_legacy_firmware()
+                continue
             except (TimeoutError, ProtocolError) as error:
                 last = error
                 continue
@@ -201,12 +238,46 @@ class SerialBench:
             f"({last}); is it flashed (make -C firmware upload) and is the baud {self.baud}?"
         )
 
+    def _refuse_legacy_firmware(self) -> None:
+        """Ask ``VER`` as protocol 1 framed it; a firmware that answers is named and refused
+        (``ProtocolError``). Returns when none answers (the refusals were line noise)."""
+        self._seq = (self._seq + 1) % 65536
+        pending = _Pending(self._seq, "VER")
+        self._pending = pending
+        try:
+            self._write(wire.legacy_version_query(pending.seq))
+            pending.done.wait(0.6)
+        finally:
+            self._pending = None
+        for message in pending.collected:
+            if isinstance(message, wire.Version) and message.protocol != wire.PROTOCOL_VERSION:
+                self.close()
+                raise ProtocolError(
+                    f"the bench on {self.port} runs firmware {message.firmware}, which speaks "
+                    f"protocol {message.protocol}: its frames are checked by an XOR that misses "
+                    f"swapped digits, and this host speaks protocol {wire.PROTOCOL_VERSION} "
+                    "(CRC-32). Flash the firmware of this version (make -C firmware upload "
+                    "PORT=...)"
+                )
+
     def _load_settings(self) -> None:
         messages = self._command("SETTINGS", timeout_s=2.0)
-        self.settings = {m.name: m.value for m in messages if isinstance(m, wire.Setting)}
-        missing = {"steps_z", "force_n_per_count", "travel_z", "home_pulloff"} - set(self.settings)
+        settings = {m.name: m.value for m in messages if isinstance(m, wire.Setting)}
+        missing = {"steps_z", "force_n_per_count", "travel_z", "home_pulloff"} - set(settings)
         if missing:
             raise ProtocolError(f"bench settings lack {', '.join(sorted(missing))}")
+        unusable = [
+            f"{name}={value:g}"
+            for name, value in sorted(settings.items())
+            if name in _POSITIVE_SETTINGS and not (math.isfinite(value) and value > 0)
+        ]
+        if unusable:
+            raise BenchSettingsError(
+                f"the bench on {self.port} has settings it cannot move with: "
+                f"{', '.join(unusable)} (each must be a number above 0). Set them with "
+                "`SET <name> <value>` from a serial terminal, or `DEFAULTS`; nothing was moved"
+            )
+        self.settings = settings
 
     def reconnect(self) -> None:
         """Close and reopen the port (after it went away); the bench keeps its alarm state.
@@ -304,14 +375,15 @@ class SerialBench:
         except ProtocolError as error:
             self.malformed_lines += 1
             log.warning("%s", error)
+            pending = self._pending
+            if pending is not None:
+                pending.malformed.append(line[:60])
             return
+        self._heard_s = time.monotonic()
         pending = self._pending
         booting, self._booting = self._booting, False
         if isinstance(message, wire.Sample):
-            if pending is not None:
-                pending.samples.append((received_s, message))
-                self._report_sample(pending, received_s, message)
-                self._moved_s = received_s  # a probe's stream is its progress, dwell included
+            self._take_sample(pending, received_s, message)
             return
         if isinstance(message, wire.Status):
             now = time.monotonic()
@@ -349,12 +421,39 @@ class SerialBench:
                 return
             if message.seq is not None and message.seq != pending.seq:
                 log.warning("reply %r to another command (waiting for N%d)", line, pending.seq)
+                pending.stray_replies.append(line[:60])
                 return
             pending.reply = message
             pending.done.set()
             return
         if pending is not None:
             pending.collected.append(message)
+
+    def _take_sample(
+        self, pending: _Pending | None, received_s: float, sample: wire.Sample
+    ) -> None:
+        """Keep a force sample for the PROBE in flight, if it belongs to it: its counter
+        must rise (from near 0: the firmware counts from 0 at each PROBE). Others are
+        strays (a PROBE that ended before, line noise) and are counted, not kept."""
+        if pending is None or pending.name != "PROBE":
+            self.stray_samples += 1
+            return
+        if pending.last_count < 0:
+            count = sample.seq if sample.seq < FIRMWARE_SAMPLE_RING else -1
+        else:
+            step = (sample.seq - pending.last_count) % 65536
+            count = pending.last_count + step if 0 < step < 32768 else -1
+        if count < 0:
+            pending.stray_samples += 1
+            self.stray_samples += 1
+            return
+        pending.last_count = count
+        pending.samples.append((received_s, sample))
+        self._report_sample(pending, received_s, sample)
+        self._moved_s = received_s  # a probe's stream is its progress, dwell included
+        if len(pending.samples) > pending.max_samples:
+            pending.runaway = True
+            pending.done.set()
 
     # -- writing ---------------------------------------------------------------------------
 
@@ -369,7 +468,8 @@ class SerialBench:
             try:
                 self._serial.write(data)
                 self._serial.flush()
-            except (serial.SerialException, OSError) as error:
+            except (serial.SerialException, OSError, TypeError, AttributeError) as error:
+                # (pyserial raises the last two when the port was closed under the write)
                 self._lost()
                 raise DeviceDisconnectedError(f"writing to {self.port} failed: {error}") from None
 
@@ -389,14 +489,23 @@ class SerialBench:
         retries: int = 3,
         samples: list[tuple[float, wire.Sample]] | None = None,
         sink: list[wire.Message] | None = None,
+        max_samples: int = 0,
     ) -> list[wire.Message]:
-        """Send one command and wait for its ``ok``; returns the lines it produced."""
+        """Send one command and wait for its ``ok``; returns the lines it produced.
+
+        Every way the link can fail ends in a ``BenchError`` that says what was seen:
+        ``BenchTimeoutError`` when no reply came within the command's bound (``timeout_s``,
+        stretched while a motion's axes are seen moving), when a motion's heartbeat went
+        unanswered for ``STATUS_SILENCE_S``, or when a ``PROBE`` streamed more than
+        ``max_samples``; a motion command given up on is E-stopped, so that the bench does
+        not go on moving unwatched.
+        """
         with self._command_lock:
             heartbeat: threading.Thread | None = None
             try:
                 for attempt in range(retries):
                     self._seq = (self._seq + 1) % 65536
-                    pending = _Pending(self._seq)
+                    pending = _Pending(self._seq, name, max_samples)
                     self._pending = pending
                     if motion and heartbeat is None:
                         self._heartbeat_stop.clear()
@@ -404,16 +513,7 @@ class SerialBench:
                         heartbeat.start()
                     self._write(wire.frame(pending.seq, name, *args))
                     sent_s = time.monotonic()
-                    if not self._await_reply(pending, timeout_s, motion):
-                        waited_s = time.monotonic() - sent_s
-                        raise TimeoutError(
-                            f"the bench did not answer {name} within {timeout_s:.1f} s"
-                            + (
-                                f" (waited {waited_s:.1f} s while its axes moved)"
-                                if waited_s > timeout_s + 0.5
-                                else ""
-                            )
-                        )
+                    outcome = self._await_reply(pending, timeout_s, motion)
                     if pending.disconnected:
                         raise DeviceDisconnectedError(
                             f"the bench on {self.port} went away during {name}; recorded "
@@ -421,6 +521,8 @@ class SerialBench:
                         )
                     if pending.rebooted:
                         raise self._reboot_error(name)
+                    if outcome != "replied":
+                        raise self._link_fault(name, pending, outcome, timeout_s, sent_s, motion)
                     if samples is not None:
                         samples.extend(pending.samples)
                     if sink is not None:
@@ -439,24 +541,95 @@ class SerialBench:
                     self._heartbeat_stop.set()
                     heartbeat.join(timeout=1.0)
 
-    def _await_reply(self, pending: _Pending, timeout_s: float, motion: bool) -> bool:
+    def _await_reply(self, pending: _Pending, timeout_s: float, motion: bool) -> str:
         """Wait for ``pending``'s reply: ``timeout_s``, and for a motion command also while
         the heartbeat's status reports show the axes still moving, or a probe's samples
         still stream (a slower bench than its settings promise, or a simulated Mega behind
-        real time), up to
-        ``MOTION_TIMEOUT_STRETCH`` times ``timeout_s``. Time the bench spends in a feed
-        hold (``stop()`` until ``resume()``) does not count: a motion waits as long as
-        the operator holds it. False when it never came."""
+        real time), up to ``MOTION_TIMEOUT_STRETCH`` times ``timeout_s``. Time the bench
+        spends in a feed hold (``stop()`` until ``resume()``) does not count: a motion
+        waits as long as the operator holds it.
+
+        Returns ``"replied"`` (or the reader's verdict: a disconnect, a reboot), or why it
+        gave up: ``"timeout"``, ``"silent"`` (a motion whose heartbeat went unanswered)
+        or ``"runaway"`` (a probe that streamed past its longest run)."""
         start = time.monotonic()
         held_before = self._held_s
         deadline = start + timeout_s
-        while not pending.done.wait(max(0.0, deadline - time.monotonic())):
+        while True:
+            wait = max(0.0, deadline - time.monotonic())
+            if motion:
+                wait = min(wait, 0.25)  # look at the heartbeat's answers as they come
+            if pending.done.wait(wait):
+                return "runaway" if pending.runaway else "replied"
             now = time.monotonic()
+            if motion and now - max(self._heard_s, start) > STATUS_SILENCE_S:
+                return "silent"
+            if now < deadline:
+                continue
             limit = start + timeout_s * MOTION_TIMEOUT_STRETCH + (self._held_s - held_before)
             if not motion or now >= limit or now - self._moved_s > MOTION_GRACE_S:
-                return False
+                return "timeout"
             deadline = min(self._moved_s + MOTION_GRACE_S, limit)
-        return True
+
+    def _link_fault(
+        self,
+        name: str,
+        pending: _Pending,
+        outcome: str,
+        timeout_s: float,
+        sent_s: float,
+        motion: bool,
+    ) -> BenchError:
+        """The error for a command the link failed: what was (not) seen, and what to do."""
+        waited_s = time.monotonic() - sent_s
+        stopped = ""
+        if motion:
+            try:
+                self._write(wire.ESTOP)
+                stopped = " It was E-stopped so that it does not go on moving unwatched."
+            except DeviceDisconnectedError:
+                stopped = " It could not be E-stopped: the port is gone."
+        seen = []
+        if pending.stray_replies:
+            seen.append(
+                f"{len(pending.stray_replies)} reply(s) to another command "
+                f"({pending.stray_replies[-1]!r} while N{pending.seq} waited)"
+            )
+        if pending.malformed:
+            seen.append(
+                f"{len(pending.malformed)} line(s) that did not parse (last: "
+                f"{pending.malformed[-1]!r})"
+            )
+        if pending.stray_samples:
+            seen.append(f"{pending.stray_samples} sample line(s) out of sequence")
+        what = "; it sent " + " and ".join(seen) if seen else ""
+        advice = (
+            " The link is corrupting lines: check the USB cable and its shielding, then "
+            "unlock and home."
+            if pending.malformed or pending.stray_replies
+            else " Check that the bench is powered and its firmware runs (its USB cable, "
+            "`delineate devices`), then unlock and home."
+        )
+        if outcome == "silent":
+            return BenchTimeoutError(
+                f"{name}: the bench on {self.port} stopped answering status requests (not a "
+                f"line for {STATUS_SILENCE_S:g} s, after {waited_s:.1f} s of {name}){what}."
+                + stopped
+                + advice
+            )
+        if outcome == "runaway":
+            return BenchTimeoutError(
+                f"{name}: the bench kept streaming force samples past the longest this probe "
+                f"can run ({pending.max_samples} samples, {waited_s:.1f} s): its firmware did "
+                "not end the probe." + stopped + " Power-cycle the bench and home it."
+            )
+        moving = (
+            f" (waited {waited_s:.1f} s while its axes moved)" if waited_s > timeout_s + 0.5 else ""
+        )
+        return BenchTimeoutError(
+            f"{name}: the bench on {self.port} did not answer within {timeout_s:.1f} s"
+            f"{moving}{what}." + stopped + advice
+        )
 
     def _reboot_error(self, name: str) -> BenchError:
         """The error for a command cut short by a reboot, after catching up with the bench:
@@ -480,6 +653,12 @@ class SerialBench:
 
     def _error(self, name: str, reply: wire.Error, collected: list[wire.Message]) -> Exception:
         text = wire.ERRORS.get(reply.code, reply.text)
+        if reply.code == 1:
+            return _ChecksumRefused(
+                f"{name}: the bench refused the frame's check every time it was sent: the "
+                "link corrupts lines (check the USB cable), or the firmware speaks another "
+                "protocol version"
+            )
         if reply.code == 4:
             return OutOfWorkspaceError(
                 f"{name}: target outside the bench's soft limits; nothing was moved"
@@ -507,7 +686,12 @@ class SerialBench:
         if not self._status_event.wait(timeout_s) or self._status is None:
             if not self._connected:
                 raise DeviceDisconnectedError(f"the bench on {self.port} is disconnected")
-            raise TimeoutError(f"no status report from the bench within {timeout_s} s")
+            raise BenchTimeoutError(
+                f"no status report from the bench on {self.port} within {timeout_s:g} s of "
+                f"asking (it answers within a millisecond when its firmware runs; "
+                f"{self.malformed_lines} unparsable line(s) so far). Check that it is powered "
+                "and its USB cable is in"
+            )
         return self._status
 
     def position(self) -> StagePosition:
@@ -538,9 +722,34 @@ class SerialBench:
     # -- motion ----------------------------------------------------------------------------
 
     def home(self) -> None:
-        """Home Z, X, Y on their switches (clears an alarm on success)."""
-        self._command("HOME", timeout_s=240.0, motion=True)
+        """Home Z, X, Y on their switches (clears an alarm on success). A tool left
+        pressing into the sample (a force-limit stop) is lifted out first: the firmware's
+        Z seek is a pure lift-off."""
+        self._command("HOME", timeout_s=self._home_timeout(), motion=True)
         self._alarm = None
+
+    def _home_timeout(self) -> float:
+        """The longest HOME can take at the bench's homing settings, s: on each axis a
+        seek over 1.5 times its travel at ``home_feed``, two pull-offs at ``home_feed``
+        and a slow re-approach over two pull-offs at ``home_slow``; plus a half and 3 s."""
+        feed = self.settings.get("home_feed", 5.0)
+        slow = self.settings.get("home_slow", 1.0)
+        pulloff = self.settings.get("home_pulloff", 2.0)
+        total = 0.0
+        for axis in "zxy":
+            travel = self.settings.get(f"travel_{axis}", 200.0)
+            total += 1.5 * travel / feed + 2 * pulloff / feed + 2 * pulloff / slow
+        return total * 1.5 + 3.0
+
+    def relieve(self) -> StagePosition:
+        """Lift the tool straight up out of whatever it presses into, in any state (a
+        latched alarm stays latched): at the homing slow rate until the force is off the
+        sensor, then one homing pull-off more, or to the top. Never moves down."""
+        travel = self.settings.get("travel_z", 80.0)
+        slow = self.settings.get("home_slow", 1.0)
+        pulloff = self.settings.get("home_pulloff", 2.0)
+        self._command("RELIEVE", timeout_s=(1.5 * travel + pulloff) / slow * 1.5 + 3.0, motion=True)
+        return self.position()
 
     def _move_timeout(self, target: tuple[float, float, float], feed: float | None = None) -> float:
         here = self._status.position_mm if self._status else (0.0, 0.0, 0.0)
@@ -559,15 +768,33 @@ class SerialBench:
                 raise OutOfWorkspaceError(f"target {name}={value} mm is not a finite number")
         here = self.position()
         z = here.z_mm if z_mm is None else z_mm
+        self._check_in_travel(x_mm, y_mm, z)
         self._command(
             "MOVE", x_mm, y_mm, z, timeout_s=self._move_timeout((x_mm, y_mm, z)), motion=True
         )
         return self.position()
 
+    def _check_in_travel(self, x_mm: float, y_mm: float, z_mm: float) -> None:
+        """Refuse, before sending, a target the firmware's soft limits would refuse."""
+        lows = (SOFT_MARGIN_MM, SOFT_MARGIN_MM, 0.0)
+        highs = (
+            self.settings.get("travel_x", 200.0),
+            self.settings.get("travel_y", 200.0),
+            self.settings.get("travel_z", 80.0) - SOFT_MARGIN_MM,
+        )
+        for axis, value, low, high in zip("XYZ", (x_mm, y_mm, z_mm), lows, highs):
+            if not low <= value <= high:
+                raise OutOfWorkspaceError(
+                    f"target {axis}={value:g} mm is outside the bench's soft limits "
+                    f"({low:g}–{high:g} mm); nothing was moved"
+                )
+
     def retract(self, z_mm: float | None = None) -> StagePosition:
         """Lift the tool to ``z_mm`` (default: the safe height)."""
         here = self.position()
         target = self.safe_z_mm if z_mm is None else z_mm
+        if not math.isfinite(target):
+            raise OutOfWorkspaceError(f"retract height {target} mm is not a finite number")
         timeout = self._move_timeout((here.x_mm, here.y_mm, target))
         self._command("RETRACT", target, timeout_s=timeout, motion=True)
         return self.position()
@@ -593,9 +820,23 @@ class SerialBench:
 
     def _run_probe(self, feed: float, threshold: float, depth: float, dwell: float) -> _ProbeRun:
         """One ``PROBE`` (feed mm/s, threshold N, depth mm, dwell s): its samples and end."""
+        rate_z = self.settings.get("rate_z", 10.0)
+        travel_z = self.settings.get("travel_z", 80.0)
+        for what, value, ok in (
+            ("feed", feed, 0 < feed <= rate_z),
+            ("depth", depth, 0 < depth <= travel_z),
+            ("dwell", dwell, 0 <= dwell <= 10.0),
+        ):
+            if not ok:
+                raise ValueError(
+                    f"probe {what} {value:g} is outside what the bench accepts (feed up to "
+                    f"rate_z={rate_z:g} mm/s, depth up to travel_z={travel_z:g} mm, dwell up "
+                    "to 10 s); nothing was moved"
+                )
         samples: list[tuple[float, wire.Sample]] = []
         messages: list[wire.Message] = []
-        timeout = depth / feed + dwell + 5.0
+        longest_s = depth / feed + dwell
+        timeout = longest_s + 5.0
         try:
             self._command(
                 "PROBE",
@@ -607,6 +848,9 @@ class SerialBench:
                 motion=True,
                 samples=samples,
                 sink=messages,
+                # the descent and dwell at 1 kHz, a fifth more and a second: counted in the
+                # firmware's own time, so a slow host or simulator needs no more
+                max_samples=int(longest_s * PROBE_SAMPLE_RATE_HZ * 1.2) + 1000,
             )
         except AlarmError:
             # A probe that tripped the force limit (or was aborted) still reports its samples.
@@ -615,7 +859,14 @@ class SerialBench:
         ends = [m for m in messages if isinstance(m, wire.ProbeEnd)]
         if not ends:
             raise ProtocolError("the bench ended PROBE without a [PRB ...] line")
-        return _ProbeRun(samples, ends[0])
+        end = ends[0]
+        if len(samples) > end.n:
+            raise ProtocolError(
+                f"the bench says it streamed {end.n} samples for the probe, and "
+                f"{len(samples)} arrived: the extra sample lines are not the probe's; its "
+                "trace is not trusted. Check the USB cable"
+            )
+        return _ProbeRun(samples, end)
 
     def set_force_listener(self, listener: ForceListener | None) -> None:
         """Report each streamed descent sample to ``listener`` as it arrives."""
@@ -677,6 +928,13 @@ class SerialBench:
             raise ProtocolError("the bench streamed no samples for the probe")
         seqs = _unwrapped_sequence([s.seq for _, s in run.samples])
         stop = _stop_count(seqs, run.end.stop_seq)
+        # the stop sample may be lost with the few after it, never more than a full ring
+        if not 0 <= stop <= int(seqs[-1]) + FIRMWARE_SAMPLE_RING:
+            raise ProtocolError(
+                f"the probe's end names sample {run.end.stop_seq} as where the descent "
+                f"stopped, outside the samples streamed (counters {int(seqs[0])}–"
+                f"{int(seqs[-1])}): the trace is not trusted. Check the USB cable"
+            )
         stop_index = max(int(np.searchsorted(seqs, stop, side="right")) - 1, 0)
         dropped = max(int(seqs[-1]), stop) + 1 - seqs.size  # counted from 0 at each PROBE
         t_us = np.unwrap(

@@ -7,11 +7,13 @@ received line into a typed message, and malformed lines raise ``ProtocolError``.
 from __future__ import annotations
 
 import re
+import zlib
 from dataclasses import dataclass
 
 from hardware.errors import ProtocolError
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
+"""Protocol 2 checks each frame with a CRC-32; protocol 1 used an XOR of its bytes."""
 BAUD = 500_000
 
 STATUS = b"?"
@@ -44,8 +46,18 @@ PROBE_REASONS = ("threshold", "depth_limit", "soft_limit", "force_limit", "abort
 MAX_LINE = 96
 
 
+NUMBER_INT_DIGITS = 6
+"""The firmware refuses a number with more digits before its decimal point."""
+
+
 def checksum(text: str) -> int:
-    """XOR of the bytes of ``text``."""
+    """The frame check of ``text``: CRC-32 (zlib's, IEEE 802.3) of its ASCII bytes."""
+    return zlib.crc32(text.encode("ascii"))
+
+
+def legacy_checksum(text: str) -> int:
+    """Protocol 1's frame check, the XOR of the bytes of ``text``: only to ask an old
+    firmware its version, so that it can be named."""
     value = 0
     for byte in text.encode("ascii"):
         value ^= byte
@@ -53,10 +65,11 @@ def checksum(text: str) -> int:
 
 
 def frame(seq: int, command: str, *args: float | int | str) -> bytes:
-    """The framed line ``N<seq> COMMAND args*HH\\n`` as bytes.
+    """The framed line ``N<seq> COMMAND args*HHHHHHHH\\n`` as bytes.
 
     Numbers are written with up to 4 decimals (mm, mm/s, N). Raises ``ValueError`` for a
-    sequence number out of 0–65535, a bad command name or a line over 96 bytes.
+    sequence number out of 0–65535, a bad command name, a number the firmware would
+    refuse for its length (over 6 digits before the point) or a line over 96 bytes.
     """
     if not 0 <= seq <= 65535:
         raise ValueError(f"sequence number {seq} outside 0..65535")
@@ -73,12 +86,21 @@ def frame(seq: int, command: str, *args: float | int | str) -> bytes:
             if number != number or number in (float("inf"), float("-inf")):
                 raise ValueError(f"argument {arg!r} is not a finite number")
             text = f"{number:.4f}".rstrip("0").rstrip(".")
+            if len(text.lstrip("-").split(".")[0]) > NUMBER_INT_DIGITS:
+                raise ValueError(f"argument {arg!r} has over {NUMBER_INT_DIGITS} digits")
             parts.append("0" if text in ("-0", "") else text)
     body = " ".join(parts)
-    line = f"{body}*{checksum(body):02X}"
+    line = f"{body}*{checksum(body):08X}"
     if len(line) > MAX_LINE:
         raise ValueError(f"line {line!r} is longer than {MAX_LINE} bytes")
     return (line + "\n").encode("ascii")
+
+
+def legacy_version_query(seq: int) -> bytes:
+    """``VER`` framed as protocol 1 framed it (``*HH``, XOR): a protocol-1 firmware
+    refuses every protocol-2 frame as a checksum error, and answers only this."""
+    body = f"N{seq} VER"
+    return f"{body}*{legacy_checksum(body):02X}\n".encode("ascii")
 
 
 @dataclass(frozen=True)

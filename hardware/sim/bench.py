@@ -40,6 +40,10 @@ from hardware.sim.world import TABLE, World
 
 SAMPLE_RATE_HZ = 1000.0
 FORCE_LIMIT_N = 4.5
+RELIEF_RATE_MM_S = 1.0
+"""``relieve()`` lifts at the firmware's default ``home_slow``, mm/s."""
+RELIEF_PULLOFF_MM = 2.0
+"""...and ends this far above the surface (the firmware's default ``home_pulloff``), mm."""
 Z_MIN_MM = 0.5
 """Lowest tool height the soft limit allows (the table is at 0), mm."""
 TABLE_STIFFNESS_N_PER_MM = 2000.0
@@ -192,6 +196,21 @@ class SimBench:
         height = self.params.safe_z_mm if z_mm is None else z_mm
         x, y, _ = self._position
         return self.move_to(float(x), float(y), height)
+
+    def relieve(self) -> StagePosition:
+        """Lift the tool straight up out of the sample, in any state (a latched alarm
+        stays latched), at the firmware's homing slow rate: to a pull-off above where the
+        last probe met the surface (the force is off the sensor there), or to the top."""
+        with self._lock:
+            x, y, z = (float(v) for v in self._position)
+            outcome = self.last_outcome
+            surface = outcome.true_contact_z_mm if outcome is not None else None
+            clear = (z if surface is None else max(z, surface)) + RELIEF_PULLOFF_MM
+            top = max(z, self.params.z.travel_mm - 0.5)
+            target = quantize(np.array([x, y, min(clear, top)]), self.params)
+            self._pass_time((float(target[2]) - z) / RELIEF_RATE_MM_S)
+            self._position = target
+            return self.position()
 
     def stop(self) -> None:
         """Feed hold: end the motion in progress (a probe ends with ``aborted``)."""
