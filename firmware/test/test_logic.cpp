@@ -4,6 +4,8 @@
 #include <stdio.h>
 #include <string.h>
 
+#include <algorithm>
+
 #include "planner.h"
 #include "protocol.h"
 #include "safety.h"
@@ -132,27 +134,33 @@ static void test_frame_check_catches_byte_errors() {
         if (proto::parse_line(bad, &c) == proto::E_NONE) ++undetected;
       }
     }
-    // pairs: the CRC is linear, so a pair is missed only if two single errors have the
-    // same syndrome; checked over the body (the check digits are compared directly)
-    size_t body_n = strlen(body);
-    static uint32_t syndromes[128 * 255];
-    size_t k = 0;
-    for (size_t i = 0; i < body_n; ++i) {
-      for (int e = 1; e < 256; ++e) {
-        memcpy(bad, body, body_n + 1);
-        bad[i] = (char)(bad[i] ^ e);
-        syndromes[k++] = reference_crc32(bad, body_n) ^ reference_crc32(body, body_n);
-      }
-    }
-    for (size_t a = 0; a < k; ++a) {
-      if (syndromes[a] == 0) ++undetected;
-      for (size_t b = a + 1; b < k; ++b)
-        if (syndromes[a] == syndromes[b] && a / 255 != b / 255) ++undetected;
-    }
-    tried += (long)(k * (k - 1) / 2);
   }
-  CHECK(tried > 1000000);
+  CHECK(tried > 10000);
   CHECK(undetected == 0);
+
+  // Pairs of byte errors anywhere in any frame of up to 96 bytes (a body of up to 87
+  // before "*" and the 8 check digits). The CRC is linear: an error's syndrome depends
+  // only on its value and its distance from the end, and a pair goes unseen only if two
+  // single errors at different distances have the same syndrome. So: all 87 x 255
+  // syndromes distinct (and none 0) proves it for every body of up to 87 bytes.
+  const size_t longest = LINE_MAX - 1 - CHECK_DIGITS;
+  static char zeros[LINE_MAX], one[LINE_MAX];
+  static uint32_t syndromes[LINE_MAX * 255];
+  size_t k = 0;
+  uint32_t base = reference_crc32(zeros, longest);
+  for (size_t at = 0; at < longest; ++at) {
+    for (int e = 1; e < 256; ++e) {
+      memcpy(one, zeros, longest);
+      one[at] = (char)e;
+      syndromes[k++] = reference_crc32(one, longest) ^ base;
+    }
+  }
+  std::sort(syndromes, syndromes + k);
+  size_t zero_or_same = syndromes[0] == 0 ? 1 : 0;
+  for (size_t i = 1; i < k; ++i)
+    if (syndromes[i] == syndromes[i - 1]) ++zero_or_same;
+  CHECK(k == longest * 255);
+  CHECK(zero_or_same == 0);
 }
 
 // Random lines and damaged frames: the parser never reads out of bounds (the test is
