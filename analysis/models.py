@@ -8,10 +8,12 @@ Sensor sets (feature names from ``analysis.features``):
 
 Models are ``StandardScaler`` + an RBF ``SVC`` with sigmoid-calibrated probabilities (``svm``) or
 ``StandardScaler`` + ``MLPClassifier`` (``mlp``). They are saved with skops (not
-pickle) together with their feature names, classes, sensor set and library versions;
-loading refuses files containing anything but scikit-learn and numpy types (and the
-types a registered classifier kind declares), and predicting refuses data whose
-features do not match.
+pickle) together with their feature names, classes, sensor set and library versions.
+A model file is data, never code: loading accepts exactly the types delineate's own
+saved models hold (skops' default-trusted scikit-learn and numpy types and
+``SAVED_MODEL_TYPES``), plus those a registered classifier kind declares, refuses
+anything else by name before a single object is built, and checks the payload's
+fields; predicting refuses data whose features do not match.
 
 More kinds plug in without editing the application: a plug-in module (see
 ``analysis.planning.load_plugins``: the ``delineate.plans`` entry points or
@@ -37,6 +39,17 @@ SENSOR_SETS: tuple[str, ...] = ("force", "mic_left", "mic_right", "audio", "all"
 MODEL_KINDS: tuple[str, ...] = ("svm", "mlp")
 """The built-in kinds; ``classifier_kinds()`` adds the registered ones."""
 FORMAT_VERSION = 1
+SAVED_MODEL_TYPES: frozenset[str] = frozenset(
+    {
+        "sklearn.calibration._CalibratedClassifier",
+        "sklearn.calibration._SigmoidCalibration",
+        "sklearn.neural_network._stochastic_optimizers.AdamOptimizer",
+    }
+)
+"""The types a model ``train`` saves holds beyond those skops trusts by default (the test
+suite checks this list against what every built-in kind and sensor set writes). A file
+holding any other type (``numpy.lib.npyio.DataSource``, whose clean-up deletes a
+directory of the file's choosing, say) is refused unread."""
 
 ClassifierFactory = Callable[[int], Any]
 """``(seed) -> an unfitted scikit-learn classifier`` with ``predict_proba``."""
@@ -300,35 +313,106 @@ def _plain(value: Any) -> Any:
 
 
 def load(path: Path) -> Model:
-    """Read a model saved by :func:`save`, trusting only scikit-learn and numpy types and
-    those that registered classifier kinds declare (plug-ins are loaded first)."""
+    """Read a model saved by :func:`save`. Refuses (``ModelError``, naming the file and the
+    first offending type or field) a file that holds any type beyond what delineate's
+    models hold (``SAVED_MODEL_TYPES``, and those registered classifier kinds declare;
+    plug-ins are loaded first), or whose payload is not a delineate model."""
     import skops.io as sio
 
-    if not path.exists():
-        raise ModelError(f"no model file at {path}")
     try:
+        if not path.is_file():
+            raise ModelError(f"no model file at {path}")
         untrusted = sio.get_untrusted_types(file=path)
+    except ModelError:
+        raise
+    except PermissionError:
+        raise ModelError(f"{path}: cannot read the model file (permission denied)") from None
     except Exception as error:
         raise ModelError(f"{path} is not a skops model file: {error}") from None
-    unexpected = [t for t in untrusted if not t.startswith(("sklearn.", "numpy."))]
-    if unexpected:
+    allowed = set(SAVED_MODEL_TYPES)
+    if any(t not in allowed for t in untrusted):
         classifier_kinds()
-        declared = {t for kind in CLASSIFIERS.values() for t in kind.trusted}
-        unexpected = [t for t in unexpected if t not in declared]
+        allowed |= {t for kind in CLASSIFIERS.values() for t in kind.trusted}
+    unexpected = [t for t in untrusted if t not in allowed]
     if unexpected:
+        more = f" (and {len(unexpected) - 1} more)" if len(unexpected) > 1 else ""
         raise ModelError(
-            f"{path} contains types this loader does not trust: {unexpected} (a plug-in "
-            "classifier kind must declare them: register_classifier(..., trusted=...))"
+            f"{path} holds the type {unexpected[0]}{more}, which delineate's models never "
+            "contain: refused unread (a model file is data, not code; a plug-in classifier "
+            "kind must declare its own types: register_classifier(..., trusted=...))"
         )
-    payload = sio.load(path, trusted=untrusted)
+    try:
+        payload = sio.load(path, trusted=list(untrusted))
+    except Exception as error:
+        raise ModelError(f"{path}: the model file is corrupt: {error}") from None
+    return _model_from_payload(path, payload)
+
+
+def _model_from_payload(path: Path, payload: Any) -> Model:
+    """The model a loaded payload describes, each field checked (``ModelError``)."""
     if not isinstance(payload, dict) or payload.get("format_version") != FORMAT_VERSION:
         raise ModelError(f"{path} is not a delineate model (format {FORMAT_VERSION})")
+
+    def field_of(name: str, kind: type) -> Any:
+        if name not in payload:
+            raise ModelError(f"{path}: the model lacks its '{name}' field")
+        value = payload[name]
+        if not isinstance(value, kind):
+            raise ModelError(
+                f"{path}: the model's '{name}' is a {type(value).__name__}, not a {kind.__name__}"
+            )
+        return value
+
+    kind = field_of("kind", str)
+    sensors = field_of("sensors", str)
+    names = field_of("feature_names", list)
+    classes = field_of("classes", list)
+    versions = field_of("versions", dict)
+    metrics = field_of("metrics", dict)
+    pipeline = payload.get("pipeline")
+    if sensors not in SENSOR_SETS:
+        raise ModelError(
+            f"{path}: unknown sensor set {sensors!r} (one of {', '.join(SENSOR_SETS)})"
+        )
+    if not names or not all(isinstance(n, str) for n in names) or len(set(names)) != len(names):
+        raise ModelError(f"{path}: the model's feature names are not distinct names")
+    expected = len(feature_names(sensors))
+    if len(names) != expected:
+        raise ModelError(
+            f"{path}: a '{sensors}' model has {expected} features, this one names {len(names)}"
+        )
+    if len(classes) < 2 or not all(isinstance(c, str) and c for c in classes):
+        raise ModelError(f"{path}: the model's classes are not two or more material names")
+    if len(set(classes)) != len(classes):
+        raise ModelError(f"{path}: the model names a class twice")
+    if not hasattr(pipeline, "predict_proba"):
+        raise ModelError(f"{path}: the model's pipeline gives no probabilities (predict_proba)")
+    fitted = getattr(pipeline, "n_features_in_", len(names))
+    if fitted != len(names):
+        raise ModelError(
+            f"{path}: the pipeline takes {fitted} features, the model names {len(names)}"
+        )
+    fitted_classes = [str(c) for c in getattr(pipeline, "classes_", classes)]
+    if fitted_classes != [str(c) for c in classes]:
+        raise ModelError(
+            f"{path}: the pipeline's classes {fitted_classes} are not the model's {classes}"
+        )
     return Model(
-        pipeline=payload["pipeline"],
-        kind=payload["kind"],
-        sensors=payload["sensors"],
-        feature_names=list(payload["feature_names"]),
-        classes=list(payload["classes"]),
-        versions=dict(payload["versions"]),
-        metrics=dict(payload["metrics"]),
+        pipeline=pipeline,
+        kind=kind,
+        sensors=sensors,
+        feature_names=list(names),
+        classes=list(classes),
+        versions={str(k): str(v) for k, v in versions.items()},
+        metrics=dict(metrics),
     )
+
+
+def is_loadable(path: Path) -> str | None:
+    """``None`` if ``path`` is a model :func:`load` accepts, else the reason it refuses it
+    (what ``review`` and ``serve`` check before they offer a file)."""
+    try:
+        load(path)
+    except ModelError as error:
+        return str(error)
+    return None

@@ -6,7 +6,15 @@ import numpy as np
 import pytest
 
 from analysis.features import audio_window, probe_features
-from analysis.models import ModelError, feature_names, load, save, train
+from analysis.models import (
+    SAVED_MODEL_TYPES,
+    ModelError,
+    feature_names,
+    is_loadable,
+    load,
+    save,
+    train,
+)
 from hardware.sim.bench import SimBench
 from tests.conftest import probe_at, raster_points
 
@@ -33,7 +41,7 @@ def dataset():
 
 @pytest.mark.parametrize("kind", ["svm", "mlp"])
 @pytest.mark.parametrize("sensors", ["force", "mic_left", "mic_right", "audio", "all"])
-def test_models_separate_the_materials(dataset, kind, sensors):
+def test_models_separate_the_materials(dataset, kind, sensors, tmp_path):
     """Each sensor set alone tells these three materials apart on the simulator, on
     held-out probes and in stratified cross-validation."""
     rows, labels = dataset
@@ -47,6 +55,23 @@ def test_models_separate_the_materials(dataset, kind, sensors):
     probabilities = model.predict_proba(rows)
     assert probabilities.shape == (len(rows), 3)
     assert np.allclose(probabilities.sum(axis=1), 1.0)
+    assert saved_types(model, tmp_path) <= SAVED_MODEL_TYPES  # what load() trusts
+
+
+def saved_types(model, folder) -> set[str]:
+    """The types skops would not trust by default in ``model`` saved as a file."""
+    import skops.io as sio
+
+    return set(sio.get_untrusted_types(file=save(model, folder / "types.skops")))
+
+
+def test_the_trusted_types_are_exactly_what_train_saves(dataset, tmp_path):
+    rows, labels = dataset
+    seen: set[str] = set()
+    for kind in ("svm", "mlp"):
+        model, _ = train(rows, labels, kind=kind, sensors="force", seed=0)
+        seen |= saved_types(model, tmp_path)
+    assert seen == SAVED_MODEL_TYPES  # no type trusted that no model of ours holds
 
 
 def test_save_load_round_trip(dataset, tmp_path):
@@ -87,3 +112,94 @@ def test_a_file_that_is_not_a_model_is_refused(tmp_path):
         load(bad)
     with pytest.raises(ModelError, match="no model file"):
         load(tmp_path / "missing.skops")
+
+
+def crafted_model(path, target) -> str:
+    """A skops file whose "pipeline" is a numpy ``DataSource`` set to clean up ``target``
+    (a directory) when it is collected: what a hostile file in a shared folder could be.
+    Returns the type's name as skops reports it."""
+    import skops.io as sio
+    from numpy.lib import npyio
+
+    source = npyio.DataSource(str(target.parent / "scratch"))
+    source._destpath = str(target)
+    source._istmpdest = True
+    payload = {"format_version": 1, "pipeline": source, "kind": "svm", "sensors": "force"}
+    try:
+        sio.dump(payload, path)
+    finally:
+        source._istmpdest = False  # not here, in the test: only in a loader that trusts it
+    return next(t for t in sio.get_untrusted_types(file=path) if "DataSource" in t)
+
+
+def test_a_model_file_that_would_delete_a_directory_is_refused_unread(tmp_path):
+    import gc
+
+    target = tmp_path / "precious"
+    target.mkdir()
+    (target / "data.txt").write_text("keep me")
+    path = tmp_path / "evil.skops"
+    type_name = crafted_model(path, target)
+    with pytest.raises(ModelError, match=f"holds the type {type_name}") as caught:
+        load(path)
+    gc.collect()
+    assert (target / "data.txt").read_text() == "keep me"
+    assert str(path) in str(caught.value)
+    assert is_loadable(path) is not None
+
+
+def _resaved(model, tmp_path, **changes):
+    """``model`` saved with payload fields changed (``None`` removes one)."""
+    import skops.io as sio
+
+    payload = {
+        "format_version": 1,
+        "pipeline": model.pipeline,
+        "kind": model.kind,
+        "sensors": model.sensors,
+        "feature_names": list(model.feature_names),
+        "classes": list(model.classes),
+        "versions": dict(model.versions),
+        "metrics": {},
+    }
+    for key, value in changes.items():
+        if value is None:
+            payload.pop(key)
+        else:
+            payload[key] = value
+    path = tmp_path / "changed.skops"
+    sio.dump(payload, path)
+    return path
+
+
+@pytest.mark.parametrize(
+    ("changes", "message"),
+    [
+        ({"kind": None}, "lacks its 'kind' field"),
+        ({"classes": "pla15"}, "'classes' is a str, not a list"),
+        ({"sensors": "thermal"}, "unknown sensor set 'thermal'"),
+        ({"feature_names": ["stiffness_n_per_mm"]}, "has 27 features, this one names 1"),
+        ({"classes": ["pla15", "pla15", "tpu"]}, "names a class twice"),
+        ({"classes": ["a", "b", "c"]}, "pipeline's classes"),
+        ({"pipeline": [1, 2]}, "no probabilities"),
+    ],
+    ids=["no-kind", "classes-str", "sensors", "features", "twice", "fitted-classes", "pipeline"],
+)
+def test_a_malformed_model_is_refused_with_the_field_named(dataset, tmp_path, changes, message):
+    rows, labels = dataset
+    model, _ = train(rows, labels, kind="svm", sensors="all")
+    path = _resaved(model, tmp_path, **changes)
+    with pytest.raises(ModelError, match=message):
+        load(path)
+
+
+def test_review_offers_only_the_models_that_load(dataset, tmp_path):
+    from app.console.review import review_models
+
+    rows, labels = dataset
+    model, _ = train(rows, labels, kind="svm", sensors="force")
+    save(model, tmp_path / "good.skops")
+    crafted_model(tmp_path / "evil.skops", tmp_path)
+    (tmp_path / "garbage.skops").write_bytes(b"PK\x03\x04 not really")
+    offered = review_models([tmp_path], [])()
+    assert [p.name for p in offered] == ["good.skops"]

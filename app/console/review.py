@@ -397,7 +397,25 @@ def list_session_dirs(parent: Path) -> list[Path]:
 
 
 def review_models(directories: list[Path], extra: list[Path]) -> Callable[[], list[Path]]:
-    """A function listing the ``.skops`` models in ``directories`` plus ``extra`` ones."""
+    """A function listing the ``.skops`` models in ``directories`` plus ``extra`` ones that
+    ``analysis.models.load`` accepts. A file dropped into a shared sessions folder is
+    untrusted: one that holds anything but a delineate model's types, or a malformed
+    model, is left out (and logged once), never offered to a reviewer."""
+    from analysis.models import is_loadable
+
+    verdicts: dict[tuple[Path, float, int], str | None] = {}
+
+    def acceptable(path: Path) -> bool:
+        try:
+            stat = path.stat()
+        except OSError:
+            return False
+        key = (path, stat.st_mtime, stat.st_size)
+        if key not in verdicts:
+            verdicts[key] = is_loadable(path)
+            if verdicts[key] is not None:
+                log.warning("not offering the model %s: %s", path, verdicts[key])
+        return verdicts[key] is None
 
     def models() -> list[Path]:
         found = list(extra)
@@ -406,7 +424,8 @@ def review_models(directories: list[Path], extra: list[Path]) -> Callable[[], li
                 found += sorted(directory.glob("*.skops"))
         unique: dict[str, Path] = {}
         for path in found:
-            unique.setdefault(path.name, path)
+            if path.name not in unique and acceptable(path):
+                unique[path.name] = path
         return list(unique.values())
 
     return models
