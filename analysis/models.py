@@ -24,6 +24,7 @@ and ``--model FILE`` loads what it saved (docs/EXTENDING.md).
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -298,7 +299,13 @@ def save(model: Model, path: Path) -> Path:
         "metrics": _plain(model.metrics),
     }
     path.parent.mkdir(parents=True, exist_ok=True)
-    sio.dump(payload, path)
+    # atomically: a crash leaves the old file or the new one, never half of either
+    temporary = path.with_name(f".{path.name}.{os.getpid()}.partial")
+    try:
+        sio.dump(payload, temporary)
+        os.replace(temporary, path)
+    finally:
+        temporary.unlink(missing_ok=True)
     return path
 
 

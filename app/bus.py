@@ -168,12 +168,17 @@ class EventBus:
 
         return unsubscribe
 
-    def publish(self, event: Event) -> None:
-        """Deliver ``event`` to every matching subscriber, in order."""
+    def publish(self, event: Event, *, views_only: bool = False) -> None:
+        """Deliver ``event`` to every matching subscriber, in order. A critical
+        subscriber's failure (the session could not record it) is raised at once and
+        the event goes no further; ``views_only`` delivers to the others alone (a job
+        state the session could not record must still reach every browser)."""
         with self._lock:
             subscriptions = list(self._subscriptions)
         for sub in subscriptions:
             if sub.kinds is not None and not isinstance(event, sub.kinds):
+                continue
+            if sub.critical and views_only:
                 continue
             if sub.critical:
                 sub.callback(event)

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
+import signal
 import sys
-import time
+import threading
+from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
 from typing import Annotated, Literal
@@ -109,6 +112,22 @@ def probe(
         print(f"  plot          {summary['plot']}")
 
 
+@contextlib.contextmanager
+def until_stopped() -> Iterator[threading.Event]:
+    """A block that Ctrl-C (SIGINT, anywhere in it) or SIGTERM (what `kill` and service
+    managers send) ends quietly; the event is set by SIGTERM. Installed before anything
+    is printed, so a signal sent as soon as the console says it is up is still a clean
+    stop."""
+    stop = threading.Event()
+    previous = signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    try:
+        yield stop
+    except KeyboardInterrupt:
+        pass
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def serve(
     scene: str = "materials",
     host: str = "127.0.0.1",
@@ -191,15 +210,14 @@ def serve(
             else f"scene {scene}"
         )
         try:
-            print(f"delineate console: {app.url}  ({where}; Ctrl-C to stop)", flush=True)
-            print(f"  operator token: {app.token}  (observers need none)", flush=True)
-            print(f"  camera pose: {pose_source}", flush=True)
-            print(f"  classifier: {model_source}", flush=True)
-            print(f"  session: {app.session.directory}", flush=True)
-            while True:
-                time.sleep(1.0)
-        except KeyboardInterrupt:
-            pass
+            with until_stopped() as stop:
+                print(f"delineate console: {app.url}  ({where}; Ctrl-C to stop)", flush=True)
+                print(f"  operator token: {app.token}  (observers need none)", flush=True)
+                print(f"  camera pose: {pose_source}", flush=True)
+                print(f"  classifier: {model_source}", flush=True)
+                print(f"  session: {app.session.directory}", flush=True)
+                while not stop.wait(1.0):
+                    pass
         finally:
             app.close()
     finally:
@@ -224,16 +242,16 @@ def review(
     from app.console.review_app import open_review
 
     app = open_review(path, host=host, port=port, models=list(model))
-    print(
-        f"delineate review: {app.url}  ({len(app.sessions)} session(s); Ctrl-C to stop)", flush=True
-    )
-    for session in app.sessions[:10]:
-        print(f"  {session}", flush=True)
     try:
-        while True:
-            time.sleep(1.0)
-    except KeyboardInterrupt:
-        pass
+        with until_stopped() as stop:
+            print(
+                f"delineate review: {app.url}  ({len(app.sessions)} session(s); Ctrl-C to stop)",
+                flush=True,
+            )
+            for session in app.sessions[:10]:
+                print(f"  {session}", flush=True)
+            while not stop.wait(1.0):
+                pass
     finally:
         app.close()
 
@@ -523,6 +541,7 @@ def calibrate(
     capture_height_mm: float = 45.0,
     bench_file: Path | None = None,
     json_output: Annotated[bool, tyro.conf.arg(name="json")] = False,
+    force: bool = False,
 ) -> None:
     """Hand-eye calibration camera -> stage from the tool's laser spot.
 
@@ -542,9 +561,13 @@ def calibrate(
         capture_height_mm: Tool height above the touched surface while looking, mm.
         bench_file: TOML bench file.
         json_output: Print the statistics as one JSON object.
+        force: Replace a calibration file an earlier calibrate wrote (nothing else is
+            ever replaced).
     """
     from app.calibration import CalibrationPlan, pose_errors, run_calibration
+    from app.outputs import check_output, is_calibration_file
 
+    out = check_output(out, what="calibration", is_own=is_calibration_file, force=force)
     bench_config = _bench_config(bench, port, scene, seed, bench_file)
     device = build_bench(bench_config)
     try:
@@ -623,6 +646,9 @@ def sessions(
     )
 
     root = directory or default_sessions_dir()
+    if directory is not None and not directory.is_dir():
+        what = "is a file, not a folder of sessions" if directory.exists() else "does not exist"
+        raise SessionError(f"{directory} {what}")
     rows = []
     candidates = [root] if (root / DB_NAME).exists() else sorted(root.glob("*"))
     for path in candidates:
@@ -634,8 +660,12 @@ def sessions(
             rows.append({"session": str(path), "error": str(error)})
             continue
         try:
-            meta = reader.meta()
-            jobs = reader.jobs()
+            try:
+                meta = reader.meta()
+                jobs = reader.jobs()
+            except SessionError as error:
+                rows.append({"session": str(path), "error": str(error)})
+                continue
             live = session_in_use(path)
             for job in jobs:  # left active by a process that is gone: say so, as open would
                 if not live and job["state"] in ACTIVE_STATES:
@@ -660,14 +690,16 @@ def sessions(
             )
         finally:
             reader.close()
+    unreadable = [row for row in rows if "error" in row]
     if json_output:
         print(json.dumps(rows, indent=2))
+        if unreadable:
+            raise SystemExit(2)
         return
     if not rows:
         print(f"no sessions in {root}")
     for row in rows:
         if "error" in row:
-            print(f"{row['session']}: {row['error']}")
             continue
         states = ", ".join(f"job {j['id']} {j['state']} ({j['probes']})" for j in row["jobs"])
         live = "  [open in a running process]" if row["in_use"] else ""
@@ -677,23 +709,32 @@ def sessions(
         )
         if any(j["state"] == "interrupted" and j["kind"] == "scan" for j in row["jobs"]):
             print(f"    resume with: delineate scan --resume {row['session']}")
+    for row in unreadable:  # listed last, on stderr, and the exit code says so
+        print(f"delineate: error: {row['error']}", file=sys.stderr)
+    if unreadable:
+        raise SystemExit(2)
 
 
 def export(
     session: Annotated[Path, tyro.conf.Positional],
     to: Literal["parquet", "csv", "wav", "ply"],
     out: Path,
+    force: bool = False,
 ) -> None:
     """Export a session: features (parquet, csv), audio (wav), keyframe clouds (ply).
 
     Args:
         session: The session directory.
         to: Export format.
-        out: Directory to write into.
+        out: Folder to write into: a new or empty one, outside every session.
+        force: Replace a folder an earlier export wrote (nothing else is ever replaced).
     """
     from app.export import export_session
+    from app.outputs import check_output, is_export_folder, write_directory_atomically
 
-    written = export_session(session, to, out)
+    target = check_output(out, what="export", is_own=is_export_folder, force=force, directory=True)
+    with write_directory_atomically(target) as folder:
+        written = export_session(session, to, folder)
     print(f"wrote {len(written)} file(s) to {out}")
 
 
@@ -704,6 +745,7 @@ def train(
     sensors: Literal["force", "mic_left", "mic_right", "audio", "all"] = "all",
     seed: int = 0,
     json_output: Annotated[bool, tyro.conf.arg(name="json")] = False,
+    force: bool = False,
 ) -> None:
     """Train a material classifier from recorded sessions and print its metrics.
 
@@ -715,11 +757,14 @@ def train(
         sensors: Which features: force, mic_left, mic_right, audio or all.
         seed: Seed of the split and the fit.
         json_output: Print the metrics as JSON.
+        force: Replace a model file an earlier train wrote (nothing else is ever replaced).
     """
     from analysis.models import make_pipeline, save
     from analysis.models import train as fit
+    from app.outputs import check_output, is_model_file
     from app.training import labelled_rows
 
+    out = check_output(out, what="model", is_own=is_model_file, force=force)
     make_pipeline(model)  # an unknown kind is refused before any session is read
     rows, labels = labelled_rows(list(sessions))
     trained, metrics = fit(rows, labels, kind=model, sensors=sensors, seed=seed)
@@ -745,6 +790,7 @@ def report(
     quick: bool = False,
     seed: int = 0,
     json_output: Annotated[bool, tyro.conf.arg(name="json")] = False,
+    force: bool = False,
 ) -> None:
     """Re-run the paper's experiments on the simulated bench: figures, report.md, metrics.
 
@@ -753,10 +799,14 @@ def report(
         quick: Smaller rasters and fewer spokes (about a minute).
         seed: Simulator and model seed.
         json_output: Print metrics.json to stdout as well.
+        force: Replace a folder an earlier report wrote (nothing else is ever replaced).
     """
+    from app.outputs import check_output, is_report_folder, write_directory_atomically
     from app.report import run_report
 
-    metrics = run_report(out, quick=quick, seed=seed)
+    target = check_output(out, what="report", is_own=is_report_folder, force=force, directory=True)
+    with write_directory_atomically(target) as folder:
+        metrics = run_report(folder, quick=quick, seed=seed)
     if json_output:
         print(json.dumps(metrics))
     else:
@@ -823,18 +873,66 @@ COMMANDS = {
 }
 
 
+def describe_failure(error: BaseException) -> str:
+    """One line for an expected failure: what happened to what, and what to do."""
+    import errno
+    import sqlite3
+
+    if isinstance(error, KeyError) and error.args:
+        return str(error.args[0])
+    if isinstance(error, OSError) and not isinstance(error, BenchError):
+        where = f" ({error.filename})" if error.filename else ""
+        if error.errno == errno.ENOSPC:
+            return f"the disk is full{where}: free some space and run again"
+        if error.errno in (errno.EACCES, errno.EPERM):
+            return f"permission denied{where}: check who owns it and its mode"
+        if error.errno == errno.EROFS:
+            return f"the file system is read-only{where}"
+        return f"{error.strerror or error}{where}"
+    if isinstance(error, sqlite3.DatabaseError):
+        if "full" in str(error):
+            return "the disk is full: free some space and run again"
+        return f"a session database is corrupt or unreadable: {error}"
+    return str(error)
+
+
+EXPECTED_FAILURES: tuple[type[BaseException], ...] = (
+    BenchError,
+    SceneError,
+    ConfigError,
+    SessionError,
+    ValueError,
+    KeyError,
+    OSError,
+    TimeoutError,
+)
+"""What a user can cause (a bad file or value, a device, the disk, permissions, corrupt
+data, a timeout): one line on stderr and exit code 2. Anything else is a bug: a
+traceback. ``--debug`` (or ``DELINEATE_DEBUG=1``) shows the traceback always."""
+
+
 def main(argv: list[str] | None = None) -> None:
     """Entry point of the ``delineate`` console script."""
+    import os
+    import sqlite3
+
+    args = list(sys.argv[1:] if argv is None else argv)
+    debug = os.environ.get("DELINEATE_DEBUG", "") not in ("", "0")
+    if "--debug" in args:
+        args.remove("--debug")
+        debug = True
     try:
         tyro.extras.subcommand_cli_from_dict(
             COMMANDS,
             prog="delineate",
-            description="delineate: multimodal palpation bench for tissue boundary delineation.",
-            args=argv,
+            description="delineate: multimodal palpation bench for tissue boundary delineation. "
+            "--debug (or DELINEATE_DEBUG=1) shows a traceback with every error.",
+            args=args,
         )
-    except (BenchError, SceneError, ConfigError, SessionError, ValueError, KeyError) as error:
-        message = error.args[0] if isinstance(error, KeyError) and error.args else error
-        print(f"delineate: error: {message}", file=sys.stderr)
+    except (*EXPECTED_FAILURES, sqlite3.DatabaseError) as error:
+        if debug:
+            raise
+        print(f"delineate: error: {describe_failure(error)}", file=sys.stderr)
         raise SystemExit(2) from None
 
 

@@ -31,7 +31,7 @@ from app.bus import (
     ProbeStarted,
     Progress,
 )
-from app.session import Session
+from app.session import Session, SessionError, write_failure
 from hardware.errors import BenchError
 from hardware.interfaces import AudioInput, LiveForce, Motion, ProbeSettings, StopReason
 
@@ -215,7 +215,12 @@ class Worker:
     def _publish_state(self, job: Job, state: JobState, message: str = "") -> None:
         job.state = state
         job.message = message
-        self.bus.publish(JobStateChanged(self.clock(), job.id, state.value, message))
+        event = JobStateChanged(self.clock(), job.id, state.value, message)
+        try:
+            self.bus.publish(event)
+        except Exception as error:  # the session could not record it: tell the browsers
+            log.error("job %d's state %s could not be recorded: %s", job.id, state.value, error)
+            self.bus.publish(event, views_only=True)
 
     def _run(self) -> None:
         while True:
@@ -229,6 +234,8 @@ class Worker:
             self._current = job
             try:
                 self._execute(job)
+            except Exception:  # a bug: the worker lives on for the next job
+                log.exception("job %d ended with an unexpected error", job.id)
             finally:
                 self._current = None
                 job.done.set()
@@ -298,6 +305,9 @@ class Worker:
         except BenchError as error:
             final = JobState.FAILED
             message = "E-stop" if self._estopped.is_set() else f"{type(error).__name__}: {error}"
+        except SessionError as error:  # a full disk, say: what is committed stays
+            log.error("job %d failed: %s", job.id, error)
+            final, message = JobState.FAILED, str(error)
         except Exception as error:  # anything else: record it, never leave the job running
             log.exception("job %d failed", job.id)
             final, message = JobState.FAILED, f"{type(error).__name__}: {error}"
@@ -504,6 +514,14 @@ class SessionWriter:
         self._unsubscribe = bus.subscribe(self._on_event, priority=1000, critical=True)
 
     def _on_event(self, event) -> None:
+        import sqlite3
+
+        try:
+            self._record(event)
+        except (sqlite3.Error, OSError) as error:
+            raise write_failure(self.session.directory, error) from None
+
+    def _record(self, event) -> None:
         if isinstance(event, ProbeCompleted):
             probe_id = self.session.record_probe(
                 event.job_id, event.index, event.trace, event.clip, event.features

@@ -15,14 +15,16 @@ paused) ``interrupted``, and so are the jobs still queued behind it, which never
 from __future__ import annotations
 
 import fcntl
+import functools
 import io
 import json
+import logging
 import os
 import shutil
 import sqlite3
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -37,6 +39,8 @@ from hardware.interfaces import (
     RgbdFrame,
     StopReason,
 )
+
+log = logging.getLogger(__name__)
 
 SCHEMA_VERSION = 1
 DB_NAME = "session.sqlite"
@@ -103,6 +107,30 @@ CREATE TABLE IF NOT EXISTS events (
 
 class SessionError(Exception):
     """A session directory cannot be used (the message says why and what to do)."""
+
+
+class SessionWriteError(SessionError):
+    """Something could not be written into a session (a full disk, an I/O error); what
+    was committed before it stays."""
+
+
+def write_failure(directory: Path, error: BaseException) -> SessionWriteError:
+    """The error for a session write that failed with ``error``: what happened, and what
+    to do, in one line."""
+    import errno
+
+    text = str(error)
+    full = "full" in text.lower() or getattr(error, "errno", None) == errno.ENOSPC
+    what = "the disk is full" if full else f"a write failed ({text})"
+    advice = (
+        f"free some space, then `delineate scan --resume {directory}`"
+        if full
+        else "check the disk and its file system"
+    )
+    return SessionWriteError(
+        f"the session {directory} could not be written: {what}. Everything committed "
+        f"before is kept; {advice}"
+    )
 
 
 def default_sessions_dir() -> Path:
@@ -522,19 +550,79 @@ class Session:
         return len(indices)
 
 
+def _reading(method: Callable[..., Any]) -> Callable[..., Any]:
+    """A reader method whose database errors (a damaged file: bad pages, text that is not
+    UTF-8) and undecodable rows become one ``SessionError`` that names the session."""
+
+    @functools.wraps(method)
+    def read(self: SessionReader, *args: Any, **kwargs: Any) -> Any:
+        try:
+            return method(self, *args, **kwargs)
+        except sqlite3.DatabaseError as error:
+            raise SessionError(f"{self.directory}: corrupt ({error})") from None
+
+    return read
+
+
+def _open_read_only(directory: Path) -> sqlite3.Connection:
+    """The session's database, read-only. In a folder or file this process cannot write
+    (an archive, a colleague's share) SQLite cannot make the WAL's shared-memory file, so
+    it is opened as immutable instead: everything checkpointed is read."""
+    path = directory / DB_NAME
+    try:
+        if not os.access(path, os.R_OK):
+            raise SessionError(f"{directory}: cannot read {DB_NAME} (permission denied)")
+    except OSError as error:
+        raise SessionError(f"{directory}: cannot read {DB_NAME} ({error})") from None
+    last: sqlite3.DatabaseError | None = None
+    for query in ("mode=ro", "mode=ro&immutable=1"):
+        db = sqlite3.connect(
+            f"{path.resolve().as_uri()}?{query}", uri=True, check_same_thread=False
+        )
+        try:
+            db.execute("SELECT count(*) FROM meta").fetchone()
+            if "immutable" in query and Path(f"{path}-wal").exists():
+                log.warning(
+                    "%s is read-only: its last writes, still in %s-wal, cannot be read",
+                    directory,
+                    DB_NAME,
+                )
+            return db
+        except sqlite3.OperationalError as error:
+            db.close()
+            last = error
+            if "readonly" in str(error) or "unable to open" in str(error):
+                continue  # a read-only folder: try immutable
+            break
+        except sqlite3.DatabaseError as error:
+            db.close()
+            last = error
+            break
+    raise SessionError(f"{directory}: corrupt or not a session ({last})")
+
+
 class SessionReader:
-    """Read-only access: ordered events for review, tables for training, blobs."""
+    """Read-only access: ordered events for review, tables for training, blobs. Opens
+    sessions in read-only folders too; a damaged one raises ``SessionError`` naming the
+    session and, where it can, the row."""
 
     def __init__(self, directory: Path) -> None:
-        if not (directory / DB_NAME).exists():
+        try:
+            present = (directory / DB_NAME).exists()
+        except OSError as error:
+            raise SessionError(f"{directory}: cannot look inside ({error})") from None
+        if not present:
             raise SessionError(f"{directory} holds no session ({DB_NAME} is missing)")
         self.directory = directory
-        uri = f"file:{directory / DB_NAME}?mode=ro"
+        self._db = _open_read_only(directory)
+
+    def _json(self, text: Any, what: str) -> Any:
         try:
-            self._db = sqlite3.connect(uri, uri=True, check_same_thread=False)
-            self._db.execute("SELECT count(*) FROM meta").fetchone()
-        except sqlite3.DatabaseError as error:
-            raise SessionError(f"{directory} is corrupt or not a session: {error}") from None
+            return json.loads(text)
+        except (TypeError, ValueError) as error:
+            raise SessionError(
+                f"{self.directory}: corrupt ({what} is not valid JSON: {error})"
+            ) from None
 
     @classmethod
     def from_connection(cls, db: sqlite3.Connection, directory: Path) -> SessionReader:
@@ -546,15 +634,21 @@ class SessionReader:
     def close(self) -> None:
         self._db.close()
 
+    @_reading
     def meta(self) -> dict[str, Any]:
         """The session's metadata."""
-        return {k: json.loads(v) for k, v in self._db.execute("SELECT key, value FROM meta")}
+        return {
+            k: self._json(v, f"meta {k!r}")
+            for k, v in self._db.execute("SELECT key, value FROM meta")
+        }
 
+    @_reading
     def jobs(self) -> list[dict[str, Any]]:
         """Every job: id, kind, spec, state, message, probe count."""
         rows = self._db.execute("SELECT id FROM jobs ORDER BY id").fetchall()
         return [self.job(r[0]) for r in rows]
 
+    @_reading
     def job(self, job_id: int) -> dict[str, Any]:
         row = self._db.execute(
             "SELECT id, kind, spec, state, message, created_s, updated_s FROM jobs WHERE id=?",
@@ -570,7 +664,7 @@ class SessionReader:
         return {
             "id": row[0],
             "kind": row[1],
-            "spec": json.loads(row[2]),
+            "spec": self._json(row[2], f"the spec of job {row[0]}"),
             "state": row[3],
             "message": row[4],
             "created_s": row[5],
@@ -579,6 +673,7 @@ class SessionReader:
             "history": [{"time_s": t, "state": s, "message": m} for t, s, m in history],
         }
 
+    @_reading
     def probes(self, job_id: int | None = None) -> list[dict[str, Any]]:
         """Probe rows in commit order: id, job, index, x, y, times, stop reason, features,
         prediction."""
@@ -601,26 +696,30 @@ class SessionReader:
                 "started_s": r[5],
                 "ended_s": r[6],
                 "stop_reason": r[7],
-                "features": json.loads(r[8]),
-                "prediction": json.loads(r[9]) if r[9] else None,
+                "features": self._json(r[8], f"the features of probe {r[0]}"),
+                "prediction": self._json(r[9], f"the prediction of probe {r[0]}") if r[9] else None,
             }
             for r in rows
         ]
 
     def events(self) -> Iterator[dict[str, Any]]:
         """The event log in order (the review timeline replays it)."""
-        for seq, t, kind, job, probe, payload in self._db.execute(
-            "SELECT seq, time_s, kind, job_id, probe_id, payload FROM events ORDER BY seq"
-        ):
-            yield {
-                "seq": seq,
-                "time_s": t,
-                "kind": kind,
-                "job_id": job,
-                "probe_id": probe,
-                "payload": json.loads(payload),
-            }
+        try:
+            for seq, t, kind, job, probe, payload in self._db.execute(
+                "SELECT seq, time_s, kind, job_id, probe_id, payload FROM events ORDER BY seq"
+            ):
+                yield {
+                    "seq": seq,
+                    "time_s": t,
+                    "kind": kind,
+                    "job_id": job,
+                    "probe_id": probe,
+                    "payload": self._json(payload, f"event {seq}"),
+                }
+        except sqlite3.DatabaseError as error:
+            raise SessionError(f"{self.directory}: corrupt ({error})") from None
 
+    @_reading
     def _blob(self, probe_id: int, name: str) -> bytes | None:
         row = self._db.execute(
             "SELECT data FROM blobs WHERE probe_id=? AND name=?", (probe_id, name)

@@ -1075,14 +1075,26 @@ def test_the_console_runs_a_scan_on_the_serial_bench(mega, bench, tmp_path):
         app.close()
 
 
-def test_serve_on_the_serial_bench_prints_the_url_and_token_and_stops_on_ctrl_c(built, tmp_path):
+@pytest.mark.parametrize("stop", ["SIGINT", "SIGTERM"])
+def test_serve_on_the_serial_bench_prints_the_url_and_token_and_stops_on_ctrl_c(
+    built, tmp_path, stop
+):
     import signal
     import sys
 
     mega = start_mega(built)
     exe = Path(sys.executable).with_name("delineate")
+    # Ctrl-C as a terminal sends it: to a process whose SIGINT is not ignored. A suite
+    # started in the background by a shell (`.ci/run &`) ignores SIGINT, and every
+    # process it starts inherits that (Python then installs no KeyboardInterrupt), so
+    # the disposition is put back to the default before delineate starts.
+    default_sigint = "import os, signal, sys; signal.signal(signal.SIGINT, signal.SIG_DFL); "
+    default_sigint += "os.execv(sys.argv[1], sys.argv[1:])"
     process = subprocess.Popen(
         [
+            sys.executable,
+            "-c",
+            default_sigint,
             str(exe),
             "serve",
             "--bench",
@@ -1115,7 +1127,7 @@ def test_serve_on_the_serial_bench_prints_the_url_and_token_and_stops_on_ctrl_c(
         )
         assert "operator token:" in text and "serial bench" in text
         assert "classifier: none" in text
-        process.send_signal(signal.SIGINT)
+        process.send_signal(getattr(signal, stop))
         try:
             code = process.wait(timeout=60)
         except subprocess.TimeoutExpired:
