@@ -142,6 +142,58 @@ class Calibration:
             )
 
 
+MAX_IMAGE_SIDE = 1920
+"""The widest or tallest image a calibration may describe, pixels (the D435i's largest)."""
+
+
+def _intrinsics(path: Path, table: Any) -> CameraIntrinsics:
+    """The camera intrinsics of a calibration file, each field's type and range checked."""
+    if not isinstance(table, dict):
+        raise CalibrationError(f"{path}: intrinsics must be an object")
+    known = {"width", "height", "fx", "fy", "ppx", "ppy", "model", "coeffs"}
+    unknown = sorted(set(table) - known)
+    if unknown:
+        raise CalibrationError(f"{path}: intrinsics.{unknown[0]}: unknown field")
+    values: dict[str, Any] = {}
+    for name in ("width", "height"):
+        value = table.get(name)
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise CalibrationError(f"{path}: intrinsics.{name} must be a whole number of pixels")
+        if not 16 <= value <= MAX_IMAGE_SIDE:
+            raise CalibrationError(
+                f"{path}: intrinsics.{name} must be 16-{MAX_IMAGE_SIDE} pixels (got {value})"
+            )
+        values[name] = value
+    for name in ("fx", "fy", "ppx", "ppy"):
+        value = table.get(name)
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise CalibrationError(f"{path}: intrinsics.{name} must be a number (pixels)")
+        if not math.isfinite(value) or not (value > 0 if name in ("fx", "fy") else value >= 0):
+            raise CalibrationError(f"{path}: intrinsics.{name} is out of range (got {value})")
+        values[name] = float(value)
+    model = table.get("model", "inverse_brown_conrady")
+    if not isinstance(model, str):
+        raise CalibrationError(f"{path}: intrinsics.model must be a string")
+    coeffs = table.get("coeffs", [0.0] * 5)
+    if (
+        not isinstance(coeffs, list)
+        or len(coeffs) != 5
+        or not all(isinstance(c, (int, float)) and not isinstance(c, bool) for c in coeffs)
+        or not all(math.isfinite(c) for c in coeffs)
+    ):
+        raise CalibrationError(f"{path}: intrinsics.coeffs must be 5 finite numbers")
+    return CameraIntrinsics(
+        width=values["width"],
+        height=values["height"],
+        fx=values["fx"],
+        fy=values["fy"],
+        ppx=values["ppx"],
+        ppy=values["ppy"],
+        model=model,
+        coeffs=(coeffs[0], coeffs[1], coeffs[2], coeffs[3], coeffs[4]),
+    )
+
+
 def load_calibration(path: Path) -> Calibration:
     """Read and validate a calibration file; every defect gets a specific message."""
     path = Path(path)
@@ -149,6 +201,8 @@ def load_calibration(path: Path) -> Calibration:
         data = json.loads(path.read_text())
     except FileNotFoundError:
         raise CalibrationError(f"{path}: no such calibration file") from None
+    except OSError as error:
+        raise CalibrationError(f"{path}: cannot read it ({error.strerror})") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as error:
         raise CalibrationError(f"{path}: not a calibration file (invalid JSON: {error})") from None
     if not isinstance(data, dict) or data.get("format") != FORMAT:
@@ -160,12 +214,7 @@ def load_calibration(path: Path) -> Calibration:
         )
     try:
         matrix = np.asarray(data["stage_from_camera"], dtype=np.float64)
-        intrinsics = CameraIntrinsics(
-            **{
-                **data["intrinsics"],
-                "coeffs": tuple(data["intrinsics"].get("coeffs", (0.0,) * 5)),
-            }
-        )
+        intrinsics = _intrinsics(path, data["intrinsics"])
         serial = str(data["camera_serial"])
         statistics = {str(k): float(v) for k, v in data.get("statistics", {}).items()}
         correspondences = [

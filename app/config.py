@@ -21,6 +21,7 @@ Unknown keys are errors, so a typo never passes silently.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -104,6 +105,8 @@ def _build(cls: type, table: Any, where: str) -> Any:
             value = float(value)
         if expected is not None and not isinstance(value, expected):
             raise ConfigError(f"{where}.{key}: expected {expected.__name__}, got {value!r}")
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ConfigError(f"{where}.{key}: must be a finite number (got {value})")
         values[key] = value
     return cls(**values)
 
@@ -128,6 +131,10 @@ def parse_config(table: dict[str, Any], *, source: str = "bench file") -> Config
     except ValueError as error:
         raise ConfigError(f"{source}: {error}") from None
     console = _build(ConsoleConfig, table.get("console", {}), f"{source}: console")
+    if not 1 <= console.port <= 65535:
+        raise ConfigError(
+            f"{source}: console.port: must be a TCP port, 1-65535 (got {console.port})"
+        )
     return Config(bench=bench, probe=probe, console=console)
 
 

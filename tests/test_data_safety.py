@@ -349,3 +349,88 @@ def test_debug_shows_the_traceback(tmp_path):
     env = {**os.environ, "DELINEATE_DEBUG": "1"}
     done = run("sessions", str(tmp_path / "nowhere"), env=env)
     assert done.returncode != 0 and "Traceback" in done.stderr
+
+
+# -- input files: every number finite, every size bounded, every error naming the file ------
+
+SCENE = ROOT / "hardware" / "sim" / "scenes" / "materials.toml"
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "message"),
+    [
+        ("center_xy_mm = [55.0, 55.0]", "center_xy_mm = [nan, 55.0]", "must be a finite number"),
+        ("travel_mm = [200.0, 200.0, 80.0]", "travel_mm = [1e12, 200.0, 80.0]", "<= 2000"),
+        ("[camera]", "[camera]\nwidth = 100000", "width: must be <= 1920"),
+        ("center_xy_mm = [55.0, 55.0]", "center_xy_mm = [inf, 55.0]", "must be a finite number"),
+    ],
+    ids=["nan-centre", "huge-travel", "huge-camera", "inf-centre"],
+)
+def test_a_scene_with_an_impossible_number_is_refused_by_name(tmp_path, old, new, message):
+    from hardware.errors import SceneError
+    from hardware.sim.scene import load_scene
+
+    text = SCENE.read_text()
+    assert old in text
+    path = tmp_path / "bad.toml"
+    path.write_text(text.replace(old, new, 1))
+    with pytest.raises(SceneError, match=message) as caught:
+        load_scene(path)
+    assert "bad.toml" in str(caught.value)
+
+
+def test_a_binary_scene_or_bench_file_is_refused_naming_the_file(tmp_path):
+    from app.config import ConfigError, load_config
+    from hardware.errors import SceneError
+    from hardware.sim.scene import load_scene
+
+    path = tmp_path / "scene.toml"
+    path.write_bytes(bytes(range(256)))
+    with pytest.raises(SceneError, match=r"scene.toml: not a text file"):
+        load_scene(path)
+    with pytest.raises(ConfigError, match=r"scene.toml: not a text file"):
+        load_config(path)
+
+
+def test_a_bench_file_with_an_impossible_port_is_refused(tmp_path):
+    from app.config import ConfigError, load_config
+
+    path = tmp_path / "bench.toml"
+    path.write_text("[console]\nport = 99999\n")
+    with pytest.raises(ConfigError, match=r"console.port: must be a TCP port, 1-65535"):
+        load_config(path)
+    path.write_text("[probe]\nfeed_mm_s = nan\n")
+    with pytest.raises(ConfigError, match=r"probe.feed_mm_s: must be a finite number"):
+        load_config(path)
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "message"),
+    [
+        ("width", "wide", "width must be a whole number"),
+        ("height", 100000, "height must be 16-1920"),
+        ("fx", float("nan"), "fx is out of range"),
+        ("coeffs", [0, 0, 0], "coeffs must be 5 finite numbers"),
+    ],
+)
+def test_a_calibration_with_mistyped_intrinsics_is_refused(tmp_path, field, value, message):
+    import numpy as np
+
+    from app.calibration import Calibration, CalibrationError, load_calibration
+    from hardware.interfaces import CameraIntrinsics
+
+    good = Calibration(
+        stage_from_camera=np.eye(4),
+        camera_serial="SIM",
+        intrinsics=CameraIntrinsics(640, 480, 612.0, 611.0, 319.5, 239.5),
+        created="",
+        statistics={},
+        correspondences=[],
+    )
+    path = good.save(tmp_path / "calibration.json")
+    assert load_calibration(path).intrinsics.width == 640
+    data = json.loads(path.read_text())
+    data["intrinsics"][field] = value
+    path.write_text(json.dumps(data))
+    with pytest.raises(CalibrationError, match=message):
+        load_calibration(path)

@@ -6,6 +6,7 @@ every error a scene or material file can produce says exactly where it is.
 
 from __future__ import annotations
 
+import math
 import sys
 from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
@@ -26,6 +27,12 @@ def load_toml(path: Path) -> dict[str, Any]:
             return tomllib.load(handle)
     except FileNotFoundError:
         raise SceneError(f"{path}: file not found") from None
+    except IsADirectoryError:
+        raise SceneError(f"{path}: is a folder, not a TOML file") from None
+    except PermissionError:
+        raise SceneError(f"{path}: cannot read it (permission denied)") from None
+    except UnicodeDecodeError as error:
+        raise SceneError(f"{path}: not a text file (byte {error.start} is not UTF-8)") from None
     except tomllib.TOMLDecodeError as error:
         raise SceneError(f"{path}: not valid TOML: {error}") from None
 
@@ -93,8 +100,8 @@ class Fields:
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise self.error(key, f"expected a number, got {value!r}")
         number = float(value)
-        if number != number:
-            raise self.error(key, "must not be NaN")
+        if not math.isfinite(number):
+            raise self.error(key, f"must be a finite number (got {number})")
         if positive and not number > 0:
             raise self.error(key, f"must be > 0 (got {number:g})")
         if minimum is not None and number < minimum:
@@ -103,13 +110,22 @@ class Fields:
             raise self.error(key, f"must be <= {maximum:g} (got {number:g})")
         return number
 
-    def int(self, key: str, default: int | None = None, *, minimum: int | None = None) -> int:
-        """An integer with an optional lower bound."""
+    def int(
+        self,
+        key: str,
+        default: int | None = None,
+        *,
+        minimum: int | None = None,
+        maximum: int | None = None,
+    ) -> int:
+        """An integer with optional bounds."""
         value = self._get(key, _REQUIRED if default is None else default)
         if isinstance(value, bool) or not isinstance(value, int):
             raise self.error(key, f"expected an integer, got {value!r}")
         if minimum is not None and value < minimum:
             raise self.error(key, f"must be >= {minimum} (got {value})")
+        if maximum is not None and value > maximum:
+            raise self.error(key, f"must be <= {maximum} (got {value})")
         return value
 
     def bool(self, key: str, default: bool) -> bool:
@@ -127,8 +143,9 @@ class Fields:
         length: int | None = None,
         min_length: int = 0,
         positive: bool = False,
+        maximum: float | None = None,
     ) -> tuple[float, ...]:
-        """A list of numbers with an exact or minimum length."""
+        """A list of finite numbers with an exact or minimum length (and an upper bound)."""
         value = self._get(key, _REQUIRED if default is None else default)
         if not isinstance(value, (list, tuple)):
             raise self.error(key, f"expected a list of numbers, got {value!r}")
@@ -140,8 +157,12 @@ class Fields:
         for index, item in enumerate(value):
             if isinstance(item, bool) or not isinstance(item, (int, float)):
                 raise self.error(f"{key}[{index}]", f"expected a number, got {item!r}")
+            if not math.isfinite(item):
+                raise self.error(f"{key}[{index}]", f"must be a finite number (got {item})")
             if positive and not item > 0:
                 raise self.error(f"{key}[{index}]", f"must be > 0 (got {item:g})")
+            if maximum is not None and item > maximum:
+                raise self.error(f"{key}[{index}]", f"must be <= {maximum:g} (got {item:g})")
             numbers.append(float(item))
         return tuple(numbers)
 
@@ -160,6 +181,8 @@ class Fields:
                 or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in item)
             ):
                 raise self.error(f"{key}[{index}]", f"expected {dims} numbers, got {item!r}")
+            if not all(math.isfinite(v) for v in item):
+                raise self.error(f"{key}[{index}]", f"must be finite numbers (got {item!r})")
             out.append(tuple(float(v) for v in item))
         return tuple(out)
 

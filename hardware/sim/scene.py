@@ -135,6 +135,12 @@ class Scene:
         raise KeyError(f"scene {self.name!r} has no sample {name!r}; samples: {names}")
 
 
+MAX_TRAVEL_MM = 2000.0
+"""The longest axis a scene may describe, mm (the bench's are 200, 200 and 80)."""
+MAX_IMAGE_SIDE = 1920
+"""The widest or tallest simulated image, pixels (the D435i's largest colour mode)."""
+
+
 def bundled_scene_names() -> list[str]:
     """Names of the scenes shipped with delineate."""
     return sorted(p.stem for p in SCENES_DIR.glob("*.toml"))
@@ -190,7 +196,9 @@ def parse_scene(table: dict, *, source: Path | None = None) -> Scene:
 def _parse_stage(fields: Fields | None) -> StageSpec:
     if fields is None:
         return StageSpec(travel_mm=(200.0, 200.0, 80.0), safe_z_mm=60.0)
-    travel = fields.floats("travel_mm", (200.0, 200.0, 80.0), length=3, positive=True)
+    travel = fields.floats(
+        "travel_mm", (200.0, 200.0, 80.0), length=3, positive=True, maximum=MAX_TRAVEL_MM
+    )
     safe = fields.float("safe_z_mm", 60.0, positive=True)
     if safe > travel[2]:
         raise fields.error("safe_z_mm", f"must lie within the Z travel (<= {travel[2]:g} mm)")
@@ -333,8 +341,8 @@ def _parse_camera(fields: Fields) -> CameraSpec:
     position = fields.floats("position_mm", length=3)
     look_at = fields.floats("look_at_mm", length=3)
     up = fields.floats("up_hint", (0.0, 1.0, 0.0), length=3)
-    width = fields.int("width", 640, minimum=16)
-    height = fields.int("height", 480, minimum=16)
+    width = fields.int("width", 640, minimum=16, maximum=MAX_IMAGE_SIDE)
+    height = fields.int("height", 480, minimum=16, maximum=MAX_IMAGE_SIDE)
     camera = CameraSpec(
         position_mm=(position[0], position[1], position[2]),
         look_at_mm=(look_at[0], look_at[1], look_at[2]),
