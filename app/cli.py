@@ -6,6 +6,7 @@ import contextlib
 import json
 import signal
 import sys
+import tempfile
 import threading
 from collections.abc import Iterator
 from dataclasses import replace
@@ -726,15 +727,20 @@ def export(
     Args:
         session: The session directory.
         to: Export format.
-        out: Folder to write into: a new or empty one, outside every session.
-        force: Replace a folder an earlier export wrote (nothing else is ever replaced).
+        out: Folder to write into, outside every session: a new one, or one that holds
+            only what earlier exports wrote.
+        force: Replace files of the same names an earlier export wrote (nothing else is
+            ever replaced).
     """
     from app.export import export_session
-    from app.outputs import check_output, is_export_folder, write_directory_atomically
+    from app.outputs import check_output, is_export_folder, move_into
 
-    target = check_output(out, what="export", is_own=is_export_folder, force=force, directory=True)
-    with write_directory_atomically(target) as folder:
-        written = export_session(session, to, folder)
+    # an earlier export's folder takes more formats; a file it holds is replaced with --force
+    target = check_output(out, what="export", is_own=is_export_folder, force=True, directory=True)
+    target.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(prefix=".export.", dir=target) as scratch:
+        written = export_session(session, to, Path(scratch))
+        move_into(written, target, force=force)
     print(f"wrote {len(written)} file(s) to {out}")
 
 

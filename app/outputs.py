@@ -63,13 +63,14 @@ def check_output(
             return resolved
     elif resolved.is_dir():
         raise OutputError(f"{path} is a folder; --out names the {what} file to write")
+    a_what = f"{'an' if what[0] in 'aeiou' else 'a'} {what}"
     if not is_own(resolved):
         raise OutputError(
-            f"{path} exists and is not a {what} delineate wrote: it is left alone; "
+            f"{path} exists and is not {a_what} delineate wrote: it is left alone; "
             "choose another --out"
         )
     if not force:
-        raise OutputError(f"{path} already holds a {what}; --force replaces it")
+        raise OutputError(f"{path} already holds {a_what}; --force replaces it")
     return resolved
 
 
@@ -123,6 +124,18 @@ def write_directory_atomically(path: Path) -> Iterator[Path]:
             shutil.rmtree(old, ignore_errors=True)
 
 
+def move_into(files: list[Path], folder: Path, *, force: bool) -> None:
+    """Move ``files`` (written elsewhere on the same file system) into ``folder``, each in
+    one rename. A name ``folder`` already holds is refused (``OutputError``, nothing
+    moved) unless ``force``; the check comes first, for all of them."""
+    taken = [f.name for f in files if (folder / f.name).exists()]
+    if taken and not force:
+        shown = ", ".join(taken[:3]) + (" ..." if len(taken) > 3 else "")
+        raise OutputError(f"{folder} already holds {shown}; --force replaces them")
+    for file in files:
+        os.replace(file, folder / file.name)
+
+
 def is_model_file(path: Path) -> bool:
     """Whether ``path`` is a model file ``train`` wrote (one ``load`` accepts)."""
     from analysis.models import is_loadable
@@ -145,9 +158,11 @@ EXPORT_PATTERNS = ("features.csv", "features.parquet", "*.wav", "*.ply")
 
 
 def is_export_folder(path: Path) -> bool:
-    """Whether ``path`` holds nothing but what ``export`` writes."""
+    """Whether ``path`` holds nothing but what ``export`` writes (a scratch folder of
+    an export that was cut short included)."""
     return all(
-        entry.is_file() and any(entry.match(pattern) for pattern in EXPORT_PATTERNS)
+        (entry.is_file() and any(entry.match(pattern) for pattern in EXPORT_PATTERNS))
+        or (entry.is_dir() and entry.name.startswith(".export."))
         for entry in path.iterdir()
     )
 

@@ -125,12 +125,14 @@ def test_export_fills_a_new_folder_and_replaces_only_its_own_with_force(session,
     out = tmp_path / "csv"
     assert run("export", str(session), "--to", "csv", "--out", str(out)).returncode == 0
     assert (out / "features.csv").is_file()
+    assert run("export", str(session), "--to", "parquet", "--out", str(out)).returncode == 0
+    assert sorted(p.name for p in out.iterdir()) == ["features.csv", "features.parquet"]
     refused(run("export", str(session), "--to", "csv", "--out", str(out)), "--force")
     assert run("export", str(session), "--to", "csv", "--out", str(out), "--force").returncode == 0
     mine = tmp_path / "mine"
     mine.mkdir()
     (mine / "thesis.tex").write_text("x")
-    refused(run("export", str(session), "--to", "csv", "--out", str(mine)), "not a export")
+    refused(run("export", str(session), "--to", "csv", "--out", str(mine)), "not an export")
     assert (mine / "thesis.tex").read_text() == "x"
 
 

@@ -255,7 +255,7 @@ def test_a_plug_in_classifier_kind_trains_saves_loads_and_classifies_a_scan(
         env=bare,
     )
     assert refused.returncode == 2
-    assert "does not trust: ['mylab_centroid.SoftCentroid']" in refused.stderr
+    assert "holds the type mylab_centroid.SoftCentroid" in refused.stderr
     # ... and an unknown kind is named with the known ones, before any session is read
     unknown = delineate(
         "train",
