@@ -366,15 +366,22 @@ def pulse(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Pulse]:
     daemon.stop()
 
 
+SCENARIO_TIMEOUT_S = 60
+"""A scenario still running after this long prints every thread's stack and exits."""
+
+
 def run_scenario(name: str, env: dict[str, str], *args: str) -> dict[str, Any]:
     """Run ``python tests/test_audio.py name args`` under ``env``; its last line is JSON."""
-    proc = subprocess.run(
-        [sys.executable, __file__, name, *args],
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
+    try:
+        proc = subprocess.run(
+            [sys.executable, __file__, name, *args],
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=SCENARIO_TIMEOUT_S + 15,
+        )
+    except subprocess.TimeoutExpired as hung:  # faulthandler printed where it hung
+        pytest.fail(f"scenario {name} hung:\n{hung.stdout}\n{hung.stderr}")
     if proc.returncode != 0:
         pytest.fail(f"scenario {name} failed:\n{proc.stdout}\n{proc.stderr}")
     return json.loads(proc.stdout.strip().splitlines()[-1])
@@ -711,6 +718,9 @@ def _scenario_disconnect(pid: str) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
+    import faulthandler
+
+    faulthandler.dump_traceback_later(SCENARIO_TIMEOUT_S, exit=True)
     scenarios = {
         "capture": _scenario_capture,
         "file": _scenario_file,
