@@ -204,6 +204,7 @@ def serve(
             host=host,
             port=port,
             travel_mm=travel,
+            limits=_config(bench_file).console,
         )
         where = (
             f"serial bench on {bench_config.port}"
@@ -213,6 +214,8 @@ def serve(
         try:
             with until_stopped() as stop:
                 print(f"delineate console: {app.url}  ({where}; Ctrl-C to stop)", flush=True)
+                for other in app.console.urls[1:]:
+                    print(f"  also at {other}", flush=True)
                 print(f"  operator token: {app.token}  (observers need none)", flush=True)
                 print(f"  camera pose: {pose_source}", flush=True)
                 print(f"  classifier: {model_source}", flush=True)
@@ -249,6 +252,8 @@ def review(
                 f"delineate review: {app.url}  ({len(app.sessions)} session(s); Ctrl-C to stop)",
                 flush=True,
             )
+            for other in app.console.urls[1:]:
+                print(f"  also at {other}", flush=True)
             for session in app.sessions[:10]:
                 print(f"  {session}", flush=True)
             while not stop.wait(1.0):

@@ -14,6 +14,8 @@ A bench file looks like::
     [console]
     host = "127.0.0.1"
     port = 8080
+    max_probes = 5000     # per job, whatever the plan
+    max_job_hours = 12.0  # estimated, per job
 
 Unknown keys are errors, so a typo never passes silently.
 """
@@ -77,6 +79,10 @@ class ConsoleConfig:
 
     host: str = "127.0.0.1"
     port: int = 8080
+    max_probes: int = 5000
+    """Most probes one job from the console may have, whatever its plan."""
+    max_job_hours: float = 12.0
+    """Longest estimated duration of one job from the console, h."""
 
 
 @dataclass(frozen=True)
@@ -134,6 +140,14 @@ def parse_config(table: dict[str, Any], *, source: str = "bench file") -> Config
     if not 1 <= console.port <= 65535:
         raise ConfigError(
             f"{source}: console.port: must be a TCP port, 1-65535 (got {console.port})"
+        )
+    if not 1 <= console.max_probes <= 1_000_000:
+        raise ConfigError(
+            f"{source}: console.max_probes: must be 1-1000000 (got {console.max_probes})"
+        )
+    if not 0 < console.max_job_hours <= 168:
+        raise ConfigError(
+            f"{source}: console.max_job_hours: must be in (0, 168] (got {console.max_job_hours})"
         )
     return Config(bench=bench, probe=probe, console=console)
 

@@ -40,12 +40,15 @@ feed_mm_s = 0.5
 
 [console]
 port = 9000
+max_probes = 800
+max_job_hours = 2
 """,
         )
     )
     assert config.bench == SerialBenchConfig(port="/dev/ttyACM1", baud=115200)
     assert config.probe.force_threshold_n == 2.0 and config.probe.feed_mm_s == 0.5
     assert config.console.port == 9000
+    assert config.console.max_probes == 800 and config.console.max_job_hours == 2.0
 
 
 @pytest.mark.parametrize(
@@ -58,6 +61,9 @@ port = 9000
         ("[probe]\nforce_threshold_n = 7.0\n", "force_threshold_n must be below the force limit"),
         ("[cameras]\n", "cameras: unknown table"),
         ("[bench\n", "not valid TOML"),
+        ("[console]\nmax_probes = 0\n", "console.max_probes: must be 1-1000000"),
+        ("[console]\nmax_job_hours = -1\n", "console.max_job_hours: must be in (0, 168]"),
+        ('[console]\nmax_probes = "all"\n', "console.max_probes: expected int"),
     ],
 )
 def test_errors_name_the_field(tmp_path, text, message):

@@ -339,3 +339,85 @@ def test_an_active_search_comes_from_the_drawing_and_needs_a_class():
             Workspace(),
             classes=("tpu",),
         )
+
+
+class _RecordingWorker:
+    """Stands in for the worker: keeps what was submitted."""
+
+    def __init__(self) -> None:
+        self.jobs: list[object] = []
+
+    def submit(self, job: object) -> object:
+        self.jobs.append(job)
+        return job
+
+
+def _session_jobs(session) -> list[int]:
+    from app.session import SessionReader
+
+    reader = SessionReader(session.directory)
+    try:
+        return [job["id"] for job in reader.jobs()]
+    finally:
+        reader.close()
+
+
+def test_every_plan_kind_is_capped_by_probe_count_and_estimated_time(tmp_path):
+    from app.console.control import Controller
+    from app.session import Session
+
+    session = Session.create(tmp_path / "session", {"bench": "sim"})
+    worker = _RecordingWorker()
+    controller = Controller(
+        worker,  # type: ignore[arg-type]
+        session,
+        ScanState(),
+        workspace=Workspace(),
+        force_limit_n=4.5,
+        max_probes=400,
+        max_duration_s=900.0,
+    )
+    probe = ProbeSettings()
+    roi = Drawing()
+    _square(roi, 60.0)
+    roi.close()
+    line = Drawing()
+    line.set_mode("polyline")
+    for x, y in ((10, 10), (190, 10), (190, 190), (10, 190)):
+        line.add((x, y, 5.0))
+    try:
+        fine = PlanParameters(n_spokes=64, spoke_step_mm=0.2, spacing_mm=0.2)
+        spokes_plan = plan_from_drawing("spokes", roi, fine, Workspace())
+        polyline_plan = plan_from_drawing("polyline", line, fine, Workspace())
+        for plan in (spokes_plan, polyline_plan):
+            assert plan.probe_count > 400
+            with pytest.raises(ControlError) as refused:
+                controller.run_scan(plan, probe)
+            assert f"{plan.probe_count:,} probes" in str(refused.value)
+            assert "at most 400" in str(refused.value) and "max_probes" in str(refused.value)
+        # an active search's count is its budget
+        active = plan_from_drawing(
+            "active",
+            roi,
+            PlanParameters(budget=1000, boundary_class="tpu"),
+            Workspace(),
+            classes=("tpu",),
+        )
+        with pytest.raises(ControlError, match="1,000 probes"):
+            controller.run_scan(active, probe)
+        # a raster over the limit is refused before its targets are made
+        with pytest.raises(ControlError, match="over the limit of 400"):
+            plan_from_drawing(
+                "raster", roi, PlanParameters(raster_step_mm=1.0), Workspace(), max_probes=400
+            )
+        # under the count but over the time: 300 probes of a slow plan
+        slow = plan_from_drawing("raster", roi, PlanParameters(raster_step_mm=3.5), Workspace())
+        assert slow.probe_count <= 400 and slow.estimated_duration_s(controller.motion_model) > 900
+        with pytest.raises(ControlError, match=r"about \d+\.\d h; one job may take at most 0.25 h"):
+            controller.run_scan(slow, probe)
+        assert worker.jobs == [] and _session_jobs(session) == []  # nothing queued or recorded
+        small = plan_from_drawing("raster", roi, PlanParameters(raster_step_mm=20.0), Workspace())
+        job_id = controller.run_scan(small, probe)
+        assert _session_jobs(session) == [job_id] and len(worker.jobs) == 1
+    finally:
+        session.close()

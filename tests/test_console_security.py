@@ -262,8 +262,15 @@ class _Attacker:
             since=since,
             timeout_s=30.0,
         )
+        since = len(observer.messages)
         for forged in (42, targets["forged_class"]):
             observer.send_gui_update(dropdown, {"value": forged})
+        _notification_after(observer, since, "Refused")
+        observer_refused = [
+            str(m.data["props"]["body"])
+            for m in observer.messages_of("NotificationShowMessage")[0:]
+            if m.data["props"]["title"] == "Refused"
+        ]
 
         # wrong tokens through the observer's own login panel, one at a time
         field_uuid = observer.gui_id("Operator token")
@@ -275,24 +282,41 @@ class _Attacker:
             observer.click_button(button_uuid)
             refusals.append(_notification_after(observer, since, "Not the operator"))
 
-        # a third browser with the right token while the operator is logged in
+        # a third browser (a new socket from the same address) with the right token
         rogue = self.rogue = self._connect(targets["port"], ROGUE_TAG)
         rogue.wait_for(lambda m: _label(m) == "Become operator", timeout_s=30.0)
-        since = len(rogue.messages)
-        rogue.send_gui_update(rogue.gui_id("Operator token"), {"value": token})
-        rogue.click_button(rogue.gui_id("Become operator"))
-        rogue_refusal = _notification_after(rogue, since, "Not the operator")
+        rogue_refusal = self.rogue_login(token)["refusal"]
         rogue.request_share_url()
         share_requests += 1
         return {
             "refusals": refusals,
             "rogue_refusal": rogue_refusal,
+            "observer_refused": observer_refused,
             "share_requests": share_requests,
             "still_open": [not c.closed.is_set() for c in (observer, self.stranger, rogue)],
             "observer_gui_ids": sorted(observer.gui_ids),
             "stranger_gui_ids": sorted(self.stranger.gui_ids),
             "rogue_gui_ids": sorted(rogue.gui_ids),
+            "sent": self.sent(),
         }
+
+    def sent(self) -> dict[str, list[int]]:
+        """Each attacking socket's local port and how many frames it has sent."""
+        sockets = {"observer": self.observer, "stranger": self.stranger, "rogue": self.rogue}
+        return {
+            name: [client.local_address[1], client.sent]
+            for name, client in sockets.items()
+            if client is not None and not client.closed.is_set()
+        }
+
+    def rogue_login(self, token: str) -> dict[str, Any]:
+        """The rogue browser tries the right token through its own login panel."""
+        rogue = self.rogue
+        assert rogue is not None
+        since = len(rogue.messages)
+        rogue.send_gui_update(rogue.gui_id("Operator token"), {"value": token})
+        rogue.click_button(rogue.gui_id("Become operator"))
+        return {"refusal": _notification_after(rogue, since, "Not the operator")}
 
     def garbage(self, port: int) -> dict[str, Any]:
         """Malformed and unknown messages and garbage frames, each on its own
@@ -536,6 +560,21 @@ class Rig:
     """Client ids ``ViewRefresher.add`` was called with, in order."""
 
 
+def _tally(app: ConsoleApp, port: int) -> Any:
+    """The guard's tally of the socket whose remote TCP port is ``port``."""
+    found = [t for t in app.console.guard.tallies.values() if t.port == port]
+    return found[-1] if found else None
+
+
+def _read_everything(app: ConsoleApp, sent: dict[str, list[int]]) -> bool:
+    """Whether the guard has read every frame each attacking socket sent."""
+    for port, count in sent.values():
+        tally = _tally(app, port)
+        if tally is None or tally.received < count:
+            return False
+    return True
+
+
 def _session_jobs(app: ConsoleApp) -> list[tuple[int, str, str]]:
     from app.session import SessionReader
 
@@ -743,16 +782,18 @@ def attack(rig: Rig) -> Attack:
     assert not rig.events and before["scan jobs"] == {} and before["session jobs"] == []
 
     replies = rig.attacker.run("attack", targets=targets)
-    # Each attacker's last forged message is a share request; once every one has been
-    # refused, everything before it has been handled. Then watch for late effects.
-    _wait(
-        lambda: rig.share_refusals.count >= replies["share_requests"],
-        30,
-        "the share requests to be refused",
-    )
+    # Once the guard has read every frame the attackers sent, all of it has been judged
+    # (and what passed, dispatched). Then watch for late effects.
+    _wait(lambda: _read_everything(app, replies["sent"]), 30, "the guard to read every frame")
     rogue_id = _wait(lambda: _client_tagged(app, ROGUE_TAG), 30, "the rogue browser")
 
     late = _first_change(lambda: _state(rig), before, 1.0)
+    # The address's lock runs out (the limiter's clock is moved on, not waited for): the
+    # rogue's right token is then refused only because there is an operator already.
+    limiter = app.gate.roles.limiter
+    real_clock = limiter.clock
+    limiter.clock = lambda: real_clock() + 3600.0
+    replies["rogue_after_lock"] = rig.attacker.run("rogue_login", token=targets["token"])["refusal"]
 
     garbage = rig.attacker.run("garbage", port=rig.port)
     with ViserWireClient(rig.port, decode="headers") as newcomer:
@@ -813,11 +854,23 @@ def test_the_forged_messages_reached_the_server(rig: Rig, attack: Attack) -> Non
     refusals = attack.replies["refusals"]
     assert [r.startswith("wrong token") for r in refusals] == [True] * MAX_ATTEMPTS + [False]
     assert refusals[0] == f"wrong token ({MAX_ATTEMPTS - 1} attempts left)"
+    assert "try again in 30 s" in refusals[MAX_ATTEMPTS - 1], refusals
     assert refusals[-1].startswith("locked"), refusals  # even the right token, once locked
-    assert roles._failures.get(attack.observer_id) == MAX_ATTEMPTS
-    assert "another browser is the operator" in attack.replies["rogue_refusal"]
-    assert attack.rogue_id not in roles._failures  # it had the right token
-    assert rig.share_refusals.count == attack.replies["share_requests"] == 3
+    assert "127.0.0.1" in refusals[-1] and "try again in" in refusals[-1]
+    # the lock is the address's: a new socket from there is locked too, right token or not
+    assert attack.replies["rogue_refusal"].startswith("locked"), attack.replies
+    assert roles.limiter.failures("127.0.0.1") == MAX_ATTEMPTS
+    # once the lock has run out, the right token is refused only for the operator in place
+    assert "another browser is the operator" in attack.replies["rogue_after_lock"]
+    # the share requests never reached viser: the guard dropped each one
+    shares = sum(
+        count
+        for tally in rig.app.console.guard.tallies.values()
+        for reason, count in tally.dropped.items()
+        if "ShareUrlRequest" in reason
+    )
+    assert shares == attack.replies["share_requests"] == 3
+    assert rig.share_refusals.count == 0  # (the console's own refusal is the fallback)
 
 
 def test_nothing_was_dispatched_and_nothing_changed(rig: Rig, attack: Attack) -> None:
@@ -843,8 +896,16 @@ def test_a_forged_colour_class_is_ignored(rig: Rig, attack: Attack) -> None:
     assert view is not None
     classes = rig.app.state.classes
     assert attack.connected["classes"] == list(classes)
-    assert view._class_dropdown.value == "not-a-class"  # the forged value did arrive
-    assert view._class == attack.targets["valid_class"] in classes  # and was not applied
+    # the forged values were refused before viser set them, and the observer was told
+    assert view._class_dropdown.value == attack.targets["valid_class"]
+    assert view._class == attack.targets["valid_class"] in classes
+    assert any("Colour by" in body for body in attack.replies["observer_refused"])
+    tally = rig.app.console.guard.tallies[attack.observer_id]
+    assert tally.dropped.get("a bad value for 'Colour by': expected text, got 42") == 1
+    assert (
+        tally.dropped.get("a bad value for 'Colour by': 'not-a-class' is not one of the options")
+        == 1
+    )
     assert f"P({view._class})" in view._colour_bar.content
     operator_view = rig.app.views.view(rig.operator_id)
     assert operator_view is not None and operator_view._class == classes[0]
@@ -990,6 +1051,143 @@ def test_a_token_holder_who_leaves_mid_login_leaves_no_operator_behind(
             assert roles.operator in app.console.server.get_clients()
             _wait(lambda: set(app.panels) == {roles.operator}, 30, "its panel, and only its")
     finally:
+        app.close()
+        bench.close()
+
+
+class _Clock:
+    """A clock the test moves on by hand, s."""
+
+    def __init__(self) -> None:
+        self.now = 1000.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+class _Lines(logging.Handler):
+    """Keeps the messages logged to one logger."""
+
+    def __init__(self) -> None:
+        super().__init__(logging.DEBUG)
+        self.lines: list[str] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.lines.append(record.getMessage())
+
+
+def _try_token(client: ViserWireClient, token: str) -> str:
+    """Send ``token`` through ``client``'s own login panel; the refusal it is shown."""
+    since = len(client.messages)
+    client.send_gui_update(client.gui_id("Operator token"), {"value": token})
+    client.click_button(client.gui_id("Become operator"))
+    return _notification_after(client, since, "Not the operator")
+
+
+def test_the_login_lock_holds_across_reconnects_sockets_and_addresses(tmp_path: Path) -> None:
+    """Wrong tokens are counted by remote address (a reload or a new socket does not
+    clear them), with exponential back-off after five, and for all addresses together.
+    The browsers here come from several addresses of 127.0.0.0/8."""
+    from app.benches import build_bench
+    from app.config import SimBenchConfig
+    from app.console import roles as roles_module
+    from app.console.app import open_console
+    from hardware.sim.scene import load_scene
+
+    bench = build_bench(SimBenchConfig(scene="concentric", realtime=True, speed=15.0))
+    app = open_console(bench, load_scene("concentric"), tmp_path / "session", port=0, live=False)
+    roles = app.gate.roles
+    clock = _Clock()
+    roles.limiter.clock = clock
+    lines = _Lines()
+    roles_log = logging.getLogger("app.console.roles")
+    roles_log.addHandler(lines)
+    port = app.console.server.get_port()
+    clients: list[ViserWireClient] = []
+
+    def browser(source_ip: str = "127.0.0.1") -> ViserWireClient:
+        client = ViserWireClient(port, decode="headers", source_ip=source_ip)
+        clients.append(client)
+        client.wait_for(lambda m: _label(m) == "Become operator", timeout_s=30.0)
+        return client
+
+    try:
+        # three sockets from one address guess at once, four times each
+        sockets = [browser() for _ in range(3)]
+        answers: list[str] = []
+        answers_lock = threading.Lock()
+
+        def guess(client: ViserWireClient, k: int) -> None:
+            for n in range(4):
+                refusal = _try_token(client, f"wrong-{k}-{n}-xxxxxxxxxxxx")
+                with answers_lock:
+                    answers.append(refusal)
+
+        threads = [threading.Thread(target=guess, args=(c, k)) for k, c in enumerate(sockets)]
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            thread.join(timeout=120.0)
+        assert len(answers) == 12
+        counted = [a for a in answers if a.startswith("wrong token")]
+        assert len(counted) == MAX_ATTEMPTS, answers  # the rest came while it was locked
+        assert all(
+            a.startswith("locked") and "try again in 30 s" in a for a in answers if a not in counted
+        )
+        assert roles.limiter.failures("127.0.0.1") == MAX_ATTEMPTS
+        wrong_lines = [
+            line for line in lines.lines if line.startswith("wrong operator token from 127.0.0.1")
+        ]
+        assert len(wrong_lines) == MAX_ATTEMPTS
+        assert [line for line in lines.lines if "locked" in line] == [
+            "operator logins from 127.0.0.1 locked for 30 s after 5 wrong tokens"
+        ]
+
+        # a reload: a new socket from the same address, with the right token, still waits
+        for client in sockets:
+            client.close()
+        again = browser()
+        assert _try_token(again, app.token) == (
+            "locked: too many wrong tokens from 127.0.0.1; try again in 30 s"
+        )
+        clock.now += 10.0
+        assert "try again in 20 s" in _try_token(again, app.token)
+        # another address is not locked by this one's guesses
+        other = browser("127.0.0.2")
+        assert _try_token(other, "wrong-other-xxxxxxxxxx") == (
+            f"wrong token ({MAX_ATTEMPTS - 1} attempts left)"
+        )
+        # the lock runs out; the next wrong token from there locks it for twice as long
+        clock.now += 21.0
+        assert _try_token(again, "wrong-again-xxxxxxxxxx") == (
+            "wrong token; too many from 127.0.0.1: try again in 60 s"
+        )
+
+        # many addresses together: after GLOBAL_MAX_FAILURES wrong tokens in a minute,
+        # every login waits, from an address that never guessed too
+        so_far = MAX_ATTEMPTS + 2
+        k = 10
+        while so_far < roles_module.GLOBAL_MAX_FAILURES:
+            guesser = browser(f"127.0.0.{k}")
+            for _ in range(min(MAX_ATTEMPTS - 1, roles_module.GLOBAL_MAX_FAILURES - so_far)):
+                assert _try_token(guesser, "wrong-many-xxxxxxxxxx").startswith("wrong token")
+                so_far += 1
+            k += 1
+        fresh = browser("127.0.0.99")
+        refusal = _try_token(fresh, app.token)
+        assert refusal.startswith("locked: too many wrong tokens from several addresses"), refusal
+        assert any("locked for everyone" in line for line in lines.lines)
+        assert roles.operator is None
+        # a minute on, the right token from there makes it the operator
+        clock.now += roles_module.GLOBAL_WINDOW_S + 1.0
+        fresh.send_gui_update(fresh.gui_id("Operator token"), {"value": app.token})
+        fresh.click_button(fresh.gui_id("Become operator"))
+        _wait(lambda: roles.operator is not None, 30, "the login from 127.0.0.99")
+        assert app.console.guard.address_of(roles.operator) == "127.0.0.99"
+    finally:
+        roles_log.removeHandler(lines)
+        for client in clients:
+            client.close()
         app.close()
         bench.close()
 

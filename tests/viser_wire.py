@@ -133,7 +133,9 @@ class ViserWireClient:
     is called in the receiver thread with each frame and its decoded messages (an
     empty list with ``"none"``); keep it quick. ``subprotocol`` overrides the version
     the client claims and ``send_initial_camera=False`` connects without
-    registering, for tests of the server's handshake.
+    registering, for tests of the server's handshake. ``source_ip`` binds this end to
+    that address (any of 127.0.0.0/8 reaches a server on 127.0.0.1: a browser on
+    another machine, as far as the server can tell).
 
     Connects on construction (``open_timeout_s``, s); ``close()`` or use it as a
     context manager.
@@ -149,6 +151,7 @@ class ViserWireClient:
         subprotocol: str = SUBPROTOCOL,
         send_initial_camera: bool = True,
         open_timeout_s: float = 10.0,
+        source_ip: str | None = None,
     ) -> None:
         self.url = target if isinstance(target, str) else f"ws://127.0.0.1:{target}"
         self.decode: Decode = decode
@@ -176,6 +179,11 @@ class ViserWireClient:
         """An exception that ended the receiver thread (not a normal close)."""
         self._decompressor = zstandard.ZstdDecompressor()
         self._lock = threading.Condition()
+        self.sent = 0
+        """Frames sent so far."""
+        extra: dict[str, Any] = {}
+        if source_ip is not None:
+            extra["source_address"] = (source_ip, 0)
         self._ws = websockets.sync.client.connect(
             self.url,
             subprotocols=[Subprotocol(subprotocol)],
@@ -183,6 +191,7 @@ class ViserWireClient:
             compression=None,  # viser's server turns compression off
             proxy=None,  # websockets would otherwise honour http(s)_proxy for loopback
             open_timeout=open_timeout_s,
+            **extra,
         )
         self._thread = threading.Thread(
             target=self._receive_loop, name=f"viser-wire {self.url}", daemon=True
@@ -395,6 +404,18 @@ class ViserWireClient:
     def send_bytes(self, data: bytes) -> None:
         """Send raw bytes as one binary websocket frame."""
         self._ws.send(data)
+        self.sent += 1
+
+    def send_text(self, text: str) -> None:
+        """Send a text websocket frame (browsers of viser never do)."""
+        self._ws.send(text)
+        self.sent += 1
+
+    @property
+    def local_address(self) -> tuple[str, int]:
+        """This end of the socket: (IP, TCP port), as the server sees it."""
+        host, port = self._ws.socket.getsockname()[:2]
+        return str(host), int(port)
 
     def send_camera(
         self,

@@ -16,6 +16,7 @@ import numpy as np
 
 from app.benches import Bench
 from app.bus import CloudFrame, EventBus, JobStateChanged
+from app.config import ConsoleConfig
 from app.console.control import Controller
 from app.console.operator import LatestCloud, OperatorPanel
 from app.console.review import ReviewPanel, Timelines, list_session_dirs, review_models
@@ -98,10 +99,13 @@ def open_console(
     live: bool = True,
     live_fps: float = 15.0,
     travel_mm: tuple[float, float, float] | None = None,
+    limits: ConsoleConfig | None = None,
 ) -> ConsoleApp:
     """Start the console for ``bench``; ``scene`` draws the simulated samples (``None``
     for a real bench, whose stage travel ``travel_mm`` is drawn instead). ``live_fps``
-    is the rate of the live cloud (the camera's rate by default)."""
+    is the rate of the live cloud (the camera's rate by default). ``limits`` gives the
+    per-job caps (``max_probes``, ``max_job_hours``; the defaults without it)."""
+    limits = limits or ConsoleConfig()
     console = start_console(scene, host=host, port=port, travel_mm=travel_mm)
     bus = EventBus()
     session = Session.create(session_dir, meta or {"bench": bench.kind, "scene": bench.scene})
@@ -132,6 +136,8 @@ def open_console(
         force_limit_n=force_limit,
         model_path=model_path,
         has_camera=bench.camera is not None,
+        max_probes=limits.max_probes,
+        max_duration_s=limits.max_job_hours * 3600.0,
     )
     cloud = LatestCloud()
     views = ViewRefresher(state)
@@ -150,7 +156,7 @@ def open_console(
 
         return [_Remove()]
 
-    gate = OperatorGate(console.server, token, build_operator)
+    gate = OperatorGate(console.server, token, build_operator, address_of=console.guard.address_of)
     server = console.server
 
     timelines = Timelines()

@@ -22,6 +22,10 @@ from app.session import Session
 from hardware.interfaces import ProbeSettings
 
 PLAN_KINDS = ("spokes", "raster", "polyline", "single", "active")
+DEFAULT_MAX_PROBES = 5000
+"""Most probes in one job (the bench file's ``[console] max_probes``)."""
+DEFAULT_MAX_DURATION_S = 12 * 3600.0
+"""Longest estimated duration of one job, s (``[console] max_job_hours``)."""
 
 
 class ControlError(ValueError):
@@ -74,9 +78,11 @@ def plan_from_drawing(
     workspace: Workspace,
     *,
     classes: tuple[str, ...] = (),
+    max_probes: int = DEFAULT_MAX_PROBES,
 ) -> Plan:
     """The plan of ``kind`` over what was drawn; validated against ``workspace``.
-    ``classes`` are the classifier's (an active search needs one of them)."""
+    ``classes`` are the classifier's (an active search needs one of them). A raster
+    over ``max_probes`` is refused before its targets are made."""
     if kind not in PLAN_KINDS:
         raise ControlError(f"unknown plan kind {kind!r}; one of {', '.join(PLAN_KINDS)}")
     params = params.checked()
@@ -120,10 +126,10 @@ def plan_from_drawing(
             roi = drawing.roi_xy_mm()
             lo, hi = roi.min(axis=0), roi.max(axis=0)
             counts = np.floor((hi - lo) / params.raster_step_mm).astype(int) + 1
-            if counts.prod() > 5000:
+            if counts.prod() > max_probes:
                 raise ControlError(
-                    f"a {counts[0]} x {counts[1]} raster is {counts.prod()} probes; "
-                    "use a larger step or a smaller ROI"
+                    f"a {counts[0]} x {counts[1]} raster is {counts.prod():,} probes, over "
+                    f"the limit of {max_probes:,} a job; use a larger step or a smaller ROI"
                 )
             plan = build_plan(
                 "raster",
@@ -179,7 +185,11 @@ class Controller:
         motion_model: MotionModel | None = None,
         model_path: str | None = None,
         has_camera: bool = False,
+        max_probes: int = DEFAULT_MAX_PROBES,
+        max_duration_s: float = DEFAULT_MAX_DURATION_S,
     ) -> None:
+        self.max_probes = max_probes
+        self.max_duration_s = max_duration_s
         self.worker = worker
         self.session = session
         self.state = state
@@ -200,6 +210,7 @@ class Controller:
     ) -> int:
         """Queue ``plan`` as a scan job; returns its id."""
         plan.validate(self.workspace)
+        self.check_limits(plan)
         probe.validate(force_limit_n=self.force_limit_n)
         if label is not None:
             label = label.strip() or None
@@ -207,6 +218,23 @@ class Controller:
                 raise ControlError("a label is up to 64 letters, digits or underscores")
         spec = JobSpec(plan=plan.to_dict(), probe=probe, model=self.model_path, label=label)
         return self._submit(spec, plan, z_mm)
+
+    def check_limits(self, plan: Plan) -> None:
+        """A ``ControlError`` if ``plan`` has more probes or would take longer than one
+        job may (whatever its kind: the count and the estimate are the plan's own)."""
+        count = plan.probe_count
+        if count > self.max_probes:
+            raise ControlError(
+                f"this {plan.kind} plan is {count:,} probes; one job may have at most "
+                f"{self.max_probes:,} (max_probes in the bench file's [console])"
+            )
+        seconds = plan.estimated_duration_s(self.motion_model)
+        if seconds > self.max_duration_s:
+            raise ControlError(
+                f"this {plan.kind} plan would take about {seconds / 3600:.1f} h; one job may "
+                f"take at most {self.max_duration_s / 3600:g} h (max_job_hours in the bench "
+                "file's [console])"
+            )
 
     def home(self) -> int:
         """Queue a home job (it clears a latched alarm first)."""
@@ -252,6 +280,8 @@ class Controller:
 
 
 __all__ = [
+    "DEFAULT_MAX_DURATION_S",
+    "DEFAULT_MAX_PROBES",
     "PLAN_KINDS",
     "ControlError",
     "Controller",

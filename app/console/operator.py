@@ -342,8 +342,14 @@ class OperatorPanel:
             return
         try:
             plan = plan_from_drawing(
-                kind, self.drawing, self._parameters(), self.controller.workspace
+                kind,
+                self.drawing,
+                self._parameters(),
+                self.controller.workspace,
+                classes=tuple(self.controller.state.classes),
+                max_probes=self.controller.max_probes,
             )
+            self.controller.check_limits(plan)
         except (ControlError, PlanError, DrawingError) as error:
             self.preview_text.content = f"cannot plan: {error}"
             self.run_button.disabled = True

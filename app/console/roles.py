@@ -11,8 +11,11 @@ from __future__ import annotations
 
 import hmac
 import logging
+import math
 import secrets
 import threading
+import time
+from collections import deque
 from collections.abc import Callable
 from typing import Any
 
@@ -21,7 +24,17 @@ import viser
 log = logging.getLogger(__name__)
 
 MAX_ATTEMPTS = 5
-"""Wrong tokens a browser may send before its login is locked."""
+"""Wrong tokens an address may send before its logins are locked."""
+FIRST_LOCK_S = 30.0
+"""How long an address is locked after its ``MAX_ATTEMPTS``-th wrong token, s; each
+further wrong token (after the lock ran out) doubles it."""
+LONGEST_LOCK_S = 3600.0
+"""The longest lock of one address, s."""
+GLOBAL_WINDOW_S = 60.0
+"""The window of the limit on wrong tokens from all addresses together, s."""
+GLOBAL_MAX_FAILURES = 30
+"""Wrong tokens from all addresses together in ``GLOBAL_WINDOW_S`` before every login
+waits (a guesser with many addresses gets at most this many guesses a minute)."""
 
 
 def new_token() -> str:
@@ -29,31 +42,101 @@ def new_token() -> str:
     return secrets.token_urlsafe(16)
 
 
-class Roles:
-    """The role bookkeeping, without viser: one operator at a time, locked after
-    ``MAX_ATTEMPTS`` wrong tokens."""
+class LoginLimiter:
+    """Wrong-token bookkeeping by remote address (what a browser cannot renew by
+    reconnecting) and for all addresses together. Times in s from ``clock``."""
 
-    def __init__(self, token: str) -> None:
+    def __init__(self, clock: Callable[[], float] = time.monotonic) -> None:
+        self.clock = clock
+        self._failures: dict[str, int] = {}
+        self._locked_until: dict[str, float] = {}
+        self._recent: deque[float] = deque()
+
+    def failures(self, address: str) -> int:
+        """Wrong tokens from ``address`` since its last right one."""
+        return self._failures.get(address, 0)
+
+    def wait_s(self, address: str) -> tuple[float, str]:
+        """How long ``address`` must wait before its next attempt (0: it may try now),
+        and whose lock it is (``"address"`` or ``"everyone"``)."""
+        now = self.clock()
+        own = self._locked_until.get(address, 0.0) - now
+        while self._recent and now - self._recent[0] >= GLOBAL_WINDOW_S:
+            self._recent.popleft()
+        shared = 0.0
+        if len(self._recent) >= GLOBAL_MAX_FAILURES:
+            shared = self._recent[0] + GLOBAL_WINDOW_S - now
+        if own <= 0 and shared <= 0:
+            return 0.0, ""
+        return (own, "address") if own >= shared else (shared, "everyone")
+
+    def failed(self, address: str) -> float:
+        """Count a wrong token from ``address``; returns the lock it now has, s (0: none)."""
+        now = self.clock()
+        count = self._failures[address] = self._failures.get(address, 0) + 1
+        self._recent.append(now)
+        if count < MAX_ATTEMPTS:
+            return 0.0
+        lock = min(FIRST_LOCK_S * 2.0 ** (count - MAX_ATTEMPTS), LONGEST_LOCK_S)
+        self._locked_until[address] = now + lock
+        return lock
+
+    def succeeded(self, address: str) -> None:
+        """Forget ``address``'s wrong tokens (the right one came from there)."""
+        self._failures.pop(address, None)
+        self._locked_until.pop(address, None)
+
+
+class Roles:
+    """The role bookkeeping, without viser: one operator at a time; logins limited by
+    address (``LoginLimiter``)."""
+
+    def __init__(self, token: str, *, clock: Callable[[], float] = time.monotonic) -> None:
         if len(token) < 12:
             raise ValueError("the operator token must be at least 12 characters")
         self._token = token.encode()
         self._lock = threading.Lock()
         self.operator: int | None = None
-        self._failures: dict[int, int] = {}
+        self.limiter = LoginLimiter(clock)
 
-    def login(self, client_id: int, attempt: str) -> str:
-        """Try ``attempt`` for ``client_id``: returns ``"operator"`` or says why not."""
+    def login(self, client_id: int, attempt: str, address: str = "unknown") -> str:
+        """Try ``attempt`` for ``client_id`` from the IP ``address``: returns
+        ``"operator"`` or says why not (a lock says how long to wait)."""
         with self._lock:
-            if self._failures.get(client_id, 0) >= MAX_ATTEMPTS:
-                return "locked: too many wrong tokens from this browser; reload to try again"
+            wait, whose = self.limiter.wait_s(address)
+            if wait > 0:
+                who = f"from {address}" if whose == "address" else "from several addresses"
+                return f"locked: too many wrong tokens {who}; try again in {math.ceil(wait):.0f} s"
             if not hmac.compare_digest(attempt.strip().encode(), self._token):
-                self._failures[client_id] = self._failures.get(client_id, 0) + 1
-                left = MAX_ATTEMPTS - self._failures[client_id]
+                lock = self.limiter.failed(address)
+                count = self.limiter.failures(address)
+                log.warning(
+                    "wrong operator token from %s (client %d; %d in a row from there)",
+                    address,
+                    client_id,
+                    count,
+                )
+                if lock > 0:
+                    log.warning(
+                        "operator logins from %s locked for %.0f s after %d wrong tokens",
+                        address,
+                        lock,
+                        count,
+                    )
+                    return f"wrong token; too many from {address}: try again in {lock:.0f} s"
+                _, whose = self.limiter.wait_s(address)
+                if whose == "everyone":
+                    log.warning(
+                        "operator logins locked for everyone: %d wrong tokens in %.0f s",
+                        GLOBAL_MAX_FAILURES,
+                        GLOBAL_WINDOW_S,
+                    )
+                left = MAX_ATTEMPTS - count
                 return f"wrong token ({left} attempts left)"
             if self.operator is not None and self.operator != client_id:
                 return "another browser is the operator; it must leave first"
             self.operator = client_id
-            self._failures.pop(client_id, None)
+            self.limiter.succeeded(address)
             return "operator"
 
     def is_operator(self, client_id: int) -> bool:
@@ -61,9 +144,9 @@ class Roles:
             return self.operator == client_id
 
     def leave(self, client_id: int) -> bool:
-        """Forget ``client_id``; returns whether it was the operator."""
+        """Forget ``client_id``; returns whether it was the operator. (Its address's
+        wrong tokens are kept: a reload does not clear them.)"""
         with self._lock:
-            self._failures.pop(client_id, None)
             if self.operator == client_id:
                 self.operator = None
                 return True
@@ -79,9 +162,14 @@ class OperatorGate:
         server: viser.ViserServer,
         token: str,
         build_operator: Callable[[viser.ClientHandle], list[Any]],
+        *,
+        address_of: Callable[[int], str | None] = lambda _client_id: None,
     ) -> None:
+        """``address_of(client_id)`` is the client's remote IP address (``None``:
+        unknown), which the login limiter keys by."""
         self.server = server
         self.roles = Roles(token)
+        self._address_of = address_of
         self._build_operator = build_operator
         self._panels: dict[int, list[Any]] = {}
         server.on_client_connect(self._connected)
@@ -96,7 +184,8 @@ class OperatorGate:
 
         @button.on_click
         def _(_event: viser.GuiEvent) -> None:
-            outcome = self.roles.login(client.client_id, field.value)
+            address = self._address_of(client.client_id) or "unknown"
+            outcome = self.roles.login(client.client_id, str(field.value), address)
             field.value = ""
             if outcome != "operator":
                 client.add_notification("Not the operator", outcome, color="red")

@@ -7,8 +7,10 @@ metres (``MM``); the ``/stage`` frame is the stage frame (origin at the homed co
 
 from __future__ import annotations
 
+import ipaddress
 import logging
 import math
+import socket
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -18,6 +20,7 @@ import viser
 import viser.transforms as vtf
 
 from app.bus import CloudFrame, DeviceLost, EventBus, ToolMoved
+from app.console.guard import ConsoleGuard, install_guard
 from hardware.interfaces import CameraIntrinsics
 from hardware.sim.meshes import sample_meshes, workspace_edges
 from hardware.sim.scene import Scene
@@ -26,6 +29,31 @@ log = logging.getLogger(__name__)
 MM = 0.001
 """Metres per millimetre, for viser's viewer."""
 LOOPBACK = {"127.0.0.1", "localhost", "::1"}
+
+
+WILDCARDS = {"0.0.0.0", "::", ""}
+
+
+def machine_addresses(*, ipv6: bool = False) -> list[str]:
+    """This machine's IP addresses other machines can reach (not loopback, not IPv6
+    link-local), IPv4 first; IPv6 ones too if ``ipv6``."""
+    import psutil
+
+    v4: list[str] = []
+    v6: list[str] = []
+    for entries in psutil.net_if_addrs().values():
+        for entry in entries:
+            if entry.family not in (socket.AF_INET, socket.AF_INET6):
+                continue  # a link-layer (MAC) address
+            address = ipaddress.ip_address(entry.address.split("%")[0])
+            if address.is_loopback or address.is_link_local:
+                continue
+            (v4 if address.version == 4 else v6).append(str(address))
+    return sorted(set(v4)) + (sorted(set(v6)) if ipv6 else [])
+
+
+def _bracketed(host: str) -> str:
+    return f"[{host}]" if ":" in host else host
 
 
 class ExposedBindWarning(UserWarning):
@@ -39,14 +67,22 @@ class Console:
     server: viser.ViserServer
     scene: Scene | None
     travel_mm: tuple[float, float, float]
+    guard: ConsoleGuard
     nodes: dict[str, object] = field(default_factory=dict)
 
     @property
+    def urls(self) -> list[str]:
+        """Addresses to open in a browser: for a wildcard bind (``0.0.0.0``, ``::``) one
+        per address of this machine that others can reach (loopback only if it has
+        none), else the one it listens on."""
+        host, port = self.server.get_host(), self.server.get_port()
+        hosts = machine_addresses(ipv6=host == "::") if host in WILDCARDS else [host]
+        return [f"http://{_bracketed(h)}:{port}" for h in hosts or ["127.0.0.1"]]
+
+    @property
     def url(self) -> str:
-        """Address to open in a browser."""
-        host = self.server.get_host()
-        shown = "127.0.0.1" if host in ("0.0.0.0", "::") else host
-        return f"http://{shown}:{self.server.get_port()}"
+        """The address to open in a browser (the first of ``urls``)."""
+        return self.urls[0]
 
     def stop(self) -> None:
         """Shut the server down."""
@@ -81,12 +117,14 @@ def start_console(
             stacklevel=2,
         )
     server = viser.ViserServer(host=host, port=port, label="delineate", verbose=False)
+    guard = install_guard(server)  # before any browser can have connected
     # viser opens a public tunnel on any client's request; switch that off.
     server.request_share_url = _refuse_share_url  # type: ignore[method-assign]
     console = Console(
         server=server,
         scene=scene,
         travel_mm=tuple(float(t) for t in travel_mm),  # type: ignore[arg-type]
+        guard=guard,
     )
     _draw_scene(console)
     return console
