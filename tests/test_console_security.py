@@ -393,9 +393,73 @@ class _Attacker:
         self.observer.node_click("/stage/probes", instance_index=0, owner=own)
         return {"own_owner": own}
 
+    def flood(self, port: int, login: bool) -> dict[str, Any]:
+        """What hostile browsers can leave a console holding: wrong tokens and values,
+        uploads to a text field, form-dirty messages from a socket that never
+        registered, an oversized frame, a half-sent frame and a half-open handshake.
+        The sockets stay open (but the oversized one)."""
+        import socket
+
+        from viser import _messages
+
+        observer = self._connect(port, (0.5, 0.5, 0.5))
+        labels = ("Become operator", "Colour by") if login else ("Colour by",)
+        for label in labels:
+            observer.wait_for(lambda m, label=label: _label(m) == label, timeout_s=60.0)
+        target = observer.gui_id("Colour by")
+        for value in (7, None, [1], math.nan, {"x": 1}):
+            observer.send_gui_update(target, {"value": value})
+        observer.send_gui_update(target, {"update_cb": []})
+        observer.send_gui_update("no-such-uuid", {"value": 1})
+        observer.send(
+            _messages.FileTransferStartUpload(
+                source_component_uuid=target,
+                transfer_uuid="flood",
+                filename="flood.bin",
+                mime_type="application/octet-stream",
+                part_count=20,
+                size_bytes=20 * 512 * 1024,
+            )
+        )
+        for index in range(20):
+            observer.send(
+                _messages.FileTransferPart(
+                    source_component_uuid=target,
+                    transfer_uuid="flood",
+                    part_index=index,
+                    content=b"\xab" * (512 * 1024),
+                )
+            )
+        stranger = self._connect(port, None)
+        for k in range(100):
+            stranger.send_raw({"type": "GuiFormDirtyMessage", "uuid": f"{k:04d}" + "x" * 100_000})
+        big = ViserWireClient(port, decode="none", keep_messages=False)
+        self.clients.append(big)
+        big.send_bytes(b"\x00" * (2 * 1024 * 1024))
+        big_closed = big.closed.wait(30.0)
+        half_frame = ViserWireClient(port, decode="none", keep_messages=False)
+        self.clients.append(half_frame)
+        half_frame._ws.socket.sendall(b"\x82\xff")  # a masked binary frame, no length yet
+        half_open = socket.create_connection(("127.0.0.1", port))
+        half_open.sendall(b"GET / HTTP/1.1\r\nHost: 127.0.0.1\r\nUpgrade: websocket\r\n")
+        self._sockets = [*getattr(self, "_sockets", []), half_open]
+        refusals = []
+        if login:  # last: each answer shows the console handled what came before it
+            field_uuid = observer.gui_id("Operator token")
+            button_uuid = observer.gui_id("Become operator")
+            for k in range(8):
+                refusals.append(_try_token(observer, f"wrong-flood-{k:02d}-xxxxxxxx"))
+            del field_uuid, button_uuid
+        else:  # the console still serves a newcomer (Ctrl-C may catch it mid-flood)
+            with ViserWireClient(port, decode="headers") as newcomer:
+                newcomer.wait_replay_done(timeout_s=60.0)
+        return {"big_closed": big_closed, "big_code": big.close_code, "refusals": refusals}
+
     def close(self) -> None:
         for client in self.clients:
             client.close(timeout_s=2.0)
+        for sock in getattr(self, "_sockets", []):
+            sock.close()
 
 
 def _attacker_main() -> None:
@@ -1190,6 +1254,107 @@ def test_the_login_lock_holds_across_reconnects_sockets_and_addresses(tmp_path: 
             client.close()
         app.close()
         bench.close()
+
+
+def _start_cli(args: list[str], tmp_path: Path) -> subprocess.Popen[str]:
+    """``delineate ARGS`` with Ctrl-C at its default (see the serial bench's serve test);
+    a process that does not stop is made to print every thread's stack (SIGABRT)."""
+    import os
+
+    exe = Path(sys.executable).with_name("delineate")
+    default_sigint = "import os, signal, sys; signal.signal(signal.SIGINT, signal.SIG_DFL); "
+    default_sigint += "os.execv(sys.argv[1], sys.argv[1:])"
+    return subprocess.Popen(
+        [sys.executable, "-c", default_sigint, str(exe), *args],
+        stdout=subprocess.PIPE,
+        stderr=(tmp_path / f"{args[0]}-stderr.txt").open("w"),
+        text=True,
+        env={**os.environ, "PYTHONFAULTHANDLER": "1"},
+    )
+
+
+def _port_from_banner(process: subprocess.Popen[str], what: str) -> int:
+    assert process.stdout is not None
+    deadline = time.monotonic() + 180
+    while time.monotonic() < deadline:
+        line = process.stdout.readline()
+        if not line:
+            break
+        if line.startswith(f"delineate {what}: http://127.0.0.1:"):
+            return int(line.split("http://127.0.0.1:")[1].split()[0])
+    raise AssertionError(f"{what} printed no URL (exit code {process.poll()})")
+
+
+def _stop_with_ctrl_c(process: subprocess.Popen[str], tmp_path: Path, name: str) -> float:
+    """Send SIGINT; the seconds until the process ended (it must end with code 0)."""
+    import signal
+
+    sent = time.monotonic()
+    process.send_signal(signal.SIGINT)
+    try:
+        code = process.wait(timeout=60)
+    except subprocess.TimeoutExpired:
+        process.send_signal(signal.SIGABRT)
+        process.wait(timeout=30)
+        stderr = (tmp_path / f"{name}-stderr.txt").read_text()
+        pytest.fail(f"{name} did not stop within 60 s of Ctrl-C; its threads:\n{stderr[-6000:]}")
+    took = time.monotonic() - sent
+    stderr = (tmp_path / f"{name}-stderr.txt").read_text()
+    assert code == 0, stderr[-3000:]
+    assert "Traceback" not in stderr, stderr[-6000:]
+    return took
+
+
+def test_serve_and_review_stop_on_ctrl_c_right_after_hostile_browsers(
+    tmp_path: Path, concentric_model_path: Path
+) -> None:
+    """The attacks leave sockets open (a half-sent frame, a half-open handshake, a
+    stranger that never registered, a locked-out browser); Ctrl-C still stops serve, and
+    then review of the session serve wrote, within 5 s, with exit code 0 and no
+    traceback."""
+    session = tmp_path / "session"
+    serve = _start_cli(
+        [
+            "serve",
+            "--scene",
+            "concentric",
+            "--port",
+            "0",
+            "--session",
+            str(session),
+            "--model",
+            str(concentric_model_path),
+            "--speed",
+            "20",
+        ],
+        tmp_path,
+    )
+    attacker = AttackerProcess(tmp_path / "attacker-stderr.txt")
+    stops: dict[str, float] = {}
+    try:
+        port = _port_from_banner(serve, "console")
+        flood = attacker.run("flood", timeout_s=180.0, port=port, login=True)
+        assert flood["big_closed"] and flood["big_code"] == 1009, flood
+        assert [r.startswith("wrong token") for r in flood["refusals"]] == [True] * MAX_ATTEMPTS + [
+            False
+        ] * 3, flood["refusals"]
+        stops["serve"] = _stop_with_ctrl_c(serve, tmp_path, "serve")
+
+        review = _start_cli(["review", str(session), "--port", "0"], tmp_path)
+        try:
+            port = _port_from_banner(review, "review")
+            flood = attacker.run("flood", timeout_s=180.0, port=port, login=False)
+            assert flood["big_closed"] and flood["big_code"] == 1009, flood
+            stops["review"] = _stop_with_ctrl_c(review, tmp_path, "review")
+        finally:
+            if review.poll() is None:
+                review.kill()
+    finally:
+        attacker.close()
+        if serve.poll() is None:
+            serve.kill()
+    print(f"seconds from Ctrl-C to exit: {stops}")
+    assert all(took < 5.0 for took in stops.values()), stops
 
 
 if __name__ == "__main__":

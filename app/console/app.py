@@ -64,8 +64,8 @@ class ConsoleApp:
         self.views.stop()
         for close in self._closers:
             close()
+        self.session.close()  # before the web server, whose stop depends on its peers
         self.console.stop()
-        self.session.close()
 
 
 def what_to_do(message: str) -> str:

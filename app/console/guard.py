@@ -45,12 +45,13 @@ import typing
 import weakref
 from collections.abc import Callable, Coroutine
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import msgspec
 import viser
 import viser.infra._infra as viser_infra
 from viser import _gui_handles, _messages
+from viser.infra import ClientId
 
 log = logging.getLogger(__name__)
 
@@ -170,6 +171,17 @@ class ConsoleGuard:
                 tally._suppressed,
             )
 
+    def abort_sockets(self) -> None:
+        """Cut every browser's socket now (no closing handshake), from any thread."""
+        loop = self._websock._background_event_loop
+        if loop is None or loop.is_closed():
+            return
+        for connection in list(self._websock._live_connections.values()):
+            try:
+                loop.call_soon_threadsafe(connection.transport.abort)
+            except RuntimeError:  # the loop closed meanwhile
+                return
+
     def address_of(self, client_id: int) -> str | None:
         """The remote IP address of ``client_id``'s socket, or ``None`` if it is gone."""
         connection = self._websock._live_connections.get(client_id)
@@ -202,7 +214,7 @@ class ConsoleGuard:
 
     # -- what may pass -----------------------------------------------------------------
 
-    def verdict(self, client_id: int, message: _messages.Message) -> str | None:
+    def verdict(self, client_id: int, message: Any) -> str | None:
         """``None`` if ``message`` may go to viser's handlers, else why not."""
         kind = type(message).__name__
         if kind not in _FROM_BROWSERS:
@@ -447,7 +459,7 @@ def _ill_typed(message: _messages.Message) -> str | None:
     hints = _HINTS.get(cls)
     if hints is None:
         every = typing.get_type_hints(cls)
-        hints = _HINTS[cls] = {f.name: every[f.name] for f in dataclasses.fields(cls)}
+        hints = _HINTS[cls] = {f.name: every[f.name] for f in dataclasses.fields(cast(Any, cls))}
     for name, hint in hints.items():
         value = getattr(message, name, None)
         if name == "updates" and isinstance(value, dict):
@@ -509,10 +521,10 @@ def _guarded_dispatch(guard: ConsoleGuard, client_id: int) -> Callable[[Any], No
         task.add_done_callback(guard._tasks.discard)
 
     def dispatch(message: Any) -> None:
-        start(guard._websock._handle_incoming_message(client_id, message))
+        start(guard._websock._handle_incoming_message(ClientId(client_id), message))
         connection = guard._connections.get(client_id)
         if connection is not None:
-            start(connection._handle_incoming_message(client_id, message))
+            start(connection._handle_incoming_message(ClientId(client_id), message))
 
     return dispatch
 

@@ -11,6 +11,7 @@ import ipaddress
 import logging
 import math
 import socket
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -29,6 +30,8 @@ log = logging.getLogger(__name__)
 MM = 0.001
 """Metres per millimetre, for viser's viewer."""
 LOOPBACK = {"127.0.0.1", "localhost", "::1"}
+STOP_TIMEOUT_S = 1.5
+"""How long ``Console.stop`` waits for viser's own stop, s."""
 
 
 WILDCARDS = {"0.0.0.0", "::", ""}
@@ -84,9 +87,19 @@ class Console:
         """The address to open in a browser (the first of ``urls``)."""
         return self.urls[0]
 
-    def stop(self) -> None:
-        """Shut the server down."""
-        self.server.stop()
+    def stop(self, timeout_s: float = STOP_TIMEOUT_S) -> None:
+        """Shut the server down: every browser's socket is cut at once, and viser's own
+        stop gets ``timeout_s`` (s). A peer that never finishes its handshake can hold
+        viser's stop for its 10 s handshake timeout; that is then left to finish on its
+        own (its threads do not keep the process alive)."""
+        self.guard.abort_sockets()
+        stopper = threading.Thread(target=self.server.stop, name="viser-stop", daemon=True)
+        stopper.start()
+        stopper.join(timeout_s)
+        if stopper.is_alive():
+            log.warning(
+                "the web server is still closing connections after %.1f s; not waiting", timeout_s
+            )
 
 
 def _refuse_share_url(*_args: object, **_kwargs: object) -> None:
