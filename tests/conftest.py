@@ -14,6 +14,7 @@ import subprocess
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -165,3 +166,36 @@ def quick_report() -> tuple[dict, Path]:
             assert len(lines) == 1, lines
             figures_file.write_text(lines[0])
     return json.loads(figures_file.read_text()), out / "quick"
+
+
+# -- the firmware under simavr (tests/test_firmware_sim.py, tests/test_firmware_faults.py)
+
+
+@pytest.fixture(scope="session")
+def built(firmware_build: Path) -> Path:
+    """The simavr harness; ``bench.elf`` lies beside it."""
+    return firmware_build / "bench-sim"
+
+
+@pytest.fixture
+def mega(built: Path) -> Iterator[Any]:
+    """The firmware running under simavr (``tests.test_firmware_sim.Mega``)."""
+    from tests.test_firmware_sim import start_mega
+
+    m = start_mega(built)
+    yield m
+    m.process.kill()
+    m.process.wait()
+
+
+@pytest.fixture
+def bench(mega: Any) -> Iterator[Any]:
+    """The serial driver on ``mega``, connected and homed (fast homing rates)."""
+    from hardware.arduino.driver import SerialBench
+    from tests.test_firmware_sim import fast_homing
+
+    b = SerialBench(mega.port, connect_timeout_s=10.0)
+    fast_homing(b)
+    b.home()
+    yield b
+    b.close()

@@ -78,3 +78,41 @@ def test_a_client_cannot_open_a_public_share_tunnel(console):
     time.sleep(0.5)
     assert server._share_tunnel is None
     assert server.request_share_url() is None
+
+
+def test_a_wildcard_bind_gives_the_url_of_each_address_others_can_reach(monkeypatch):
+    import socket
+    from types import SimpleNamespace
+
+    import psutil
+
+    from app.console.server import Console
+
+    def entry(family: int, address: str) -> SimpleNamespace:
+        return SimpleNamespace(family=family, address=address)
+
+    interfaces = {
+        "lo": [entry(socket.AF_INET, "127.0.0.1"), entry(socket.AF_INET6, "::1")],
+        "eth0": [entry(psutil.AF_LINK, "52:54:00:12:34:56"), entry(socket.AF_INET, "10.1.2.3")],
+        "wlan0": [
+            entry(socket.AF_INET, "192.168.7.20"),
+            entry(socket.AF_INET6, "fe80::1%wlan0"),
+            entry(socket.AF_INET6, "2001:db8::5"),
+        ],
+    }
+    monkeypatch.setattr(psutil, "net_if_addrs", lambda: interfaces)
+
+    def console(host: str) -> Console:
+        server = SimpleNamespace(get_host=lambda: host, get_port=lambda: 8123)
+        return Console(server=server, scene=None, travel_mm=(200, 200, 80), guard=None)  # type: ignore[arg-type]
+
+    assert console("0.0.0.0").urls == ["http://10.1.2.3:8123", "http://192.168.7.20:8123"]
+    assert console("::").urls == [
+        "http://10.1.2.3:8123",
+        "http://192.168.7.20:8123",
+        "http://[2001:db8::5]:8123",
+    ]
+    assert console("127.0.0.1").url == "http://127.0.0.1:8123"
+    assert console("10.1.2.3").urls == ["http://10.1.2.3:8123"]
+    monkeypatch.setattr(psutil, "net_if_addrs", lambda: {"lo": interfaces["lo"]})
+    assert console("0.0.0.0").urls == ["http://127.0.0.1:8123"]  # no other address

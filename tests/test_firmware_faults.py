@@ -11,39 +11,15 @@ import itertools
 import random
 import threading
 import time
-from collections.abc import Iterator
-from pathlib import Path
 
 import pytest
 
 from hardware.arduino import protocol as wire
 from hardware.arduino.driver import SerialBench
 from hardware.errors import AlarmError
-from tests.test_firmware_sim import Mega, _RawLink, fast_homing, start_mega
+from tests.test_firmware_sim import Mega, _RawLink
 
 pytestmark = pytest.mark.xdist_group("firmware_faults")
-
-
-@pytest.fixture(scope="module")
-def built(firmware_build: Path) -> Path:
-    return firmware_build / "bench-sim"
-
-
-@pytest.fixture
-def mega(built: Path) -> Iterator[Mega]:
-    m = start_mega(built)
-    yield m
-    m.process.kill()
-    m.process.wait()
-
-
-@pytest.fixture
-def bench(mega: Mega) -> Iterator[SerialBench]:
-    b = SerialBench(mega.port, connect_timeout_s=10.0)
-    fast_homing(b)
-    b.home()
-    yield b
-    b.close()
 
 
 def raw_after(bench: SerialBench) -> _RawLink:

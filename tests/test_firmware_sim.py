@@ -12,7 +12,7 @@ import signal
 import subprocess
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -34,12 +34,6 @@ from hardware.interfaces import LiveForce, Motion, ProbeSettings, StopReason
 from tests.test_serial_protocol import ScriptedFirmware, transcripts
 
 WATCHDOG_S = (2048 << 6) / 128_000  # WDTO_1S: 128 k cycles of the 128 kHz watchdog clock
-
-
-@pytest.fixture(scope="session")
-def built(firmware_build: Path) -> Path:
-    """The simavr harness; ``bench.elf`` lies beside it."""
-    return firmware_build / "bench-sim"
 
 
 @dataclass
@@ -178,23 +172,6 @@ def fast_homing(bench: SerialBench) -> None:
     bench._command("SET", "home_slow", 10.0, timeout_s=2.0)
     bench._command("SET", "home_pulloff", 0.5, timeout_s=2.0)
     bench._load_settings()
-
-
-@pytest.fixture
-def mega(built: Path) -> Iterator[Mega]:
-    m = start_mega(built)
-    yield m
-    m.process.kill()
-    m.process.wait()
-
-
-@pytest.fixture
-def bench(mega: Mega) -> Iterator[SerialBench]:
-    b = SerialBench(mega.port, connect_timeout_s=10.0)
-    fast_homing(b)
-    b.home()
-    yield b
-    b.close()
 
 
 def test_firmware_host_unit_tests_pass(firmware_build):

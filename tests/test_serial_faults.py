@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 import pytest
 
@@ -27,6 +27,10 @@ from tests.test_serial_protocol import Handler, ScriptedFirmware
 # A 0.1 mm descent at 10 mm/s with no dwell: the PROBE's bound is 0.01 + 5 s.
 SHORT_PROBE = (10.0, 1.0, 0.1, 0.0)
 SHORT_PROBE_TIMEOUT_S = 5.01
+
+
+FIVE_SAMPLES = "[PRB z=70.000 reason=threshold n=5 tare=118 stop=4]"
+"""The result line of a probe that streamed samples 0-4."""
 
 
 def sample(i: int, z_mm: float = 70.0, adc: int = 118) -> str:
@@ -61,6 +65,26 @@ def estopped(peer: ScriptedFirmware, within_s: float = 10.0) -> bool:
             return False
         time.sleep(0.01)
     return True
+
+
+def probe_answer(
+    samples: int, result: str, reply: Callable[[str], str | None] = lambda n: f"ok N{n}"
+) -> Handler:
+    """A peer's PROBE handler: ``samples`` sample lines, the ``[PRB ...]`` line
+    ``result``, then ``reply(n)`` (``None``: no reply)."""
+
+    def probe(peer: ScriptedFirmware, n: str, command: str, args: list[str]) -> bool:
+        if command != "PROBE":
+            return False
+        for i in range(samples):
+            peer.send(sample(i))
+        peer.send(result)
+        text = reply(n)
+        if text is not None:
+            peer.send(text)
+        return True
+
+    return probe
 
 
 def timed(call) -> tuple[BaseException, float]:
@@ -110,18 +134,7 @@ def test_a_move_answered_with_another_sequence_number_names_the_stray_reply(clos
     ids=["wrong-sequence", "garbage", "never", "cut-sample-line"],
 )
 def test_a_probe_whose_reply_is_wrong_or_missing_fails_within_its_bound(close_after, reply, seen):
-    def probe(peer: ScriptedFirmware, n: str, command: str, args: list[str]) -> bool:
-        if command != "PROBE":
-            return False
-        for i in range(5):
-            peer.send(sample(i))
-        peer.send("[PRB z=70.000 reason=threshold n=5 tare=118 stop=4]")
-        text = reply(n)
-        if text is not None:
-            peer.send(text)
-        return True
-
-    peer, bench = connected(probe)
+    peer, bench = connected(probe_answer(5, FIVE_SAMPLES, reply))
     close_after.append((peer, bench))
     bench.home()
     error, took = timed(lambda: bench._run_probe(*SHORT_PROBE))
@@ -203,16 +216,7 @@ def test_stray_samples_outside_a_probe_stay_out_of_its_trace(close_after):
 
 
 def test_more_samples_than_the_bench_says_it_sent_are_refused(close_after):
-    def extra(peer: ScriptedFirmware, n: str, command: str, args: list[str]) -> bool:
-        if command != "PROBE":
-            return False
-        for i in range(8):
-            peer.send(sample(i))
-        peer.send("[PRB z=70.000 reason=threshold n=5 tare=118 stop=4]")
-        peer.send(f"ok N{n}")
-        return True
-
-    peer, bench = connected(extra)
+    peer, bench = connected(probe_answer(8, FIVE_SAMPLES))
     close_after.append((peer, bench))
     bench.home()
     with pytest.raises(ProtocolError, match=r"streamed 5 samples.*8 arrived"):
@@ -220,16 +224,8 @@ def test_more_samples_than_the_bench_says_it_sent_are_refused(close_after):
 
 
 def test_a_stop_past_the_last_sample_is_refused(close_after):
-    def past(peer: ScriptedFirmware, n: str, command: str, args: list[str]) -> bool:
-        if command != "PROBE":
-            return False
-        for i in range(300):
-            peer.send(sample(i))
-        peer.send("[PRB z=70.000 reason=threshold n=300 tare=118 stop=65535]")
-        peer.send(f"ok N{n}")
-        return True
-
-    peer, bench = connected(past)
+    past = "[PRB z=70.000 reason=threshold n=300 tare=118 stop=65535]"
+    peer, bench = connected(probe_answer(300, past))
     close_after.append((peer, bench))
     bench.home()
     with pytest.raises(ProtocolError, match=r"names sample 65535.*counters 0–299"):
