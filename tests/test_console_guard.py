@@ -263,7 +263,7 @@ def test_uploads_go_only_to_an_upload_control_of_ones_own(bare: Bare, capfd: Any
             assert time.monotonic() < deadline, "the legitimate upload did not arrive"
             time.sleep(0.02)
         assert bare.uploads == [("calibration.json", content)]
-        assert any(reason.startswith("an upload of 1073741824 bytes") for reason in tally.dropped)
+        assert tally.details["an upload over the size limit"].startswith("1073741824 bytes")
         uploads_held = len(bare.console.server.gui._current_file_upload_states) + sum(
             len(client.gui._current_file_upload_states)
             for client in bare.console.server.get_clients().values()
@@ -321,6 +321,16 @@ def test_bad_values_are_refused_told_and_put_back_and_nothing_writes_a_traceback
             }
         )
         client.node_click("/no/such/node", instance_index=10**6)
+        client.send(  # a number as text, where viser's own cast would keep the text
+            viser._messages.SceneNodeClickMessage(
+                name="/no/such/node",
+                instance_index="5",  # type: ignore[arg-type]
+                ray_origin=(0.0, 0.0, 1.0),
+                ray_direction=(0.0, 0.0, -1.0),
+                screen_pos=(0.5, 0.5),
+                modifier=None,
+            )
+        )
         client.send_raw({"type": "ShareUrlRequest"})
         client.send_raw({"type": "RunJavascriptMessage", "source": "alert(1)"})
         tally = _settle(bare, client)
@@ -344,13 +354,22 @@ def test_bad_values_are_refused_told_and_put_back_and_nothing_writes_a_traceback
             if m.data.get("uuid") == number and "value" in m.data.get("updates", {})
         ]
         assert put_back and put_back[-1] == 5.0
-        reasons = set(tally.dropped)
-        assert "a bad value for 'Spokes': expected a whole number, got 3.5" in reasons
-        assert "a bad value for 'Depth (mm)': expected a finite number, got nan" in reasons
-        assert "a bad value for 'Colour': 'evil' is not one of the options" in reasons
-        assert "a bad value for 'Label': text of at most 4096 characters, got 5000" in reasons
-        assert "a scene click without a ray" in reasons
-        assert "a ShareUrlRequest (browsers do not send that)" in reasons
+        reasons = tally.dropped
+        assert reasons["a bad value for 'Depth (mm)'"] == 8  # every forged number
+        assert reasons["a bad value for 'Spokes'"] == 1
+        assert tally.details["a bad value for 'Spokes'"] == "expected a whole number, got 3.5"
+        assert reasons["a bad value for 'Label'"] == 2
+        assert tally.details["a bad value for 'Label'"] == (
+            "text of at most 4096 characters, got 5000"
+        )
+        assert tally.details["a bad value for 'Colour'"] == "expected text, got 3"
+        assert reasons["an update of something other than a value"] == 3
+        assert reasons["a value for an input this client does not have"] == 1
+        assert reasons["a scene click without a ray"] == 1
+        assert reasons["a ShareUrlRequest (browsers do not send that)"] == 1
+        assert reasons["a RunJavascriptMessage (browsers do not send that)"] == 1
+        assert reasons["a malformed SceneNodeClickMessage"] == 1
+        assert "instance_index" in tally.details["a malformed SceneNodeClickMessage"]
         assert tally.handler_errors == 0
         # a value of the right type still goes through
         client.send_gui_update(number, {"value": 12})
@@ -383,4 +402,49 @@ def test_undecodable_frames_close_the_socket_without_a_traceback(bare: Bare, cap
     survivor, survivor_id = _browser(bare)
     with survivor:
         assert survivor_id in bare.console.server.get_clients()
-    assert "Traceback" not in capfd.readouterr().err
+    # a camera pose of the wrong shape: dropped before viser, which would print a warning
+    # with it (for every socket, registered or not)
+    odd, _ = _browser(bare)
+    with odd:
+        odd.send_bytes(
+            encode(
+                {
+                    "type": "ViewerCameraMessage",
+                    "wxyz": [1.0, 0.0],
+                    "position": [0.0, 0.0, 1.0],
+                    "fov": 1.0,
+                    "near": 0.01,
+                    "far": 100.0,
+                    "image_height": 600,
+                    "image_width": 800,
+                    "look_at": [0.0, 0.0, 0.0],
+                    "up_direction": [0.0, 0.0, 1.0],
+                }
+            )
+        )
+        tally = _read_all(bare, odd)
+        assert tally.dropped == {"a malformed ViewerCameraMessage": 1}
+        assert not odd.closed.is_set()
+    err = capfd.readouterr().err
+    assert "does not match annotation" not in err and "Traceback" not in err
+
+
+def test_a_socket_that_came_before_the_guard_is_cut_and_its_browser_reconnects_guarded() -> None:
+    from app.console.guard import install_guard
+
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    try:
+        early = ViserWireClient(server.get_port(), decode="headers")
+        early.wait_replay_done(timeout_s=30.0)
+        guard = install_guard(server)
+        assert early.closed.wait(30.0), "the unguarded socket was left open"
+        with ViserWireClient(server.get_port(), decode="headers") as later:
+            later.wait_replay_done(timeout_s=30.0)
+            port = later.local_address[1]
+            deadline = time.monotonic() + 30.0
+            while not any(t.port == port and t.received >= 1 for t in guard.tallies.values()):
+                assert time.monotonic() < deadline, "the new socket is not read by the guard"
+                time.sleep(0.02)
+        early.close()
+    finally:
+        server.stop()

@@ -965,10 +965,9 @@ def test_a_forged_colour_class_is_ignored(rig: Rig, attack: Attack) -> None:
     assert view._class == attack.targets["valid_class"] in classes
     assert any("Colour by" in body for body in attack.replies["observer_refused"])
     tally = rig.app.console.guard.tallies[attack.observer_id]
-    assert tally.dropped.get("a bad value for 'Colour by': expected text, got 42") == 1
-    assert (
-        tally.dropped.get("a bad value for 'Colour by': 'not-a-class' is not one of the options")
-        == 1
+    assert tally.dropped.get("a bad value for 'Colour by'") == 2  # 42, then the class
+    assert tally.details["a bad value for 'Colour by'"] == (
+        "'not-a-class' is not one of the options"
     )
     assert f"P({view._class})" in view._colour_bar.content
     operator_view = rig.app.views.view(rig.operator_id)

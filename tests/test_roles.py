@@ -30,6 +30,38 @@ def test_one_operator_at_a_time_and_wrong_tokens_lock_a_browser():
         Roles("short")
 
 
+def test_the_login_limiter_keys_backs_off_trusts_and_forgets():
+    from app.console import roles as r
+
+    now = [0.0]
+    limiter = r.LoginLimiter(clock=lambda: now[0])
+    # an IPv6 host is counted by its /64: changing the rest does not help it
+    for k in range(r.MAX_ATTEMPTS):
+        limiter.failed(f"2001:db8::{k + 1}")
+    assert limiter.wait_s("2001:db8::ffff") == (r.FIRST_LOCK_S, "address")
+    assert limiter.wait_s("2001:db8:0:1::1") == (0.0, "")  # another /64
+    assert limiter.failures("::ffff:10.0.0.1") == limiter.failures("10.0.0.1") == 0
+    # back-off doubles up to the longest lock, without overflowing however long it goes
+    locks = [limiter.failed("10.0.0.1") for _ in range(r.MAX_ATTEMPTS + 2000)]
+    assert locks[: r.MAX_ATTEMPTS - 1] == [0.0] * (r.MAX_ATTEMPTS - 1)
+    assert locks[r.MAX_ATTEMPTS - 1 : r.MAX_ATTEMPTS + 2] == [30.0, 60.0, 120.0]
+    assert locks[-1] == r.LONGEST_LOCK_S
+    assert limiter.failures("::ffff:10.0.0.1") == limiter.failures("10.0.0.1") > 2000
+    # an address the right token came from is not held back by the limit for everyone
+    limiter.succeeded("10.0.0.2")
+    assert limiter.wait_s("10.0.0.3")[1] == "everyone"  # 2000 failures in this minute
+    assert limiter.wait_s("10.0.0.2") == (0.0, "")
+    # a day without wrong tokens forgets an address's count
+    now[0] += r.FORGET_AFTER_S + 1.0
+    assert limiter.failures("10.0.0.1") == 0
+    assert limiter.failed("10.0.0.1") == 0.0  # counting starts again
+    # and the limiter forgets the stalest addresses past its size
+    for k in range(r.MAX_ADDRESSES + 1):
+        now[0] += 0.001
+        limiter.failed(f"10.{k // 65536}.{k // 256 % 256}.{k % 256}")
+    assert len(limiter._failures) <= r.MAX_ADDRESSES
+
+
 def test_only_the_browser_with_the_token_gets_the_e_stop_and_it_stops_the_bench():
     from playwright.sync_api import sync_playwright
 

@@ -58,6 +58,7 @@ class ConsoleApp:
     def close(self) -> None:
         """Stop the feed, the worker (after its probe), the views and the server; close
         the session. Everything recorded stays on disk."""
+        self.console.guard.close_doors()  # no browser acts on what is being closed
         if self.feed is not None:
             self.feed.stop()
         self.worker.shutdown(timeout=5.0)

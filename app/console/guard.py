@@ -67,6 +67,10 @@ WARN_INTERVAL_S = 60.0
 """At most one warning line per socket in this time, s."""
 NOTIFY_INTERVAL_S = 1.0
 """At most one refusal notification per client in this time, s."""
+MAX_DETAIL_CHARS = 200
+"""Longest detail of a drop that is kept or logged, characters."""
+MAX_TALLIES = 1000
+"""Tallies of sockets that left kept at most (the oldest go first)."""
 UPLOAD_PART_BYTES = 512 * 1024
 """The browser's upload part size, bytes (``client/src/components/UploadButton.tsx``)."""
 
@@ -92,6 +96,7 @@ _FROM_BROWSERS: frozenset[str] = frozenset(
 )
 """Message types viser's browser client sends (``client/src``), share-tunnel requests
 left out: the console never opens a tunnel."""
+_BROWSER_CLASSES: dict[Any, type] = {name: getattr(_messages, name) for name in _FROM_BROWSERS}
 
 
 @dataclass
@@ -107,7 +112,9 @@ class ClientTally:
     passed: int = 0
     """Messages handed to viser."""
     dropped: dict[str, int] = field(default_factory=dict)
-    """Dropped messages by reason."""
+    """Dropped messages by reason (its category: a fixed text, whatever was sent)."""
+    details: dict[str, str] = field(default_factory=dict)
+    """The last dropped message's details, by reason (at most ``MAX_DETAIL_CHARS``)."""
     refusals_shown: int = 0
     """Refusal notifications sent to the browser."""
     handler_errors: int = 0
@@ -144,6 +151,8 @@ class ConsoleGuard:
         self._uploads: dict[str, tuple[int, str, int]] = {}
         """Transfers this guard let start: uuid -> (client id, control uuid, bytes)."""
         self._lock = threading.Lock()
+        self.closing = False
+        """Set by ``close_doors``: every message is dropped and every socket closed."""
         self._tasks: set[asyncio.Task[None]] = set()
         self._websock = server._websock_server
         self._connections: dict[int, Any] = {}
@@ -163,6 +172,9 @@ class ConsoleGuard:
             for transfer in [t for t, (c, _, _) in self._uploads.items() if c == client_id]:
                 del self._uploads[transfer]
             tally = self.tallies.get(client_id)
+            live = set(self._websock._live_connections) | {client_id}
+            for old in [c for c in self.tallies if c not in live][: -MAX_TALLIES or None]:
+                del self.tallies[old]
         if tally is not None and tally._suppressed:
             log.warning(
                 "client %d (%s) left; %d more of its messages were dropped since the last warning",
@@ -171,12 +183,20 @@ class ConsoleGuard:
                 tally._suppressed,
             )
 
-    def abort_sockets(self) -> None:
-        """Cut every browser's socket now (no closing handshake), from any thread."""
+    def close_doors(self) -> None:
+        """The console is stopping: cut every socket, and close each new one at once."""
+        self.closing = True
+        self.abort_sockets()
+
+    def abort_sockets(self, *, only_unknown: bool = False) -> None:
+        """Cut every browser's socket now (no closing handshake), from any thread;
+        ``only_unknown``: only those opened before this guard was there."""
         loop = self._websock._background_event_loop
         if loop is None or loop.is_closed():
             return
-        for connection in list(self._websock._live_connections.values()):
+        for client_id, connection in list(self._websock._live_connections.items()):
+            if only_unknown and client_id in self._connections:
+                continue
             try:
                 loop.call_soon_threadsafe(connection.transport.abort)
             except RuntimeError:  # the loop closed meanwhile
@@ -191,13 +211,17 @@ class ConsoleGuard:
         return _peer(connection)[0]
 
     def drop(self, client_id: int, reason: str, detail: str = "") -> None:
-        """Count a dropped message and log it (rate-limited per socket)."""
+        """Count a dropped message and log it (rate-limited per socket). ``reason`` is
+        ``"category: detail"``; the category, fixed text, is what is counted."""
         tally = self.tallies.get(client_id)
         if tally is None:
             return
+        category, _, rest = reason.partition(": ")
+        detail = _clip("; ".join(part for part in (rest, detail) if part))
         now = self.clock()
         with self._lock:
-            tally.dropped[reason] = tally.dropped.get(reason, 0) + 1
+            tally.dropped[category] = tally.dropped.get(category, 0) + 1
+            tally.details[category] = detail
             if now - tally._last_warning_s < WARN_INTERVAL_S:
                 tally._suppressed += 1
                 return
@@ -207,7 +231,7 @@ class ConsoleGuard:
             "dropped a message from client %d (%s): %s%s%s",
             client_id,
             tally.address,
-            reason,
+            category,
             f" ({detail})" if detail else "",
             f"; {more} more dropped since the last warning" if more else "",
         )
@@ -219,9 +243,6 @@ class ConsoleGuard:
         kind = type(message).__name__
         if kind not in _FROM_BROWSERS:
             return f"a {kind} (browsers do not send that)"
-        problem = _ill_typed(message)
-        if problem is not None:
-            return f"a malformed {kind}: {problem}"
         if kind == "ViewerCameraMessage":
             with self._lock:
                 self._registered.add(client_id)  # viser registers it on this message
@@ -252,7 +273,9 @@ class ConsoleGuard:
             return self._upload_part_verdict(client_id, message)
         if isinstance(message, _messages.ScenePointerMessage):
             if message.event_type == "click" and (
-                message.ray_origin is None or message.ray_direction is None
+                message.ray_origin is None
+                or message.ray_direction is None
+                or len(message.screen_pos) < 1
             ):
                 return "a scene click without a ray"
             if message.event_type == "rect-select" and len(message.screen_pos) != 2:
@@ -285,8 +308,8 @@ class ConsoleGuard:
             return "a value for an input this client does not have"
         if set(message.updates) != {"value"}:
             others = sorted(set(message.updates) - {"value"})[:3]
-            named = ", ".join(map(repr, others)) or "nothing"
-            return f"an update of {named} (browsers send only values)"
+            named = ", ".join(_short(key) for key in others) or "nothing"
+            return f"an update of something other than a value: {named}"
         if handle.disabled or not handle.visible:
             return f"a value for the disabled or hidden input {handle.label!r}"
         problem = value_problem(handle, message.updates["value"])
@@ -326,7 +349,10 @@ class ConsoleGuard:
         if not isinstance(handle, _gui_handles.GuiUploadButtonHandle) or handle.disabled:
             return "an upload to something that is not an upload control of this client"
         if not 0 <= message.size_bytes <= self.max_upload_bytes:
-            return f"an upload of {message.size_bytes} bytes (at most {self.max_upload_bytes})"
+            return (
+                f"an upload over the size limit: {message.size_bytes} bytes "
+                f"(at most {self.max_upload_bytes})"
+            )
         if message.part_count != math.ceil(message.size_bytes / UPLOAD_PART_BYTES):
             return "an upload whose part count does not match its size"
         with self._lock:
@@ -347,7 +373,7 @@ class ConsoleGuard:
         if started is None or started[0] != client_id:
             return "an upload part of a transfer this client did not start"
         if len(message.content) > UPLOAD_PART_BYTES:
-            return f"an upload part of {len(message.content)} bytes"
+            return f"an upload part over {UPLOAD_PART_BYTES} bytes: {len(message.content)}"
         return None
 
     # -- the consumer ------------------------------------------------------------------
@@ -363,14 +389,29 @@ class ConsoleGuard:
         websocket.protocol.max_message_size = self.max_frame_bytes
         host, port = _peer(websocket)
         tally = self.tallies.setdefault(client_id, ClientTally(host, port))
+        if self.closing:
+            await _close(websocket, 1001, "the console is stopping")
         while True:
             raw = await websocket.recv()
             tally.received += 1
+            if self.closing:
+                self.drop(client_id, "a message while the console stops")
+                await _close(websocket, 1001, "the console is stopping")
+            if len(raw) > self.max_frame_bytes:  # one read before the cap was set
+                self.drop(client_id, "a frame over the size limit", f"{len(raw)} bytes")
+                await _close(websocket, 1009, "frame too big")
             if not isinstance(raw, bytes):
                 self.drop(client_id, "a text frame")
                 await _close(websocket, 1003, "binary frames only")
                 continue
             try:
+                mapping = msgspec.msgpack.decode(raw)
+                cls = (
+                    _BROWSER_CLASSES.get(mapping.get("type")) if isinstance(mapping, dict) else None
+                )
+                if cls is not None and (problem := _ill_typed(cls, mapping)) is not None:
+                    self.drop(client_id, f"a malformed {cls.__name__}: {problem}")
+                    continue
                 message = message_class.deserialize(raw)
             except Exception as error:  # what msgpack or viser's constructors raise
                 self.drop(client_id, "an undecodable frame", f"{type(error).__name__}")
@@ -379,7 +420,7 @@ class ConsoleGuard:
             try:
                 reason = self.verdict(client_id, message)
             except Exception as error:  # a check that failed on odd input: drop, say why
-                reason = f"a message the guard could not check ({type(error).__name__}: {error})"
+                reason = f"a message the guard could not check: {type(error).__name__}: {error}"
             if reason is not None:
                 self.drop(client_id, reason)
                 continue
@@ -408,7 +449,7 @@ def value_problem(handle: Any, value: Any) -> str | None:
     if isinstance(current, bool):
         return None if isinstance(value, bool) else f"expected true or false, got {_short(value)}"
     if isinstance(current, (int, float)):
-        return _number_problem(value, whole=isinstance(current, int) and not _float_step(handle))
+        return _number_problem(value, whole=isinstance(current, int))
     if isinstance(current, str):
         if not isinstance(value, str):
             return f"expected text, got {_short(value)}"
@@ -429,11 +470,6 @@ def value_problem(handle: Any, value: Any) -> str | None:
     return "this control takes no value from the browser"
 
 
-def _float_step(handle: Any) -> bool:
-    step = getattr(handle, "step", None)
-    return isinstance(step, float) and not float(step).is_integer()
-
-
 def _number_problem(value: Any, *, whole: bool) -> str | None:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         return f"expected a number, got {_short(value)}"
@@ -444,6 +480,10 @@ def _number_problem(value: Any, *, whole: bool) -> str | None:
     return None
 
 
+def _clip(text: str) -> str:
+    return text if len(text) <= MAX_DETAIL_CHARS else text[: MAX_DETAIL_CHARS - 3] + "..."
+
+
 def _short(value: Any) -> str:
     text = repr(value)
     return text if len(text) <= 40 else text[:37] + "..."
@@ -452,22 +492,25 @@ def _short(value: Any) -> str:
 _HINTS: dict[type, dict[str, Any]] = {}
 
 
-def _ill_typed(message: _messages.Message) -> str | None:
-    """The first field of ``message`` whose value does not have the field's type (or a
-    non-finite number), or ``None``."""
-    cls = type(message)
+def _ill_typed(cls: type, mapping: dict[str, Any]) -> str | None:
+    """The first field of the message ``mapping`` (decoded msgpack, to become a
+    ``cls``) whose value does not have the field's type (or is not a finite number),
+    or ``None``. Checked before viser builds the message: its own conversion keeps
+    values of the wrong type and prints a warning with values of the wrong shape."""
     hints = _HINTS.get(cls)
     if hints is None:
         every = typing.get_type_hints(cls)
         hints = _HINTS[cls] = {f.name: every[f.name] for f in dataclasses.fields(cast(Any, cls))}
     for name, hint in hints.items():
-        value = getattr(message, name, None)
+        if name not in mapping:
+            continue  # a missing field: viser refuses the message itself
+        value = mapping[name]
         if name == "updates" and isinstance(value, dict):
             if not all(isinstance(key, str) for key in value):
                 return "updates: keys must be text"
             continue  # the values are checked against the input they are for
         try:
-            msgspec.convert(value, hint, strict=False)
+            msgspec.convert(value, hint)
         except msgspec.ValidationError as error:
             return f"{name}: {error}"
         except TypeError:  # a type msgspec does not model: viser checks it itself
@@ -493,8 +536,11 @@ def _peer(websocket: Any) -> tuple[str, int]:
 
 
 async def _close(websocket: Any, code: int, reason: str) -> None:
+    """Close ``websocket`` and discard what it had queued; raises ``ConnectionClosed``
+    (viser's connection handler then tears the socket down)."""
     await websocket.close(code, reason)
-    await websocket.recv()  # raises ConnectionClosed: viser's handler tears the socket down
+    while True:
+        await websocket.recv()
 
 
 async def _guarded_consumer(
@@ -529,17 +575,25 @@ def _guarded_dispatch(guard: ConsoleGuard, client_id: int) -> Callable[[Any], No
     return dispatch
 
 
+def _patch_viser() -> None:
+    """Put the guard's consumer in viser's place (once per process)."""
+    global _ORIGINAL_CONSUMER
+    if _ORIGINAL_CONSUMER is None:
+        _ORIGINAL_CONSUMER = viser_infra._message_consumer
+        viser_infra._message_consumer = _guarded_consumer  # type: ignore[assignment]
+
+
 def install_guard(server: viser.ViserServer, **limits: Any) -> ConsoleGuard:
     """Put a ``ConsoleGuard`` in front of ``server``'s handlers (``limits``: the
     guard's keyword arguments). Sockets opened before this are not guarded: call it
     right after making the server."""
-    global _ORIGINAL_CONSUMER
     with _INSTALL_LOCK:
-        if _ORIGINAL_CONSUMER is None:
-            _ORIGINAL_CONSUMER = viser_infra._message_consumer
-            viser_infra._message_consumer = _guarded_consumer  # type: ignore[assignment]
+        _patch_viser()
         guard = ConsoleGuard(server, **limits)
         _GUARDS.add(guard)
+    # viser listens from its constructor on: a socket that connected before the guard
+    # was there is read by viser's own consumer. Cut it (browsers reconnect by themselves).
+    guard.abort_sockets(only_unknown=True)
     return guard
 
 

@@ -32,6 +32,7 @@ class ReviewApp:
         return self.console.url
 
     def close(self) -> None:
+        self.console.guard.close_doors()
         for panel in list(self.panels.values()):
             panel.close()
         self.views.stop()

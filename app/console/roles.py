@@ -10,6 +10,7 @@ checked on the server, and torn down when that client leaves.
 from __future__ import annotations
 
 import hmac
+import ipaddress
 import logging
 import math
 import secrets
@@ -34,7 +35,26 @@ GLOBAL_WINDOW_S = 60.0
 """The window of the limit on wrong tokens from all addresses together, s."""
 GLOBAL_MAX_FAILURES = 30
 """Wrong tokens from all addresses together in ``GLOBAL_WINDOW_S`` before every login
-waits (a guesser with many addresses gets at most this many guesses a minute)."""
+waits (a guesser with many addresses gets at most this many guesses a minute), but
+from an address the right token once came from."""
+FORGET_AFTER_S = 24 * 3600.0
+"""An address's wrong tokens are forgotten after this long without another, s."""
+MAX_ADDRESSES = 10_000
+"""Addresses the limiter remembers at most (the stalest are forgotten first)."""
+
+
+def limit_key(address: str) -> str:
+    """What the limiter counts by: the IPv4 address, or an IPv6 address's /64 (one
+    host's share of a network; it can change the rest at will)."""
+    try:
+        ip = ipaddress.ip_address(address)
+    except ValueError:
+        return address
+    if isinstance(ip, ipaddress.IPv6Address):
+        if ip.ipv4_mapped is not None:
+            return str(ip.ipv4_mapped)
+        return str(ipaddress.ip_network(f"{ip}/64", strict=False))
+    return str(ip)
 
 
 def new_token() -> str:
@@ -49,22 +69,28 @@ class LoginLimiter:
     def __init__(self, clock: Callable[[], float] = time.monotonic) -> None:
         self.clock = clock
         self._failures: dict[str, int] = {}
+        self._last_failure: dict[str, float] = {}
         self._locked_until: dict[str, float] = {}
+        self._trusted: set[str] = set()
         self._recent: deque[float] = deque()
 
     def failures(self, address: str) -> int:
         """Wrong tokens from ``address`` since its last right one."""
-        return self._failures.get(address, 0)
+        key = limit_key(address)
+        if self.clock() - self._last_failure.get(key, -math.inf) > FORGET_AFTER_S:
+            return 0
+        return self._failures.get(key, 0)
 
     def wait_s(self, address: str) -> tuple[float, str]:
         """How long ``address`` must wait before its next attempt (0: it may try now),
         and whose lock it is (``"address"`` or ``"everyone"``)."""
         now = self.clock()
-        own = self._locked_until.get(address, 0.0) - now
+        key = limit_key(address)
+        own = self._locked_until.get(key, 0.0) - now
         while self._recent and now - self._recent[0] >= GLOBAL_WINDOW_S:
             self._recent.popleft()
         shared = 0.0
-        if len(self._recent) >= GLOBAL_MAX_FAILURES:
+        if len(self._recent) >= GLOBAL_MAX_FAILURES and key not in self._trusted:
             shared = self._recent[0] + GLOBAL_WINDOW_S - now
         if own <= 0 and shared <= 0:
             return 0.0, ""
@@ -73,18 +99,33 @@ class LoginLimiter:
     def failed(self, address: str) -> float:
         """Count a wrong token from ``address``; returns the lock it now has, s (0: none)."""
         now = self.clock()
-        count = self._failures[address] = self._failures.get(address, 0) + 1
+        key = limit_key(address)
+        count = self._failures[key] = self.failures(address) + 1
+        self._last_failure[key] = now
         self._recent.append(now)
+        if len(self._failures) > MAX_ADDRESSES:
+            self._forget_stalest()
         if count < MAX_ATTEMPTS:
             return 0.0
-        lock = min(FIRST_LOCK_S * 2.0 ** (count - MAX_ATTEMPTS), LONGEST_LOCK_S)
-        self._locked_until[address] = now + lock
+        doublings = min(count - MAX_ATTEMPTS, 32)
+        lock = min(FIRST_LOCK_S * 2.0**doublings, LONGEST_LOCK_S)
+        self._locked_until[key] = now + lock
         return lock
 
+    def _forget_stalest(self) -> None:
+        stalest = sorted(self._last_failure, key=self._last_failure.__getitem__)
+        for key in stalest[: len(stalest) - MAX_ADDRESSES // 2]:
+            for table in (self._failures, self._last_failure, self._locked_until):
+                table.pop(key, None)
+
     def succeeded(self, address: str) -> None:
-        """Forget ``address``'s wrong tokens (the right one came from there)."""
-        self._failures.pop(address, None)
-        self._locked_until.pop(address, None)
+        """Forget ``address``'s wrong tokens (the right one came from there); from now
+        on the limit for all addresses together does not hold it back."""
+        key = limit_key(address)
+        for table in (self._failures, self._last_failure, self._locked_until):
+            table.pop(key, None)
+        if len(self._trusted) < MAX_ADDRESSES:
+            self._trusted.add(key)
 
 
 class Roles:
