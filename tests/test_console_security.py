@@ -1051,6 +1051,46 @@ def test_the_operator_can_still_run_and_e_stop_and_observers_cannot_clear_it(
     assert [j for j in _session_jobs(app) if j[0] not in jobs_before] == [(job, "scan", "failed")]
 
 
+def test_a_plan_over_the_job_cap_is_refused_before_run_and_nothing_is_queued(
+    rig: Rig, attack: Attack
+) -> None:
+    """The operator itself, over the wire: 64 spokes 0.1 mm apart over the hexagon are
+    more probes than one job may have; so is the polyline kind. The preview says so,
+    Run stays disabled, and a click on it anyway is dropped; no job is queued."""
+    app, panel, operator = rig.app, rig.panel, rig.operator
+    jobs_before = dict(app.state.jobs)
+    session_before = _session_jobs(app)
+    limit = app.controller.max_probes
+    operator.send_gui_update(panel.n_spokes._impl.uuid, {"value": 64})
+    operator.send_gui_update(panel.spoke_step._impl.uuid, {"value": 0.1})
+    operator.send_gui_update(panel.margin._impl.uuid, {"value": 50.0})
+    _wait(
+        lambda: f"at most {limit:,}" in panel.preview_text.content,
+        30,
+        "the preview to refuse the plan",
+        details=lambda: panel.preview_text.content,
+    )
+    assert panel.preview is None and panel.run_button.disabled
+    assert "probes; one job may have at most" in panel.preview_text.content
+    operator.click_button(panel.run_button._impl.uuid)
+    guard = app.console.guard
+    _wait(
+        lambda: guard.tallies[rig.operator_id].dropped.get(
+            "a value for the disabled or hidden input 'Run'"
+        ),
+        30,
+        "the click on the disabled Run to be dropped",
+    )
+    _holds(lambda: None if app.state.jobs == jobs_before else pytest.fail("a job"), 0.5)
+    assert _session_jobs(app) == session_before
+    # the operator's parameters go back to what they were, and the plan with them
+    operator.send_gui_update(panel.n_spokes._impl.uuid, {"value": 8})
+    operator.send_gui_update(panel.spoke_step._impl.uuid, {"value": 2.0})
+    operator.send_gui_update(panel.margin._impl.uuid, {"value": 3.0})
+    _wait(lambda: panel.preview is not None, 30, "the plan to come back")
+    assert panel.preview.probe_count <= limit and not panel.run_button.disabled
+
+
 def test_a_token_holder_who_leaves_mid_login_leaves_no_operator_behind(
     tmp_path: Path,
 ) -> None:
