@@ -190,11 +190,15 @@ def mega(built: Path) -> Iterator[Any]:
 
 @pytest.fixture
 def bench(mega: Any) -> Iterator[Any]:
-    """The serial driver on ``mega``, connected and homed (fast homing rates)."""
+    """The serial driver on ``mega``, connected and homed (fast homing rates), with a
+    3 s host heartbeat: on a loaded 2-core VM the test's own process can stall for a
+    second while simavr runs on, which would trip the firmware's 500 ms heartbeat in
+    tests about something else (the heartbeat tests set 500 ms again)."""
     from hardware.arduino.driver import SerialBench
     from tests.test_firmware_sim import fast_homing
 
     b = SerialBench(mega.port, connect_timeout_s=10.0)
+    b._command("SET", "heartbeat_ms", 3000.0, timeout_s=2.0)
     fast_homing(b)
     b.home()
     yield b

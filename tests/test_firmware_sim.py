@@ -534,6 +534,7 @@ def test_status_requests_read_together_get_one_report(mega):
 
 
 def test_losing_the_heartbeat_mid_move_stops_motion(mega, bench):
+    bench._command("SET", "heartbeat_ms", 500.0, timeout_s=2.0)  # the firmware's own
     port = bench.port
     bench.close()
     raw = serial.Serial(port, wire.BAUD, timeout=0.2)
@@ -648,6 +649,7 @@ def test_a_contact_threshold_below_the_stored_one_is_refused_by_host_and_firmwar
 
 
 def test_a_port_that_disappears_mid_probe_gives_a_clear_error_and_recovers(mega, bench):
+    bench._command("SET", "heartbeat_ms", 500.0, timeout_s=2.0)  # the firmware's own
     bench.move_to(5.0, 5.0, 71.5)
     killer = when_below(mega, 71.3, bench._serial.close)  # the cable is pulled mid-probe
     with pytest.raises(DeviceDisconnectedError, match="went away"):
@@ -882,6 +884,7 @@ def test_a_main_loop_stuck_with_interrupts_on_is_stopped_by_the_heartbeat_then_r
     the move going until the 1 kHz ISR sees the heartbeat run out (loop() no longer reads
     the host's bytes, although the host keeps sending them); then the watchdog resets the
     Mega. What the host sees, line by line, and the latched alarm over the wire."""
+    bench._command("SET", "heartbeat_ms", 500.0, timeout_s=2.0)  # the firmware's own
     port = bench.port
     bench.close()
     host = _Terminal(port)
