@@ -140,8 +140,11 @@ def serve(
     model: Path | None = None,
     session: Path | None = None,
     speed: float = 1.0,
+    public_url: str | None = None,
+    no_observer_key: bool = False,
+    access_file: Path | None = None,
 ) -> None:
-    """Start the browser console (on the simulated bench by default) and print its URL.
+    """Start the browser console (on the simulated bench by default) and print its URL and keys.
 
     Args:
         scene: Bundled scene name or path to a scene file (simulated bench).
@@ -156,12 +159,19 @@ def serve(
             trained on the scene's materials at start-up).
         session: Session directory to record into (default: a new one).
         speed: Simulated bench only: run this many times faster than the real bench.
+        public_url: The https:// address of the reverse proxy in front (its origin is
+            then the only one browsers may come from; see docs/REMOTE.md).
+        no_observer_key: Let any browser that reaches the port watch without a key
+            (a bench PC where the operator is alone; warned about off loopback).
+        access_file: The observer key and operator token (default:
+            $XDG_CONFIG_HOME/delineate/access.toml).
     """
     from analysis.models import load
     from app.console.app import open_console
     from app.scan import workspace_of
     from app.session import new_session_dir
 
+    keys, keys_file = _access_keys(access_file, no_observer_key, host)
     bench_config = _bench_config(bench, serial_port, scene, 0, bench_file)
     if isinstance(bench_config, SimBenchConfig):
         # watched: run at the bench's pace (or ``speed`` times it)
@@ -205,6 +215,9 @@ def serve(
             port=port,
             travel_mm=travel,
             limits=_config(bench_file).console,
+            keys=keys,
+            access_file=keys_file,
+            public_url=public_url,
         )
         where = (
             f"serial bench on {bench_config.port}"
@@ -216,7 +229,7 @@ def serve(
                 print(f"delineate console: {app.url}  ({where}; Ctrl-C to stop)", flush=True)
                 for other in app.console.urls[1:]:
                     print(f"  also at {other}", flush=True)
-                print(f"  operator token: {app.token}  (observers need none)", flush=True)
+                _print_keys(keys, keys_file)
                 print(f"  camera pose: {pose_source}", flush=True)
                 print(f"  classifier: {model_source}", flush=True)
                 print(f"  session: {app.session.directory}", flush=True)
@@ -233,8 +246,11 @@ def review(
     host: str = "127.0.0.1",
     port: int = 8080,
     model: tuple[Path, ...] = (),
+    public_url: str | None = None,
+    no_observer_key: bool = False,
+    access_file: Path | None = None,
 ) -> None:
-    """Review past sessions in the browser: scrub by probe or time, several reviewers.
+    """Review past sessions in the browser (with the observer key): scrub by probe or time.
 
     Args:
         path: A session directory, or a folder of sessions.
@@ -242,10 +258,22 @@ def review(
         port: TCP port (0 picks a free one).
         model: Models offered for re-classifying (``.skops`` files next to the sessions
             are offered too).
+        public_url: The https:// address of the reverse proxy in front.
+        no_observer_key: Let any browser that reaches the port review without a key.
+        access_file: The observer key (default: $XDG_CONFIG_HOME/delineate/access.toml).
     """
     from app.console.review_app import open_review
 
-    app = open_review(path, host=host, port=port, models=list(model))
+    keys, keys_file = _access_keys(access_file, no_observer_key, host)
+    app = open_review(
+        path,
+        host=host,
+        port=port,
+        models=list(model),
+        keys=keys,
+        access_file=keys_file,
+        public_url=public_url,
+    )
     try:
         with until_stopped() as stop:
             print(
@@ -254,12 +282,120 @@ def review(
             )
             for other in app.console.urls[1:]:
                 print(f"  also at {other}", flush=True)
+            if keys.observer_key is not None:
+                print(f"  observer key: {keys.observer_key}  (from {keys_file})", flush=True)
             for session in app.sessions[:10]:
                 print(f"  {session}", flush=True)
             while not stop.wait(1.0):
                 pass
     finally:
         app.close()
+
+
+def _access_keys(access_file: Path | None, no_observer_key: bool, host: str):
+    """The keys ``serve`` and ``review`` use, and the file to watch (``None`` with
+    ``--no-observer-key``: then a fresh operator token for this run only)."""
+    import warnings
+
+    from app.access import Keys, default_access_file, is_loopback, load_or_create_keys
+    from app.console.roles import new_token
+
+    if no_observer_key:
+        if not is_loopback(host):
+            warnings.warn(
+                f"--no-observer-key on {host}: anyone who can reach this address watches "
+                "the scan without a key",
+                stacklevel=2,
+            )
+        return Keys(observer_key=None, operator_token=new_token()), None
+    path = access_file or default_access_file()
+    keys, made = load_or_create_keys(path)
+    if made:
+        print(f"made the access file {path} (observer key and operator token)", flush=True)
+    return keys, path
+
+
+def _print_keys(keys, keys_file: Path | None) -> None:
+    """The secrets on the operator's terminal (never in a log)."""
+    if keys.observer_key is not None:
+        print(f"  observer key: {keys.observer_key}  (a browser enters it once)", flush=True)
+    else:
+        print("  observer key: none (--no-observer-key: anyone who reaches it watches)", flush=True)
+    print(f"  operator token: {keys.operator_token}", flush=True)
+    if keys_file is not None:
+        print(f"  keys from {keys_file}; revoke with: delineate access rotate", flush=True)
+
+
+def access(
+    action: tyro.conf.Positional[Literal["show", "rotate"]],
+    observer: bool = False,
+    operator: bool = False,
+    access_file: Path | None = None,
+) -> None:
+    """Show or rotate the observer key and operator token (rotation cuts every browser in).
+
+    Args:
+        action: ``show`` prints them; ``rotate`` replaces them with fresh ones.
+        observer: rotate: only the observer key (with --operator: both, the default).
+        operator: rotate: only the operator token.
+        access_file: Default: $XDG_CONFIG_HOME/delineate/access.toml.
+    """
+    from app.access import default_access_file, load_or_create_keys, rotate_keys
+
+    path = access_file or default_access_file()
+    if action == "rotate":
+        both = not observer and not operator
+        keys = rotate_keys(path, observer=observer or both, operator=operator or both)
+        print(f"rotated in {path}:")
+    else:
+        keys, _ = load_or_create_keys(path)
+        print(f"{path}:")
+    print(f"  observer key:   {keys.observer_key}")
+    print(f"  operator token: {keys.operator_token}")
+
+
+def proxy(
+    public_url: str,
+    certificate: Path,
+    certificate_key: Path,
+    port: int = 8080,
+    out: Path = Path("delineate-proxy"),
+    access_log: Path | None = None,
+    listen_host: str | None = None,
+) -> None:
+    """Write the nginx configuration that serves a loopback console over https (docs/REMOTE.md).
+
+    Args:
+        public_url: The https://host[:port] browsers will use.
+        certificate: PEM certificate (chain) for that host.
+        certificate_key: Its PEM private key.
+        port: The console's port on 127.0.0.1.
+        out: Folder to write into.
+        access_log: Where nginx logs requests (default: /var/log/nginx/ for the site
+            file, the folder for the standalone one).
+        listen_host: Address nginx listens on (default: every interface).
+    """
+    from app.proxy import SITE_FILE, STANDALONE_FILE, ProxySettings, write_proxy_files
+
+    for name, path in (("certificate", certificate), ("certificate key", certificate_key)):
+        if not path.is_file():
+            raise ValueError(f"the {name} {path} is not a file")
+    settings = ProxySettings(
+        public_url=public_url,
+        console_port=port,
+        certificate=certificate.resolve(),
+        certificate_key=certificate_key.resolve(),
+        access_log=access_log,
+        listen_host=listen_host,
+    )
+    write_proxy_files(settings, out)
+    folder = out.resolve()
+    print(f"wrote {folder / SITE_FILE} and {folder / STANDALONE_FILE}")
+    print(
+        f"  system nginx: sudo cp {folder / SITE_FILE} /etc/nginx/conf.d/ && sudo nginx -s reload"
+    )
+    print(f"  or on its own: nginx -p {folder} -c {folder / STANDALONE_FILE} -e {folder}/error.log")
+    print(f"  then: delineate serve --public-url {public_url} --port {port}")
 
 
 def _plan_from_args(
@@ -879,6 +1015,8 @@ COMMANDS = {
     "report": report,
     "serve": serve,
     "review": review,
+    "access": access,
+    "proxy": proxy,
     "devices": devices,
     "calibrate": calibrate,
 }

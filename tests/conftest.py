@@ -27,13 +27,15 @@ FIRMWARE = Path(__file__).resolve().parents[1] / "firmware"
 
 
 def pytest_configure(config: pytest.Config) -> None:
-    """Point the numba cache and the data home of this run (and of every xdist worker
-    and subprocess it starts, which inherit the environment) at a folder of its own."""
+    """Point the numba cache, the data home and the config home of this run (and of
+    every xdist worker and subprocess it starts, which inherit the environment) at a
+    folder of its own."""
     if hasattr(config, "workerinput"):
         return  # a worker: the controller has set the environment it inherited
     run = Path(tempfile.mkdtemp(prefix="delineate-tests-"))
     os.environ.setdefault("NUMBA_CACHE_DIR", str(run / "numba-cache"))
     os.environ["XDG_DATA_HOME"] = str(run / "data-home")
+    os.environ["XDG_CONFIG_HOME"] = str(run / "config-home")  # the access file
     os.environ["DELINEATE_TEST_RUN_DIR"] = str(run)
 
 

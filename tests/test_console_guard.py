@@ -130,6 +130,7 @@ def test_the_guard_is_what_reads_every_socket(bare: Bare) -> None:
     assert is_installed()
     worker_source = inspect.getsource(viser_infra.WebsockServer._background_worker)
     assert "_message_consumer(connection, handle_incoming, message_class)" in worker_source
+    assert "_message_producer(" in worker_source and "self._broadcast_buffer," in worker_source
     websock = bare.console.server._websock_server
     for name in ("_live_connections", "_handle_incoming_message", "on_client_connect"):
         assert hasattr(websock, name), name

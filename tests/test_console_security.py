@@ -36,7 +36,7 @@ import threading
 import time
 import traceback
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -620,8 +620,6 @@ class Rig:
     events: list[Any]
     """Bus events other than the live feed's (cloud frames, tool position)."""
     share_refusals: _ShareRefusals
-    views_added: list[int] = field(default_factory=list)
-    """Client ids ``ViewRefresher.add`` was called with, in order."""
 
 
 def _tally(app: ConsoleApp, port: int) -> Any:
@@ -734,14 +732,6 @@ def rig(tmp_path_factory: pytest.TempPathFactory, concentric_model: Any) -> Iter
     unsubscribe = app.bus.subscribe(
         lambda event: None if isinstance(event, (CloudFrame, ToolMoved)) else events.append(event)
     )
-    views_added: list[int] = []
-    add_view = app.views.add
-
-    def spy_add(client_id: int, view: Any) -> None:
-        add_view(client_id, view)
-        views_added.append(client_id)
-
-    app.views.add = spy_add  # type: ignore[method-assign]
     port = app.console.server.get_port()
     operator = ViserWireClient(port, decode="headers")
     try:
@@ -788,7 +778,6 @@ def rig(tmp_path_factory: pytest.TempPathFactory, concentric_model: Any) -> Iter
             attacker=attacker,
             events=events,
             share_refusals=share_refusals,
-            views_added=views_added,
         )
     finally:
         attacker.close()
@@ -987,9 +976,15 @@ def test_browsers_that_vanish_at_once_leave_no_view_behind(rig: Rig, attack: Att
     """A reload storm: viser runs connect and disconnect callbacks on a thread pool, so a
     browser's view can be built after its disconnect was handled."""
     app, n = rig.app, 25
-    added = len(rig.views_added)
+    guard = app.console.guard
+    seen = set(guard.tallies)
     rig.attacker.run("vanish", port=rig.port, n=n)
-    _wait(lambda: len(rig.views_added) >= added + n, 60, "a view for every vanished browser")
+
+    def all_gone() -> bool:
+        new = set(guard.tallies) - seen
+        return len(new) >= n and not new & set(guard._websock._live_connections)
+
+    _wait(all_gone, 60, "every vanished browser's socket to be gone")
 
     def nothing_left() -> bool:
         clients = set(app.console.server.get_clients())
@@ -1366,6 +1361,7 @@ def test_serve_and_review_stop_on_ctrl_c_right_after_hostile_browsers(
             str(concentric_model_path),
             "--speed",
             "20",
+            "--no-observer-key",  # every attacker gets in: the most a console must survive
         ],
         tmp_path,
     )
@@ -1380,7 +1376,7 @@ def test_serve_and_review_stop_on_ctrl_c_right_after_hostile_browsers(
         ] * 3, flood["refusals"]
         stops["serve"] = _stop_with_ctrl_c(serve, tmp_path, "serve")
 
-        review = _start_cli(["review", str(session), "--port", "0"], tmp_path)
+        review = _start_cli(["review", str(session), "--port", "0", "--no-observer-key"], tmp_path)
         try:
             port = _port_from_banner(review, "review")
             flood = attacker.run("flood", timeout_s=180.0, port=port, login=False)

@@ -152,8 +152,17 @@ class ViserWireClient:
         send_initial_camera: bool = True,
         open_timeout_s: float = 10.0,
         source_ip: str | None = None,
+        origin: str | None = None,
+        headers: Mapping[str, str] | None = None,
+        ssl_context: Any = None,
+        local_storage: dict[str, str] | None = None,
     ) -> None:
+        """``origin``: the ``Origin`` header a browser sends (``None``: none, as a script).
+        ``headers``: more handshake headers. ``ssl_context``: for ``wss://``.
+        ``local_storage``: the browser's local storage (viser's keys, unprefixed),
+        which the client reads and writes as the server asks, as a browser does."""
         self.url = target if isinstance(target, str) else f"ws://127.0.0.1:{target}"
+        self.local_storage: dict[str, str] = local_storage if local_storage is not None else {}
         self.decode: Decode = decode
         self.keep_messages = keep_messages
         self.on_frame = on_frame
@@ -184,6 +193,12 @@ class ViserWireClient:
         extra: dict[str, Any] = {}
         if source_ip is not None:
             extra["source_address"] = (source_ip, 0)
+        if origin is not None:
+            extra["origin"] = origin
+        if headers:
+            extra["additional_headers"] = dict(headers)
+        if ssl_context is not None:
+            extra["ssl"] = ssl_context
         self._ws = websockets.sync.client.connect(
             self.url,
             subprotocols=[Subprotocol(subprotocol)],
@@ -289,8 +304,28 @@ class ViserWireClient:
                 if self.keep_messages:
                     self.messages.append(message)
             self._lock.notify_all()
+        for message in decoded:
+            self._answer_local_storage(message)
         if self.on_frame is not None:
             self.on_frame(frame, decoded)
+
+    def _answer_local_storage(self, message: WireMessage) -> None:
+        data = message.data
+        if message.type == "LocalStorageSetItemMessage":
+            self.local_storage[str(data["key"])] = str(data["value"])
+        elif message.type == "LocalStorageRemoveItemMessage":
+            self.local_storage.pop(str(data["key"]), None)
+        elif message.type == "LocalStorageGetItemRequestMessage":
+            try:
+                self.send(
+                    _messages.LocalStorageGetItemResponseMessage(
+                        value=self.local_storage.get(str(data["key"])),
+                        error=None,
+                        request_uuid=str(data["request_uuid"]),
+                    )
+                )
+            except websockets.exceptions.ConnectionClosed:
+                pass
 
     def _track(self, message: WireMessage) -> None:
         if message.type == "ReplayDoneMessage":

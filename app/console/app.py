@@ -14,9 +14,11 @@ from typing import Any
 
 import numpy as np
 
+from app.access import Keys, KeyWatcher
 from app.benches import Bench
 from app.bus import CloudFrame, EventBus, JobStateChanged
 from app.config import ConsoleConfig
+from app.console.admission import AccessGate
 from app.console.control import Controller
 from app.console.operator import LatestCloud, OperatorPanel
 from app.console.review import ReviewPanel, Timelines, list_session_dirs, review_models
@@ -45,8 +47,8 @@ class ConsoleApp:
     state: ScanState
     controller: Controller
     gate: OperatorGate
+    doors: AccessGate
     views: ViewRefresher
-    token: str
     feed: LiveFeed | None = None
     panels: dict[int, OperatorPanel] = field(default_factory=dict)
     _closers: list[Any] = field(default_factory=list)
@@ -54,6 +56,16 @@ class ConsoleApp:
     @property
     def url(self) -> str:
         return self.console.url
+
+    @property
+    def token(self) -> str:
+        """The operator token now."""
+        return self.doors.keys.operator_token
+
+    @property
+    def observer_key(self) -> str | None:
+        """The observer key now (``None``: anyone who reaches the port may watch)."""
+        return self.doors.keys.observer_key
 
     def close(self) -> None:
         """Stop the feed, the worker (after its probe), the views and the server; close
@@ -101,13 +113,29 @@ def open_console(
     live_fps: float = 15.0,
     travel_mm: tuple[float, float, float] | None = None,
     limits: ConsoleConfig | None = None,
+    keys: Keys | None = None,
+    access_file: Path | None = None,
+    public_url: str | None = None,
 ) -> ConsoleApp:
     """Start the console for ``bench``; ``scene`` draws the simulated samples (``None``
     for a real bench, whose stage travel ``travel_mm`` is drawn instead). ``live_fps``
     is the rate of the live cloud (the camera's rate by default). ``limits`` gives the
-    per-job caps (``max_probes``, ``max_job_hours``; the defaults without it)."""
+    per-job caps (``max_probes``, ``max_job_hours``; the defaults without it).
+
+    Access: ``keys`` (the observer key and operator token; without them no key is
+    asked and the operator token is ``token`` or a fresh one). ``access_file``: where
+    the keys came from, watched for rotations. ``public_url``: the ``https://``
+    address of the reverse proxy in front (see ``start_console``)."""
     limits = limits or ConsoleConfig()
-    console = start_console(scene, host=host, port=port, travel_mm=travel_mm)
+    keys = keys or Keys(observer_key=None, operator_token=token or new_token())
+    console = start_console(
+        scene,
+        host=host,
+        port=port,
+        travel_mm=travel_mm,
+        public_url=public_url,
+        admission=keys.observer_key is not None,
+    )
     bus = EventBus()
     session = Session.create(session_dir, meta or {"bench": bench.kind, "scene": bench.scene})
     writer = SessionWriter(session, bus)
@@ -143,7 +171,6 @@ def open_console(
     cloud = LatestCloud()
     views = ViewRefresher(state)
     reader_lock = _ClipLoader(session_dir)
-    token = token or new_token()
     app_panels: dict[int, OperatorPanel] = {}
 
     def build_operator(client: Any) -> list[Any]:
@@ -157,15 +184,24 @@ def open_console(
 
         return [_Remove()]
 
-    gate = OperatorGate(console.server, token, build_operator, address_of=console.guard.address_of)
     server = console.server
+    doors = AccessGate(server, console.guard, keys)
+    gate = OperatorGate(
+        server,
+        keys.operator_token,
+        build_operator,
+        address_of=console.guard.address_of,
+        on_connect=doors.on_admitted,
+        on_disconnect=doors.on_left,
+    )
+    doors.operator_login = gate.login
 
     timelines = Timelines()
     model_dirs = [session_dir.parent] + ([Path(model_path).parent] if model_path else [])
     models = review_models(model_dirs, [Path(model_path)] if model_path else [])
     reviews: dict[int, ReviewPanel] = {}
 
-    @server.on_client_connect
+    @doors.on_admitted
     def _(client: Any) -> None:
         view = ClientView(client, state, load_clip=reader_lock)
         views.add(client.client_id, view)
@@ -185,7 +221,7 @@ def open_console(
             if review is not None:
                 review.close()
 
-    @server.on_client_disconnect
+    @doors.on_left
     def _(client: Any) -> None:
         views.remove(client.client_id)
         review = reviews.pop(client.client_id, None)
@@ -199,7 +235,7 @@ def open_console(
         if event.state != "failed":
             return
         advice = what_to_do(event.message)
-        for client in server.get_clients().values():
+        for client in doors.clients().values():
             client.add_notification(
                 f"Job {event.job_id} stopped", f"{event.message}. {advice}", color="red"
             )
@@ -212,10 +248,23 @@ def open_console(
         state=state,
         controller=controller,
         gate=gate,
+        doors=doors,
         views=views,
-        token=token,
         panels=app_panels,
     )
+    if access_file is not None:
+
+        def rotated(new: Keys) -> None:
+            gate.set_token(new.operator_token)
+            doors.set_keys(new)
+
+        watcher = KeyWatcher(
+            access_file,
+            keys,
+            rotated,
+            on_error=lambda message: log.error("the access file is unusable: %s", message),
+        ).start()
+        app._closers.append(watcher.stop)
     app._closers.append(writer.close)
     app._closers.append(timelines.close)
     app._closers.append(reader_lock.close)
@@ -229,7 +278,12 @@ def open_console(
 
             tool_mesh = ToolShape().mesh()
         show_live(
-            console, bus, bench.stage_from_camera, bench.camera.intrinsics, tool_mesh=tool_mesh
+            console,
+            bus,
+            bench.stage_from_camera,
+            bench.camera.intrinsics,
+            tool_mesh=tool_mesh,
+            audience=doors.clients,
         )
         if live:
             travel = travel_mm or (scene.stage.travel_mm if scene is not None else (200, 200, 80))
@@ -250,7 +304,7 @@ def open_console(
             app.feed.set_pose(bench.stage_from_camera)
         move_camera(console, bench.stage_from_camera)
         log.info("calibration saved to %s", path)
-        for client in server.get_clients().values():
+        for client in doors.clients().values():
             client.add_notification(
                 "Calibrated",
                 f"{event.report.mean_error_mm:.2f} mm mean error; saved to {path.name} "

@@ -18,7 +18,15 @@ and hands each decoded message to viser's dispatch, is replaced (once per proces
   socket may send (``ConsoleGuard.verdict``), and
 * runs viser's handlers for what it passes on in tasks that catch what they raise.
 
-Sockets of servers without a guard are served by viser's own consumer, unchanged.
+``viser.infra._infra._message_producer``, which sends a socket its messages, is replaced
+the same way by ``_guarded_producer``: nothing at all is sent to a socket whose
+``Origin`` header is not one of the console's origins (it is closed with 1008), and the
+shared scene (viser's broadcast buffer, with its replay of everything drawn so far) is
+sent only once the socket is admitted (``ConsoleGuard.admit``: the observer key was
+given). Until then a socket gets only what is queued for its own client: the key panel.
+
+Sockets of servers without a guard are served by viser's own consumer and producer,
+unchanged.
 ``tests/test_console_guard.py`` fails if a viser upgrade stops calling the consumer
 this way (or renames what the guard relies on).
 
@@ -37,6 +45,7 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import ipaddress
 import logging
 import math
 import threading
@@ -124,8 +133,20 @@ class ClientTally:
     _last_notice_s: float = -math.inf
 
 
+_BEFORE_ADMISSION: frozenset[str] = frozenset(
+    {
+        "ViewerCameraMessage",
+        "GuiUpdateMessage",
+        "GuiButtonHoldMessage",
+        "LocalStorageGetItemResponseMessage",
+    }
+)
+"""What a socket not yet admitted may send: its registration, its own key panel's
+values and clicks, and the answer to the console asking for a remembered key."""
+
 _GUARDS: weakref.WeakSet[ConsoleGuard] = weakref.WeakSet()
 _ORIGINAL_CONSUMER: Callable[..., Coroutine[Any, Any, None]] | None = None
+_ORIGINAL_PRODUCER: Callable[..., Coroutine[Any, Any, None]] | None = None
 _INSTALL_LOCK = threading.Lock()
 
 
@@ -139,8 +160,22 @@ class ConsoleGuard:
         max_frame_bytes: int = MAX_FRAME_BYTES,
         max_upload_bytes: int = MAX_UPLOAD_BYTES,
         clock: Callable[[], float] = time.monotonic,
+        origins: frozenset[str] | None = None,
+        admission: bool = False,
+        forwarded_for: bool = False,
     ) -> None:
+        """``origins``: the ``Origin`` values a socket may have (``None``: any; a socket
+        without the header, which is not a browser, is let through). ``admission``:
+        the shared scene waits for ``admit``. ``forwarded_for``: a socket from loopback
+        is a reverse proxy's, and the browser's address is its ``X-Real-IP``."""
         self.server = server
+        self.origins = origins
+        self.admission = admission
+        self.forwarded_for = forwarded_for
+        self._admitted: set[int] = set()
+        self._admit_events: dict[int, asyncio.Event] = {}
+        self.refused_origins = 0
+        """Sockets closed for a foreign ``Origin``."""
         self.max_frame_bytes = max_frame_bytes
         self.max_upload_bytes = max_upload_bytes
         self.clock = clock
@@ -169,6 +204,8 @@ class ConsoleGuard:
         self._connections.pop(client_id, None)
         with self._lock:
             self._registered.discard(client_id)
+            self._admitted.discard(client_id)
+            self._admit_events.pop(client_id, None)
             for transfer in [t for t, (c, _, _) in self._uploads.items() if c == client_id]:
                 del self._uploads[transfer]
             tally = self.tallies.get(client_id)
@@ -203,12 +240,74 @@ class ConsoleGuard:
                 return
 
     def address_of(self, client_id: int) -> str | None:
-        """The remote IP address of ``client_id``'s socket, or ``None`` if it is gone."""
+        """The remote IP address of ``client_id``'s browser (through a trusted proxy:
+        the one it reported), or ``None`` if it is gone."""
         connection = self._websock._live_connections.get(client_id)
         if connection is None:
             tally = self.tallies.get(client_id)
             return tally.address if tally is not None else None
-        return _peer(connection)[0]
+        return self.peer_of(connection)[0]
+
+    def peer_of(self, websocket: Any) -> tuple[str, int]:
+        """(IP address, port) of the browser behind ``websocket``: the TCP peer, or
+        for a proxy's socket (``forwarded_for``, from loopback) its ``X-Real-IP``."""
+        host, port = _peer(websocket)
+        if self.forwarded_for and _is_loopback_ip(host):
+            reported = _header(websocket, "X-Real-IP")
+            if reported is not None and _valid_ip(reported):
+                return reported, 0
+        return host, port
+
+    # -- admission ---------------------------------------------------------------------
+
+    def origin_problem(self, websocket: Any) -> str | None:
+        """Why ``websocket``'s ``Origin`` is refused, or ``None``."""
+        if self.origins is None:
+            return None
+        origin = _header(websocket, "Origin")
+        if origin is None or origin.lower().rstrip("/") in self.origins:
+            return None
+        return f"its Origin {_short(origin)} is not this console's"
+
+    def is_admitted(self, client_id: int) -> bool:
+        """Whether ``client_id`` is sent the shared scene."""
+        if not self.admission:
+            return True
+        with self._lock:
+            return client_id in self._admitted
+
+    def admit(self, client_id: int) -> None:
+        """Let ``client_id``'s socket have the shared scene from now on (any thread)."""
+        with self._lock:
+            self._admitted.add(client_id)
+            event = self._admit_events.get(client_id)
+        loop = self._websock._background_event_loop
+        if event is not None and loop is not None and not loop.is_closed():
+            try:
+                loop.call_soon_threadsafe(event.set)
+            except RuntimeError:  # the loop closed meanwhile
+                pass
+
+    def cut(self, client_ids: set[int]) -> None:
+        """Cut these clients' sockets now (from any thread)."""
+        loop = self._websock._background_event_loop
+        if loop is None or loop.is_closed():
+            return
+        for client_id, connection in list(self._websock._live_connections.items()):
+            if client_id in client_ids:
+                try:
+                    loop.call_soon_threadsafe(connection.transport.abort)
+                except RuntimeError:
+                    return
+
+    async def _wait_admitted(self, client_id: int) -> None:
+        if not self.admission:
+            return
+        with self._lock:
+            if client_id in self._admitted:
+                return
+            event = self._admit_events.setdefault(client_id, asyncio.Event())
+        await event.wait()
 
     def drop(self, client_id: int, reason: str, detail: str = "") -> None:
         """Count a dropped message and log it (rate-limited per socket). ``reason`` is
@@ -251,6 +350,8 @@ class ConsoleGuard:
             registered = client_id in self._registered
         if not registered:
             return f"a {kind} from a socket that never registered"
+        if not self.is_admitted(client_id) and kind not in _BEFORE_ADMISSION:
+            return f"a {kind} from a browser not admitted (no observer key yet)"
         if isinstance(message, _messages.GuiUpdateMessage):
             return self._gui_update_verdict(client_id, message)
         if isinstance(message, _messages.GuiButtonHoldMessage):
@@ -284,7 +385,8 @@ class ConsoleGuard:
 
     def _guis(self, client_id: int) -> list[Any]:
         client = self.server._connected_clients.get(client_id)
-        return [self.server.gui] + ([client.gui] if client is not None else [])
+        own = [client.gui] if client is not None else []
+        return ([self.server.gui] if self.is_admitted(client_id) else []) + own
 
     def _input(self, client_id: int, uuid: str) -> Any:
         for gui in self._guis(client_id):
@@ -387,10 +489,15 @@ class ConsoleGuard:
     ) -> None:
         """Read ``websocket``'s frames until it closes; what may pass goes to ``handle``."""
         websocket.protocol.max_message_size = self.max_frame_bytes
-        host, port = _peer(websocket)
+        host, port = self.peer_of(websocket)
         tally = self.tallies.setdefault(client_id, ClientTally(host, port))
         if self.closing:
             await _close(websocket, 1001, "the console is stopping")
+        problem = self.origin_problem(websocket)
+        if problem is not None:
+            self.refused_origins += 1
+            log.warning("refused a socket from %s: %s", host, problem)
+            await _close(websocket, 1008, "origin not allowed")
         while True:
             raw = await websocket.recv()
             tally.received += 1
@@ -528,6 +635,29 @@ def _finite(value: Any) -> bool:
     return True
 
 
+def _header(websocket: Any, name: str) -> str | None:
+    request = getattr(websocket, "request", None)
+    if request is None:
+        return None
+    values = request.headers.get_all(name)
+    return values[-1] if values else None
+
+
+def _valid_ip(text: str) -> bool:
+    try:
+        ipaddress.ip_address(text)
+    except ValueError:
+        return False
+    return True
+
+
+def _is_loopback_ip(text: str) -> bool:
+    try:
+        return ipaddress.ip_address(text).is_loopback
+    except ValueError:
+        return False
+
+
 def _peer(websocket: Any) -> tuple[str, int]:
     address = websocket.remote_address
     if isinstance(address, (tuple, list)) and len(address) >= 2:
@@ -556,6 +686,31 @@ async def _guarded_consumer(
     await _ORIGINAL_CONSUMER(websocket, handle_message, message_class)
 
 
+def _guard_of(websocket: Any, client_id: int) -> ConsoleGuard | None:
+    for guard in list(_GUARDS):
+        if guard._websock._live_connections.get(client_id) is websocket:
+            return guard
+    return None
+
+
+async def _guarded_producer(
+    websocket: Any, buffer: Any, client_id: int, backlog_done_message: Any = None
+) -> None:
+    """viser's producer for ``buffer``, after the guard's checks: nothing for a socket
+    of a foreign origin (its consumer closes it), and the shared scene only once the
+    socket is admitted."""
+    assert _ORIGINAL_PRODUCER is not None
+    guard = _guard_of(websocket, client_id)
+    if guard is not None:
+        if guard.closing or guard.origin_problem(websocket) is not None:
+            return
+        if buffer is guard._websock._broadcast_buffer:
+            await guard._wait_admitted(client_id)
+    await _ORIGINAL_PRODUCER(
+        websocket, buffer, client_id, backlog_done_message=backlog_done_message
+    )
+
+
 def _guarded_dispatch(guard: ConsoleGuard, client_id: int) -> Callable[[Any], None]:
     """viser's dispatch of one message (the server's handlers and the socket's own,
     each in a task, as viser does), with each handler's exceptions caught."""
@@ -576,11 +731,14 @@ def _guarded_dispatch(guard: ConsoleGuard, client_id: int) -> Callable[[Any], No
 
 
 def _patch_viser() -> None:
-    """Put the guard's consumer in viser's place (once per process)."""
-    global _ORIGINAL_CONSUMER
+    """Put the guard's consumer and producer in viser's place (once per process)."""
+    global _ORIGINAL_CONSUMER, _ORIGINAL_PRODUCER
     if _ORIGINAL_CONSUMER is None:
         _ORIGINAL_CONSUMER = viser_infra._message_consumer
         viser_infra._message_consumer = _guarded_consumer  # type: ignore[assignment]
+    if _ORIGINAL_PRODUCER is None:
+        _ORIGINAL_PRODUCER = viser_infra._message_producer
+        viser_infra._message_producer = _guarded_producer  # type: ignore[assignment]
 
 
 def install_guard(server: viser.ViserServer, **limits: Any) -> ConsoleGuard:
@@ -598,5 +756,8 @@ def install_guard(server: viser.ViserServer, **limits: Any) -> ConsoleGuard:
 
 
 def is_installed() -> bool:
-    """Whether viser's socket reader is the guard's (for the upgrade test)."""
-    return viser_infra._message_consumer is _guarded_consumer
+    """Whether viser's socket reader and writer are the guard's (for the upgrade test)."""
+    return (
+        viser_infra._message_consumer is _guarded_consumer
+        and viser_infra._message_producer is _guarded_producer
+    )

@@ -1,4 +1,5 @@
-"""``delineate review``: a console that only replays sessions (no bench, no token)."""
+"""``delineate review``: a console that only replays sessions (no bench, no operator).
+Reviewers need the observer key, as observers of a live scan do."""
 
 from __future__ import annotations
 
@@ -7,6 +8,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from app.access import Keys, KeyWatcher, new_secret
+from app.console.admission import AccessGate
 from app.console.review import ReviewPanel, Timelines, list_session_dirs, review_models
 from app.console.scan_state import ScanState
 from app.console.server import Console, start_console
@@ -25,7 +28,9 @@ class ReviewApp:
     timelines: Timelines
     views: ViewRefresher
     sessions: list[Path]
+    doors: AccessGate
     panels: dict[int, ReviewPanel] = field(default_factory=dict)
+    _closers: list[Any] = field(default_factory=list)
 
     @property
     def url(self) -> str:
@@ -33,6 +38,8 @@ class ReviewApp:
 
     def close(self) -> None:
         self.console.guard.close_doors()
+        for close in self._closers:
+            close()
         for panel in list(self.panels.values()):
             panel.close()
         self.views.stop()
@@ -60,8 +67,13 @@ def open_review(
     host: str = "127.0.0.1",
     port: int = 8080,
     models: list[Path] | None = None,
+    keys: Keys | None = None,
+    access_file: Path | None = None,
+    public_url: str | None = None,
 ) -> ReviewApp:
-    """Serve the session at ``path`` (or the sessions in that folder) for review."""
+    """Serve the session at ``path`` (or the sessions in that folder) for review.
+    ``keys``, ``access_file`` and ``public_url`` as for ``open_console`` (the
+    operator token admits too; there is no operator)."""
     sessions = sessions_at(path)
     first = SessionReader(sessions[0])  # refuses a foreign or corrupt file before serving
     try:
@@ -77,14 +89,23 @@ def open_review(
             scene = load_scene(str(meta["scene"]))
         except SceneError as error:
             log.warning("the session's scene cannot be drawn: %s", error)
+    keys = keys or Keys(observer_key=None, operator_token=new_secret())
     console = start_console(
-        scene, host=host, port=port, travel_mm=None if scene else DEFAULT_TRAVEL_MM
+        scene,
+        host=host,
+        port=port,
+        travel_mm=None if scene else DEFAULT_TRAVEL_MM,
+        public_url=public_url,
+        admission=keys.observer_key is not None,
     )
+    doors = AccessGate(console.server, console.guard, keys)
     timelines = Timelines()
     views = ViewRefresher(ScanState())
     folders = sorted({p.parent for p in sessions} | set(sessions))
     listing = review_models(folders, list(models or []))
-    app = ReviewApp(console=console, timelines=timelines, views=views, sessions=sessions)
+    app = ReviewApp(
+        console=console, timelines=timelines, views=views, sessions=sessions, doors=doors
+    )
 
     def connected(client: Any) -> None:
         view = ClientView(client, ScanState())
@@ -102,6 +123,14 @@ def open_review(
         if panel is not None:
             panel.close()
 
-    console.server.on_client_connect(connected)
-    console.server.on_client_disconnect(disconnected)
+    doors.on_admitted(connected)
+    doors.on_left(disconnected)
+    if access_file is not None:
+        watcher = KeyWatcher(
+            access_file,
+            keys,
+            doors.set_keys,
+            on_error=lambda message: log.error("the access file is unusable: %s", message),
+        ).start()
+        app._closers.append(watcher.stop)
     return app

@@ -180,6 +180,13 @@ class Roles:
             self.limiter.succeeded(address)
             return "operator"
 
+    def set_token(self, token: str) -> None:
+        """Take ``token`` from now on; the operator (if any) stays until it leaves."""
+        if len(token) < 12:
+            raise ValueError("the operator token must be at least 12 characters")
+        with self._lock:
+            self._token = token.encode()
+
     def is_operator(self, client_id: int) -> bool:
         with self._lock:
             return self.operator == client_id
@@ -205,16 +212,25 @@ class OperatorGate:
         build_operator: Callable[[viser.ClientHandle], list[Any]],
         *,
         address_of: Callable[[int], str | None] = lambda _client_id: None,
+        on_connect: Callable[[Callable[[viser.ClientHandle], None]], Any] | None = None,
+        on_disconnect: Callable[[Callable[[viser.ClientHandle], None]], Any] | None = None,
     ) -> None:
         """``address_of(client_id)`` is the client's remote IP address (``None``:
-        unknown), which the login limiter keys by."""
+        unknown), which the login limiter keys by. ``on_connect`` / ``on_disconnect``
+        register its callbacks (default: viser's; the console passes its
+        ``AccessGate``'s, so only admitted browsers get a login panel)."""
         self.server = server
         self.roles = Roles(token)
         self._address_of = address_of
         self._build_operator = build_operator
         self._panels: dict[int, list[Any]] = {}
-        server.on_client_connect(self._connected)
-        server.on_client_disconnect(self._disconnected)
+        self._logins: dict[int, tuple[Any, Any, Any]] = {}
+        (on_connect or server.on_client_connect)(self._connected)
+        (on_disconnect or server.on_client_disconnect)(self._disconnected)
+
+    def set_token(self, token: str) -> None:
+        """Take ``token`` as the operator token from now on (after a rotation)."""
+        self.roles.set_token(token)
 
     def _connected(self, client: viser.ClientHandle) -> None:
         folder = client.gui.add_folder("Role", order=-100)  # the login comes first
@@ -222,26 +238,38 @@ class OperatorGate:
             status = client.gui.add_markdown("**observer**: you can watch; nothing here moves")
             field = client.gui.add_text("Operator token", initial_value="")
             button = client.gui.add_button("Become operator")
+        self._logins[client.client_id] = (status, field, button)
 
         @button.on_click
         def _(_event: viser.GuiEvent) -> None:
-            address = self._address_of(client.client_id) or "unknown"
-            outcome = self.roles.login(client.client_id, str(field.value), address)
+            attempt = str(field.value)
             field.value = ""
-            if outcome != "operator":
-                client.add_notification("Not the operator", outcome, color="red")
-                return
+            self.login(client, attempt)
+
+    def login(self, client: viser.ClientHandle, attempt: str) -> bool:
+        """Try ``attempt`` as ``client``'s operator token (its login panel's button, or
+        the token given at the door); returns whether it is the operator now."""
+        address = self._address_of(client.client_id) or "unknown"
+        outcome = self.roles.login(client.client_id, attempt, address)
+        if outcome != "operator":
+            client.add_notification("Not the operator", outcome, color="red")
+            return False
+        login = self._logins.pop(client.client_id, None)
+        if login is not None:  # (None: it was the operator already)
+            status, field, button = login
             log.info("client %d is the operator", client.client_id)
             status.content = "**operator**: the bench is yours"
             field.remove()
             button.remove()
             self._panels[client.client_id] = self._build_operator(client)
-            if client.client_id not in self.server.get_clients():
-                # viser runs this and the disconnect callback on its thread pool: if the
-                # browser left meanwhile, its disconnect may have been handled already
-                self._disconnected(client)
+        if client.client_id not in self.server.get_clients():
+            # viser runs this and the disconnect callback on its thread pool: if the
+            # browser left meanwhile, its disconnect may have been handled already
+            self._disconnected(client)
+        return True
 
     def _disconnected(self, client: viser.ClientHandle) -> None:
+        self._logins.pop(client.client_id, None)
         if self.roles.leave(client.client_id):
             log.info("the operator (client %d) left", client.client_id)
         for handle in self._panels.pop(client.client_id, []):

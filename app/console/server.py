@@ -12,7 +12,7 @@ import logging
 import math
 import socket
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -20,6 +20,7 @@ import trimesh
 import viser
 import viser.transforms as vtf
 
+from app.access import allowed_origins, origin_of
 from app.bus import CloudFrame, DeviceLost, EventBus, ToolMoved
 from app.console.guard import ConsoleGuard, install_guard
 from hardware.interfaces import CameraIntrinsics
@@ -59,6 +60,14 @@ def _bracketed(host: str) -> str:
     return f"[{host}]" if ":" in host else host
 
 
+def direct_urls(host: str, port: int) -> list[str]:
+    """The ``http://`` addresses of a console listening on ``host:port``: for a
+    wildcard bind one per address of this machine others can reach (loopback if it
+    has none), else ``host`` itself."""
+    hosts = machine_addresses(ipv6=host == "::") if host in WILDCARDS else [host]
+    return [f"http://{_bracketed(h)}:{port}" for h in hosts or ["127.0.0.1"]]
+
+
 class ExposedBindWarning(UserWarning):
     """The console is listening on an interface other people can reach."""
 
@@ -72,15 +81,17 @@ class Console:
     travel_mm: tuple[float, float, float]
     guard: ConsoleGuard
     nodes: dict[str, object] = field(default_factory=dict)
+    public_url: str | None = None
+    """The address a reverse proxy in front serves the console at (``None``: none)."""
 
     @property
     def urls(self) -> list[str]:
         """Addresses to open in a browser: for a wildcard bind (``0.0.0.0``, ``::``) one
         per address of this machine that others can reach (loopback only if it has
         none), else the one it listens on."""
-        host, port = self.server.get_host(), self.server.get_port()
-        hosts = machine_addresses(ipv6=host == "::") if host in WILDCARDS else [host]
-        return [f"http://{_bracketed(h)}:{port}" for h in hosts or ["127.0.0.1"]]
+        if self.public_url is not None:
+            return [self.public_url.rstrip("/")]
+        return direct_urls(self.server.get_host(), self.server.get_port())
 
     @property
     def url(self) -> str:
@@ -112,10 +123,19 @@ def start_console(
     host: str = "127.0.0.1",
     port: int = 8080,
     travel_mm: tuple[float, float, float] | None = None,
+    public_url: str | None = None,
+    admission: bool = False,
 ) -> Console:
     """Start viser on ``host:port`` and draw the stage (and the simulated ``scene``'s
     samples and microphones, if given). ``port=0`` picks a free one. Without a scene,
-    ``travel_mm`` (the real stage's X, Y, Z travel) sizes the workspace."""
+    ``travel_mm`` (the real stage's X, Y, Z travel) sizes the workspace.
+
+    Browsers' sockets must come from the console's own origin: ``public_url`` (the
+    ``https://`` address of a reverse proxy in front, whose ``X-Real-IP`` is then
+    taken as the browser's address), else this machine's addresses it listens on.
+    ``admission``: the shared scene waits until the guard admits a socket."""
+    if public_url is not None:
+        origin_of(public_url)  # a clear error before anything listens
     if travel_mm is None:
         if scene is None:
             raise ValueError("a console without a scene needs the stage travel (travel_mm)")
@@ -130,7 +150,11 @@ def start_console(
             stacklevel=2,
         )
     server = viser.ViserServer(host=host, port=port, label="delineate", verbose=False)
-    guard = install_guard(server)  # before any browser can have connected
+    bound = server.get_port()
+    origins = allowed_origins(host, bound, public_url=public_url, urls=direct_urls(host, bound))
+    guard = install_guard(  # before any browser can have connected
+        server, origins=origins, admission=admission, forwarded_for=public_url is not None
+    )
     # viser opens a public tunnel on any client's request; switch that off.
     server.request_share_url = _refuse_share_url  # type: ignore[method-assign]
     console = Console(
@@ -138,6 +162,7 @@ def start_console(
         scene=scene,
         travel_mm=tuple(float(t) for t in travel_mm),  # type: ignore[arg-type]
         guard=guard,
+        public_url=public_url,
     )
     _draw_scene(console)
     return console
@@ -230,9 +255,12 @@ def show_live(
     intrinsics: CameraIntrinsics,
     *,
     tool_mesh: trimesh.Trimesh | None = None,
+    audience: Callable[[], Mapping[int, viser.ClientHandle]] | None = None,
 ) -> Callable[[], None]:
     """Show the camera frustum, the live cloud and the tool; follow the bus's
-    ``CloudFrame``, ``ToolMoved`` and ``DeviceLost`` events. Returns an unsubscribe."""
+    ``CloudFrame``, ``ToolMoved`` and ``DeviceLost`` events. Returns an unsubscribe.
+    ``audience()``: the browsers a lost device is told to (default: every client)."""
+    audience = audience or console.server.get_clients
     server, nodes = console.server, console.nodes
     rotation, position = _frustum_pose(stage_from_camera)
     nodes["/stage/camera"] = server.scene.add_camera_frustum(
@@ -287,7 +315,7 @@ def show_live(
                 handle.position = (event.x_mm * MM, event.y_mm * MM, event.z_mm * MM)  # type: ignore[attr-defined]
         elif isinstance(event, DeviceLost):
             status.content = f"**{event.device} lost**: {event.message}"
-            for client in server.get_clients().values():
+            for client in audience().values():
                 client.add_notification(f"The {event.device} stopped", event.message, color="red")
 
     return bus.subscribe(on_event, kinds=(CloudFrame, ToolMoved, DeviceLost))

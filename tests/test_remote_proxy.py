@@ -1,0 +1,348 @@
+"""The remote set-up for real: nginx from the distribution, configured by
+``delineate proxy`` exactly as a lab would, terminating TLS in front of a console on
+loopback. Chromium and raw websocket clients reach the console only through it, over
+``https://`` and ``wss://``, with a certificate of a test CA."""
+
+from __future__ import annotations
+
+import base64
+import hashlib
+import logging
+import os
+import re
+import shutil
+import socket
+import ssl
+import subprocess
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+from viser_wire import ViserWireClient
+
+from app.access import Keys, load_or_create_keys
+from app.benches import build_bench
+from app.cli import main as delineate
+from app.config import SimBenchConfig
+from app.console.admission import REMEMBERED_KEY
+from app.console.app import ConsoleApp, open_console
+from app.console.review_app import ReviewApp, open_review
+from hardware.sim.scene import load_scene
+from tests.test_console_browser import ARGS, CHROMIUM, LOAD_TIMEOUT_MS, UI_TIMEOUT_MS
+
+pytestmark = pytest.mark.xdist_group("remote-proxy")
+NGINX = shutil.which("nginx") or "/usr/sbin/nginx"
+WAIT_S = 60.0
+
+
+def _require_nginx() -> None:
+    if Path(NGINX).is_file():
+        return
+    if os.environ.get("DELINEATE_TEST_SETUP") or os.environ.get("CI"):
+        pytest.fail("nginx is not installed; `tools/dev test` installs it (apt package nginx)")
+    pytest.skip("nginx is not installed (apt package nginx; `tools/dev test` installs it)")
+
+
+@dataclass
+class Tls:
+    certificate: Path
+    key: Path
+    context: ssl.SSLContext
+    """A client context that trusts the test CA only."""
+    spki_sha256: str
+    """Base64 SHA-256 of the certificate's public key (for Chromium's pin)."""
+
+
+@pytest.fixture(scope="module")
+def tls(tmp_path_factory: pytest.TempPathFactory) -> Tls:
+    import trustme
+    from cryptography import x509
+    from cryptography.hazmat.primitives import serialization
+
+    folder = tmp_path_factory.mktemp("tls")
+    authority = trustme.CA()
+    issued = authority.issue_cert("localhost", "127.0.0.1")
+    certificate, key = folder / "cert.pem", folder / "key.pem"
+    issued.cert_chain_pems[0].write_to_path(str(certificate))
+    issued.private_key_pem.write_to_path(str(key))
+    context = ssl.create_default_context()
+    authority.configure_trust(context)
+    public_key = x509.load_pem_x509_certificate(certificate.read_bytes()).public_key()
+    spki = public_key.public_bytes(
+        serialization.Encoding.DER, serialization.PublicFormat.SubjectPublicKeyInfo
+    )
+    pin = base64.b64encode(hashlib.sha256(spki).digest()).decode()
+    return Tls(certificate=certificate, key=key, context=context, spki_sha256=pin)
+
+
+def _free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+@dataclass
+class Proxy:
+    folder: Path
+    public_url: str
+    process: subprocess.Popen[bytes]
+
+    @property
+    def ws_url(self) -> str:
+        return self.public_url.replace("https://", "wss://") + "/"
+
+    def access_log(self) -> str:
+        path = self.folder / "delineate.access.log"
+        return path.read_text() if path.exists() else ""
+
+    def stop(self) -> str:
+        """Stop nginx; returns its error log."""
+        self.process.terminate()
+        self.process.wait(timeout=30)
+        path = self.folder / "error.log"
+        return path.read_text() if path.exists() else ""
+
+
+def start_proxy(folder: Path, console_port: int, tls: Tls) -> Proxy:
+    """``delineate proxy`` writes the configuration; nginx runs it as it is."""
+    _require_nginx()
+    for _attempt in range(3):  # another process may take the free port first
+        port = _free_port()
+        public_url = f"https://localhost:{port}"
+        delineate(
+            [
+                "proxy",
+                "--public-url",
+                public_url,
+                "--certificate",
+                str(tls.certificate),
+                "--certificate-key",
+                str(tls.key),
+                "--port",
+                str(console_port),
+                "--out",
+                str(folder),
+                "--listen-host",
+                "127.0.0.1",
+            ]
+        )
+        conf, errors = folder / "nginx.conf", folder / "error.log"
+        process = subprocess.Popen(
+            [NGINX, "-p", str(folder), "-c", str(conf), "-e", str(errors), "-g", "daemon off;"],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+        )
+        deadline = time.monotonic() + WAIT_S
+        while time.monotonic() < deadline and process.poll() is None:
+            try:
+                with socket.create_connection(("127.0.0.1", port), timeout=1.0):
+                    return Proxy(folder=folder, public_url=public_url, process=process)
+            except OSError:
+                time.sleep(0.05)
+        process.kill()
+        _, stderr = process.communicate()
+        if b"Address already in use" not in stderr:
+            raise AssertionError(f"nginx did not start: {stderr.decode(errors='replace')}")
+    raise AssertionError("nginx found no free port in 3 tries")
+
+
+class Secrets(logging.Handler):
+    """Every log record of the process while it is attached, as text."""
+
+    def __init__(self) -> None:
+        super().__init__(logging.DEBUG)
+        self.lines: list[str] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.lines.append(self.format(record))
+
+
+@dataclass
+class Remote:
+    app: ConsoleApp
+    proxy: Proxy
+    keys: Keys
+    log: Secrets
+
+
+@pytest.fixture(scope="module")
+def remote(tmp_path_factory: pytest.TempPathFactory, tls: Tls) -> Iterator[Remote]:
+    _require_nginx()
+    folder = tmp_path_factory.mktemp("remote")
+    handler = Secrets()
+    root = logging.getLogger()
+    root.addHandler(handler)
+    previous_level = root.level
+    root.setLevel(logging.INFO)
+    keys, _ = load_or_create_keys(folder / "access.toml")
+    bench = build_bench(SimBenchConfig(scene="materials"))
+    bench.stage_from_camera = bench.camera.stage_from_camera  # type: ignore[union-attr]
+    console_port = _free_port()
+    proxy_folder = folder / "proxy"
+    # the console must know its public URL before it starts: pick the proxy's port first
+    proxy = start_proxy(proxy_folder, console_port, tls)
+    app = open_console(
+        bench,
+        load_scene("materials"),
+        folder / "session",
+        port=console_port,
+        live_fps=5.0,
+        keys=keys,
+        access_file=folder / "access.toml",
+        public_url=proxy.public_url,
+    )
+    try:
+        yield Remote(app=app, proxy=proxy, keys=keys, log=handler)
+    finally:
+        app.close()
+        bench.close()
+        proxy.stop()
+        root.removeHandler(handler)
+        root.setLevel(previous_level)
+
+
+def _clouds(client: ViserWireClient) -> int:
+    """Live frames the client was told of (the Live status is updated for each one;
+    the cloud itself is sent only when it changed)."""
+    if "/stage/cloud" not in client.scene_names:
+        return 0
+    status = re.compile(r"frame \d+: [\d,]+ points")
+    return sum(
+        1 for m in client.messages if m.type == "GuiUpdateMessage" and status.search(str(m.data))
+    )
+
+
+def _wait(condition, what: str, timeout_s: float = WAIT_S) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.05)
+
+
+def _no_secrets_anywhere(remote: Remote) -> None:
+    keys = remote.keys
+    assert keys.observer_key is not None
+    places = {
+        "the proxy's access log": remote.proxy.access_log(),
+        "delineate's log": "\n".join(remote.log.lines),
+    }
+    for place, text in places.items():
+        for secret in (keys.observer_key, keys.operator_token):
+            assert secret not in text, f"a secret in {place}"
+
+
+def test_chromium_over_https_enters_as_operator_and_sees_the_live_cloud_over_wss(
+    remote: Remote, tls: Tls
+) -> None:
+    from playwright.sync_api import sync_playwright
+
+    # the test CA's certificate is trusted for its own key only, not every error
+    args = [*ARGS, f"--ignore-certificate-errors-spki-list={tls.spki_sha256}"]
+    sockets: list[str] = []
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=args)
+        context = browser.new_context(viewport={"width": 1000, "height": 700})
+        page = context.new_page()
+        page.set_default_timeout(UI_TIMEOUT_MS)
+        page.on("websocket", lambda ws: sockets.append(ws.url))
+        page.goto(remote.proxy.public_url, timeout=LOAD_TIMEOUT_MS)
+        page.wait_for_selector("text=This console is by invitation", timeout=LOAD_TIMEOUT_MS)
+        # nothing of the scan yet: not the scene's description, not the live status
+        assert page.get_by_text("TPU 5 % infill").count() == 0
+        assert page.get_by_text("points, cloud made in").count() == 0
+        page.get_by_role("textbox").first.fill(remote.app.token)
+        page.get_by_role("button", name="Enter").click()
+        page.wait_for_selector("text=E-STOP")
+        page.wait_for_selector("text=/frame \\d+: [\\d,]+ points/")  # the live cloud's status
+        assert sockets and all(url.startswith("wss://localhost:") for url in sockets)
+        assert remote.app.gate.roles.operator is not None
+        # a reload: the browser remembers the observer key (not the token)
+        page.reload(timeout=LOAD_TIMEOUT_MS)
+        page.wait_for_selector("text=Become operator", timeout=LOAD_TIMEOUT_MS)
+        page.wait_for_selector("text=/frame \\d+: [\\d,]+ points/")
+        assert "key" not in page.url.lower()
+        browser.close()
+    _no_secrets_anywhere(remote)
+
+
+def test_through_the_proxy_only_invited_browsers_of_its_origin_get_the_scan(
+    remote: Remote, tls: Tls
+) -> None:
+    key = remote.keys.observer_key
+    assert key is not None
+    proxy = remote.proxy
+    invited = ViserWireClient(
+        proxy.ws_url,
+        ssl_context=tls.context,
+        origin=proxy.public_url,
+        local_storage={REMEMBERED_KEY: key},
+    )
+    stranger = ViserWireClient(proxy.ws_url, ssl_context=tls.context, origin=proxy.public_url)
+    foreign = ViserWireClient(
+        proxy.ws_url,
+        ssl_context=tls.context,
+        origin="https://attacker.example",
+        local_storage={REMEMBERED_KEY: key},
+    )
+    # straight to the console's port, as a page on the bench PC could: not its origin
+    direct = ViserWireClient(
+        remote.app.console.server.get_port(),
+        origin=f"http://127.0.0.1:{remote.app.console.server.get_port()}",
+        local_storage={REMEMBERED_KEY: key},
+    )
+    with invited, stranger, foreign, direct:
+        invited.wait_replay_done(WAIT_S)
+        _wait(
+            lambda: _clouds(invited) >= 3,
+            f"the live cloud through the proxy ({len(invited.frames)} frames)",
+        )
+        assert foreign.closed.wait(WAIT_S) and direct.closed.wait(WAIT_S)
+        assert foreign.close_code == direct.close_code == 1008
+        assert foreign.bytes_received == direct.bytes_received == 0
+        assert not stranger.replay_done.is_set()
+        assert not any(m.type.startswith("Scene") for m in stranger.messages)
+        assert stranger.scene_names == set()
+        # the browser's address is the proxy's X-Real-IP (loopback here, as it is)
+        tallies = remote.app.console.guard.tallies
+        assert all(t.address == "127.0.0.1" for t in tallies.values())
+    _no_secrets_anywhere(remote)
+
+
+def test_review_through_the_proxy_needs_the_key(tmp_path: Path, tls: Tls, remote: Remote) -> None:
+    key = remote.keys.observer_key
+    assert key is not None
+    session_dir = remote.app.session.directory
+    port = _free_port()
+    proxy = start_proxy(tmp_path / "proxy", port, tls)
+    review: ReviewApp = open_review(
+        session_dir, port=port, keys=remote.keys, public_url=proxy.public_url
+    )
+    try:
+        with (
+            ViserWireClient(
+                proxy.ws_url,
+                ssl_context=tls.context,
+                origin=proxy.public_url,
+                local_storage={REMEMBERED_KEY: key},
+            ) as reviewer,
+            ViserWireClient(
+                proxy.ws_url, ssl_context=tls.context, origin=proxy.public_url
+            ) as other,
+        ):
+            reviewer.wait_replay_done(WAIT_S)
+            _wait(lambda: len(review.panels) == 1, "the reviewer's session panel")
+            _wait(
+                lambda: any(str(session_dir.name) in str(m.data) for m in reviewer.messages),
+                "the session's name at the reviewer",
+            )
+            _wait(lambda: any(m.type == "GuiTextMessage" for m in other.messages), "the door")
+            assert not other.replay_done.is_set()
+            assert not any(str(session_dir.name) in str(m.data) for m in other.messages)
+    finally:
+        review.close()
+        errors = proxy.stop()
+    assert remote.keys.operator_token not in proxy.access_log() + errors
+    assert key not in proxy.access_log() + errors
