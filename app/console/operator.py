@@ -332,10 +332,10 @@ class OperatorPanel:
             else self.drawing.ready and (kind == "polyline") == (self.drawing.mode == "polyline")
         )
         self.preview = None
+        self.run_button.disabled = True  # first: Run is never enabled beside a refusal
         scene = self.client.scene
         if not ready:
             self.preview_text.content = _what_to_draw(kind)
-            self.run_button.disabled = True
             scene.add_point_cloud(
                 "/stage/preview", points=np.zeros((0, 3), np.float32), colors=PREVIEW_RGB
             )
@@ -352,7 +352,6 @@ class OperatorPanel:
             self.controller.check_limits(plan)
         except (ControlError, PlanError, DrawingError) as error:
             self.preview_text.content = f"cannot plan: {error}"
-            self.run_button.disabled = True
             scene.add_point_cloud(
                 "/stage/preview", points=np.zeros((0, 3), np.float32), colors=PREVIEW_RGB
             )
