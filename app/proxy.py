@@ -117,6 +117,8 @@ server {{
         proxy_set_header X-Forwarded-Proto https;
         proxy_buffering off;
         proxy_request_buffering off;
+        proxy_buffer_size 256k;  # a socket's frames pass through it: a live cloud fits
+        proxy_buffers 4 256k;  # (unused without buffering; nginx wants them larger)
         proxy_connect_timeout 5s;
         proxy_read_timeout 1h;
         proxy_send_timeout 1h;

@@ -15,18 +15,15 @@ BENCHMARKS = Path(__file__).resolve().parent / "benchmarks"
 
 def one_json_line(script: str, *args: str, timeout_s: float = 300) -> dict:
     """Run a benchmark script with ``--quick`` from the repository root; its one JSON line."""
-    out = (
-        subprocess.run(
-            [sys.executable, str(BENCHMARKS / script), "--quick", *args],
-            capture_output=True,
-            text=True,
-            check=True,
-            timeout=timeout_s,
-            cwd=BENCHMARKS.parents[1],
-        )
-        .stdout.strip()
-        .splitlines()
+    done = subprocess.run(
+        [sys.executable, str(BENCHMARKS / script), "--quick", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout_s,
+        cwd=BENCHMARKS.parents[1],
     )
+    assert done.returncode == 0, f"{script} exited {done.returncode}:\n{done.stderr[-3000:]}"
+    out = done.stdout.strip().splitlines()
     assert len(out) == 1, out
     return json.loads(out[0])
 
@@ -85,6 +82,20 @@ def test_bench_console_prints_one_json_line():
             assert phase[key] is not None and phase[key] > 0, (name, key)
         assert phase["min_client_hz"] > 0
         assert phase["frame_to_wire_ms_median"] <= phase["frame_to_wire_ms_p90"]
+
+
+def test_bench_remote_prints_one_json_line():
+    figures = one_json_line("bench_remote.py")
+    assert figures["clients"] == 10 and figures["goal"]["min_rate_share"] == 0.9
+    for phase in ("direct", "proxy"):
+        assert figures[phase]["min_client_hz"] > 0, phase
+        assert figures[phase]["frame_to_wire_ms_p90"] > 0, phase
+    # the same frames went both ways: TLS and the proxy add no bytes to the payload
+    assert figures["proxy"]["bytes_per_frame_per_client"] == pytest.approx(
+        figures["direct"]["bytes_per_frame_per_client"], rel=0.01
+    )
+    assert figures["nginx_cpu_ms_per_frame"] > 0
+    assert "nginx" in figures["machine"]["nginx"]
 
 
 def test_bench_review_prints_one_json_line():

@@ -94,10 +94,18 @@ cloud points bytes, cloud colours bytes, status frame number or -1)."""
 # -- the observers (a separate process) -------------------------------------------------
 
 
-def observe(port: int, n_clients: int) -> None:
-    """Connect ``n_clients`` observers to ``port``; print ``ready`` once all have the
-    replayed scene, record every frame until a line arrives on stdin, then print one
-    JSON object: each client's records (``Record``) and this process's CPU time (s)."""
+def observe(
+    target: str, n_clients: int, *, cafile: str | None = None, origin: str | None = None
+) -> None:
+    """Connect ``n_clients`` observers to ``target`` (a port, or a ``ws(s)://`` URL;
+    ``cafile`` the CA a ``wss://`` certificate is checked against, ``origin`` the
+    ``Origin`` they send); print ``ready`` once all have the replayed scene, record
+    every frame until a line arrives on stdin, then print one JSON object: each
+    client's records (``Record``) and this process's CPU time (s)."""
+    import ssl
+
+    context = ssl.create_default_context(cafile=cafile) if cafile else None
+    where: int | str = int(target) if target.isdigit() else target
     records: list[list[Record]] = [[] for _ in range(n_clients)]
 
     def recorder(index: int) -> Callable[[WireFrame, list[WireMessage]], None]:
@@ -131,7 +139,14 @@ def observe(port: int, n_clients: int) -> None:
         return on_frame
 
     clients = [
-        ViserWireClient(port, decode="headers", keep_messages=False, on_frame=recorder(i))
+        ViserWireClient(
+            where,
+            decode="headers",
+            keep_messages=False,
+            on_frame=recorder(i),
+            ssl_context=context,
+            origin=origin,
+        )
         for i in range(n_clients)
     ]
     for client in clients:
@@ -199,13 +214,14 @@ def make_frames(camera: Any, box: Any, n: int, voxel_mm: float) -> Frames:
     return Frames(clouds, tools, float(np.median([c.render_ms for c in clouds])))
 
 
-def start(scene: Any, camera: Any) -> tuple[Any, Any]:
-    """A console with the live view on a fresh bus: (console, bus)."""
+def start(scene: Any, camera: Any, public_url: str | None = None) -> tuple[Any, Any]:
+    """A console with the live view on a fresh bus: (console, bus). ``public_url``:
+    the address of a proxy in front (see ``start_console``)."""
     from app.bus import EventBus
     from app.console.server import show_live, start_console
     from hardware.sim.camera import ToolShape
 
-    console = start_console(scene, port=0)
+    console = start_console(scene, port=0, public_url=public_url)
     bus = EventBus()
     show_live(
         console, bus, camera.stage_from_camera, camera.intrinsics, tool_mesh=ToolShape().mesh()
@@ -221,15 +237,36 @@ def publish(bus: Any, frames: Frames, number: int) -> None:
     bus.publish(dataclasses.replace(frames.tools[k], time_s=time_s))
 
 
+Route = Callable[[int], contextlib.AbstractContextManager[list[str]]]
+"""How observers reach a console on a port: a context (around the phase) that gives
+the observers' command-line arguments (``--observe TARGET N`` and options)."""
+
+
+@contextlib.contextmanager
+def direct(port: int) -> Any:
+    yield [str(port)]
+
+
 def run_phase(
-    scene: Any, camera: Any, frames: Frames, n_clients: int, n_frames: int, warmup: int
+    scene: Any,
+    camera: Any,
+    frames: Frames,
+    n_clients: int,
+    n_frames: int,
+    warmup: int,
+    *,
+    route: Route = direct,
+    public_url: str | None = None,
 ) -> dict[str, Any]:
-    """Stream ``n_frames`` (after ``warmup`` unmeasured ones) to ``n_clients`` observers."""
-    console, bus = start(scene, camera)
-    try:
+    """Stream ``n_frames`` (after ``warmup`` unmeasured ones) to ``n_clients`` observers,
+    who reach the console by ``route`` (straight to its port by default)."""
+    console, bus = start(scene, camera, public_url)
+    with contextlib.ExitStack() as stack:
+        stack.callback(console.stop)
+        target = stack.enter_context(route(console.server.get_port()))
         publish(bus, frames, 0)  # the cloud exists before anyone connects
         observer = subprocess.Popen(
-            [sys.executable, __file__, "--observe", str(console.server.get_port()), str(n_clients)],
+            [sys.executable, __file__, "--observe", target[0], str(n_clients), *target[1:]],
             stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
             text=True,
@@ -270,8 +307,6 @@ def run_phase(
             if observer.poll() is None:
                 observer.kill()
                 observer.wait()
-    finally:
-        console.stop()
 
     report = json.loads(out.strip().splitlines()[-1])
     if report["errors"]:
@@ -479,12 +514,12 @@ def run(quick: bool) -> dict[str, Any]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer frames (3 s per phase)")
-    parser.add_argument(
-        "--observe", nargs=2, type=int, metavar=("PORT", "CLIENTS"), help=argparse.SUPPRESS
-    )
+    parser.add_argument("--observe", nargs=2, metavar=("TARGET", "CLIENTS"), help=argparse.SUPPRESS)
+    parser.add_argument("--cafile", help=argparse.SUPPRESS)
+    parser.add_argument("--origin", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.observe:
-        observe(*args.observe)
+        observe(args.observe[0], int(args.observe[1]), cafile=args.cafile, origin=args.origin)
         return
     # viser prints its banner and "Server stopped" on stdout even with verbose=False:
     # keep stdout for the one JSON line.
