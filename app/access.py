@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import hmac
 import ipaddress
+import logging
 import os
 import secrets
 import stat
@@ -27,6 +28,8 @@ from urllib.parse import urlsplit
 
 from hardware.errors import SceneError
 from hardware.sim.fields import load_toml
+
+log = logging.getLogger(__name__)
 
 MIN_SECRET_CHARS = 16
 """Shortest observer key or operator token accepted from the access file, characters."""
@@ -207,7 +210,10 @@ class KeyWatcher:
         if keys == self.keys:
             return False
         self.keys = keys
-        self._on_change(keys)
+        try:
+            self._on_change(keys)
+        except Exception:  # the watcher must outlive one failed hand-over
+            log.exception("applying the new access keys failed")
         return True
 
     def _run(self) -> None:
@@ -257,7 +263,7 @@ def allowed_origins(
         return frozenset({origin_of(public_url)})
     origins = {origin_of(url) for url in urls}
     if is_loopback(host) or host in ("0.0.0.0", "::", ""):  # a wildcard includes loopback
-        origins |= {f"http://{name}:{port}" for name in LOOPBACK_HOSTS}
+        origins |= {origin_of(f"http://{name}:{port}") for name in LOOPBACK_HOSTS}
     return frozenset(origins)
 
 

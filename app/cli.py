@@ -171,7 +171,7 @@ def serve(
     from app.scan import workspace_of
     from app.session import new_session_dir
 
-    keys, keys_file = _access_keys(access_file, no_observer_key, host)
+    keys, keys_file = _access_keys(access_file, no_observer_key, host, public_url)
     bench_config = _bench_config(bench, serial_port, scene, 0, bench_file)
     if isinstance(bench_config, SimBenchConfig):
         # watched: run at the bench's pace (or ``speed`` times it)
@@ -264,7 +264,7 @@ def review(
     """
     from app.console.review_app import open_review
 
-    keys, keys_file = _access_keys(access_file, no_observer_key, host)
+    keys, keys_file = _access_keys(access_file, no_observer_key, host, public_url)
     app = open_review(
         path,
         host=host,
@@ -282,7 +282,7 @@ def review(
             )
             for other in app.console.urls[1:]:
                 print(f"  also at {other}", flush=True)
-            if keys.observer_key is not None:
+            if keys.observer_key is not None and sys.stdout.isatty():
                 print(f"  observer key: {keys.observer_key}  (from {keys_file})", flush=True)
             for session in app.sessions[:10]:
                 print(f"  {session}", flush=True)
@@ -292,7 +292,9 @@ def review(
         app.close()
 
 
-def _access_keys(access_file: Path | None, no_observer_key: bool, host: str):
+def _access_keys(
+    access_file: Path | None, no_observer_key: bool, host: str, public_url: str | None = None
+):
     """The keys ``serve`` and ``review`` use, and the file to watch (``None`` with
     ``--no-observer-key``: then a fresh operator token for this run only)."""
     import warnings
@@ -300,6 +302,11 @@ def _access_keys(access_file: Path | None, no_observer_key: bool, host: str):
     from app.access import Keys, default_access_file, is_loopback, load_or_create_keys
     from app.console.roles import new_token
 
+    if no_observer_key and public_url is not None:
+        raise ValueError(
+            "--no-observer-key with --public-url would let anyone who reaches the proxy "
+            "watch: give observers the key instead (delineate access show)"
+        )
     if no_observer_key:
         if not is_loopback(host):
             warnings.warn(
@@ -316,12 +323,17 @@ def _access_keys(access_file: Path | None, no_observer_key: bool, host: str):
 
 
 def _print_keys(keys, keys_file: Path | None) -> None:
-    """The secrets on the operator's terminal (never in a log)."""
-    if keys.observer_key is not None:
-        print(f"  observer key: {keys.observer_key}  (a browser enters it once)", flush=True)
-    else:
+    """The secrets on the operator's terminal, never in a log: where stdout is not a
+    terminal (a service's journal, a pipe) only where they are."""
+    shown = sys.stdout.isatty() or keys_file is None  # (without a file, only here)
+    if keys.observer_key is None:
         print("  observer key: none (--no-observer-key: anyone who reaches it watches)", flush=True)
-    print(f"  operator token: {keys.operator_token}", flush=True)
+    elif shown:
+        print(f"  observer key: {keys.observer_key}  (a browser enters it once)", flush=True)
+    if shown:
+        print(f"  operator token: {keys.operator_token}", flush=True)
+    else:
+        print("  operator token: not shown here (delineate access show prints it)", flush=True)
     if keys_file is not None:
         print(f"  keys from {keys_file}; revoke with: delineate access rotate", flush=True)
 

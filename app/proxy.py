@@ -23,6 +23,7 @@ What the block does, and why:
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from urllib.parse import urlsplit
@@ -56,6 +57,11 @@ class ProxySettings:
             raise ValueError(f"the proxy serves https: {self.public_url!r} is not https://")
         if not 1 <= self.console_port <= 65535:
             raise ValueError(f"console port {self.console_port} is not a TCP port")
+        name = self.server_name
+        if not re.fullmatch(r"[A-Za-z0-9.-]+|\[?[0-9A-Fa-f:.]+\]?", name):
+            raise ValueError(f"{name!r} is not a host name nginx can serve")
+        if self.listen_host is not None and not re.fullmatch(r"[0-9A-Fa-f:.]+", self.listen_host):
+            raise ValueError(f"listen host {self.listen_host!r} is not an IP address")
 
     @property
     def listen_port(self) -> int:
@@ -64,7 +70,9 @@ class ProxySettings:
 
     @property
     def server_name(self) -> str:
-        return urlsplit(self.public_url).hostname or "_"
+        """The host of ``public_url`` (an IPv6 address in brackets, as in ``Host``)."""
+        host = urlsplit(self.public_url).hostname or "_"
+        return f"[{host}]" if ":" in host else host
 
 
 def _quoted(path: Path) -> str:

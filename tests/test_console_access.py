@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+import websockets.exceptions
 from viser_wire import ViserWireClient
 
 from analysis.planning import raster
@@ -204,6 +205,31 @@ def test_a_socket_from_a_foreign_origin_gets_nothing_even_with_the_key(
     assert any("is not this console's" in r.getMessage() for r in caplog.records)
 
 
+def test_a_socket_with_two_origins_gets_nothing(rig: Rig) -> None:
+    own = f"http://127.0.0.1:{rig.port}"
+    headers = [("Origin", own), ("Origin", "https://attacker.example")]
+    # refused at the handshake already (the guard would close it too)
+    with pytest.raises(websockets.exceptions.InvalidStatus, match="400"):
+        ViserWireClient(rig.port, headers=headers)
+
+
+def test_a_key_checked_before_a_rotation_does_not_let_its_browser_in_after_it(rig: Rig) -> None:
+    """The door checks a key, the keys change, then the door would admit: it must not
+    (the rotation's cut list was taken before this browser was in)."""
+    doors = rig.app.doors
+    old = doors.keys
+    assert old.observer_key is not None
+    with ViserWireClient(rig.port) as late:
+        _door(late)
+        (client,) = [c for i, c in rig.app.console.server.get_clients().items()]
+        refusal, keys, generation = doors._check("127.0.0.1", old.observer_key)
+        assert refusal == "" and keys == old
+        doors.set_keys(rotate_keys(rig.access_file))
+        assert not doors._admit(client, keys=old, generation=generation, remember=True)
+        assert not late.replay_done.is_set() and REMEMBERED_KEY not in late.local_storage
+        assert client.client_id not in doors.clients()
+
+
 @pytest.mark.parametrize("name", ["127.0.0.1", "localhost", "[::1]", None])
 def test_the_consoles_own_origins_and_scripts_without_one_are_served(
     rig: Rig, name: str | None
@@ -238,8 +264,10 @@ def test_rotating_the_keys_cuts_every_browser_and_the_old_ones_stop_working(rig:
         _door(back)
         _wait(lambda: REMEMBERED_KEY not in back.local_storage, "the stale key to be forgotten")
         assert not back.replay_done.is_set()
-        _enter(back, old.operator_token)  # the old token admits nothing either
-        _wait(lambda: rig.app.doors.limiter.failures("127.0.0.1") >= 1, "the refusal")
+        # the stale key counted as a wrong one; the old token admits nothing either
+        _wait(lambda: rig.app.doors.limiter.failures("127.0.0.1") >= 1, "the stale key's refusal")
+        _enter(back, old.operator_token)
+        _wait(lambda: rig.app.doors.limiter.failures("127.0.0.1") >= 2, "the old token's refusal")
         assert not back.replay_done.is_set()
         assert new.observer_key is not None
         _enter(back, new.observer_key)
@@ -378,3 +406,43 @@ def test_origins_are_normalised_as_browsers_send_them() -> None:
     assert allowed_origins("192.0.2.7", 8080, urls=["http://192.0.2.7:8080"]) == {
         "http://192.0.2.7:8080"
     }
+
+
+# -- the commands ------------------------------------------------------------------------
+
+
+def test_access_show_and_rotate_and_proxy_refuse_what_cannot_work(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from app.cli import _access_keys
+    from app.cli import main as delineate
+
+    path = tmp_path / "access.toml"
+    delineate(["access", "show", "--access-file", str(path)])
+    first = read_keys(path)
+    assert first.observer_key is not None and first.observer_key in capsys.readouterr().out
+    delineate(["access", "rotate", "--operator", "--access-file", str(path)])
+    second = read_keys(path)
+    assert second.observer_key == first.observer_key
+    assert second.operator_token != first.operator_token
+    assert second.operator_token in capsys.readouterr().out
+
+    cert = tmp_path / "cert.pem"
+    cert.write_text("not checked here; nginx reads it")
+    for args, problem in (
+        (["--public-url", "http://lab.example:8443"], "is not https://"),
+        (["--public-url", "https://lab.example/console"], "no path"),
+        (["--public-url", "https://lab.example", "--certificate", "nowhere.pem"], "not a file"),
+    ):
+        certificates = ["--certificate", str(cert), "--certificate-key", str(cert)]
+        with pytest.raises(SystemExit) as stopped:
+            delineate(["proxy", *certificates, *args, "--out", str(tmp_path / "px")])
+        assert stopped.value.code == 2
+        assert problem in capsys.readouterr().err
+    assert not (tmp_path / "px").exists()  # nothing written for a bad call
+
+    with pytest.raises(ValueError, match="anyone who reaches the proxy"):
+        _access_keys(None, True, "127.0.0.1", "https://lab.example:8443")
+    with pytest.warns(UserWarning, match="anyone who can reach this address"):
+        keys, watched = _access_keys(None, True, "0.0.0.0")
+    assert keys.observer_key is None and watched is None

@@ -153,12 +153,12 @@ class ViserWireClient:
         open_timeout_s: float = 10.0,
         source_ip: str | None = None,
         origin: str | None = None,
-        headers: Mapping[str, str] | None = None,
+        headers: Mapping[str, str] | Sequence[tuple[str, str]] | None = None,
         ssl_context: Any = None,
         local_storage: dict[str, str] | None = None,
     ) -> None:
         """``origin``: the ``Origin`` header a browser sends (``None``: none, as a script).
-        ``headers``: more handshake headers. ``ssl_context``: for ``wss://``.
+        ``headers``: more handshake headers (pairs may repeat a name). ``ssl_context``: for ``wss://``.
         ``local_storage``: the browser's local storage (viser's keys, unprefixed),
         which the client reads and writes as the server asks, as a browser does."""
         self.url = target if isinstance(target, str) else f"ws://127.0.0.1:{target}"
@@ -196,7 +196,9 @@ class ViserWireClient:
         if origin is not None:
             extra["origin"] = origin
         if headers:
-            extra["additional_headers"] = dict(headers)
+            extra["additional_headers"] = (
+                headers if isinstance(headers, Sequence) else dict(headers)
+            )
         if ssl_context is not None:
             extra["ssl"] = ssl_context
         self._ws = websockets.sync.client.connect(

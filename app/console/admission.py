@@ -17,6 +17,7 @@ import logging
 import math
 import threading
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import viser
@@ -31,6 +32,8 @@ REMEMBERED_KEY = "delineate-observer-key"
 """The browser's local-storage entry that remembers the observer key."""
 REMEMBERED_TIMEOUT_S = 10.0
 """How long the console waits for a browser to say what key it remembered, s."""
+ASKERS = 8
+"""Browsers asked for their remembered key at once (more wait their turn)."""
 
 ClientCallback = Callable[[viser.ClientHandle], None]
 
@@ -60,6 +63,10 @@ class AccessGate:
         self._lock = threading.Lock()
         self._admitted: dict[int, viser.ClientHandle] = {}
         self._panels: dict[int, Any] = {}
+        self._generation = 0
+        """Counts the key changes: an admission checked against older keys is void."""
+        self._askers = ThreadPoolExecutor(max_workers=ASKERS, thread_name_prefix="remembered-key")
+        """Ask browsers for their remembered key (each waits for an answer; bounded)."""
         server.on_client_connect(self._connected)
         server.on_client_disconnect(self._disconnected)
 
@@ -85,18 +92,26 @@ class AccessGate:
 
     def set_keys(self, keys: Keys) -> None:
         """Use ``keys`` from now on and cut every admitted browser (they must give the
-        new key). Runs on the access file watcher's thread."""
+        new key); a browser checked against the old keys and not yet in is not let in.
+        Runs on the access file watcher's thread."""
         with self._lock:
             self.keys = keys
+            self._generation += 1
             cut = set(self._admitted)
         log.warning("the access keys changed: %d browser(s) cut, they need the new key", len(cut))
         self.guard.cut(cut)
 
+    def close(self) -> None:
+        """Stop asking browsers for remembered keys."""
+        self._askers.shutdown(wait=False, cancel_futures=True)
+
     # -- viser's callbacks --------------------------------------------------------------
 
     def _connected(self, client: viser.ClientHandle) -> None:
-        if self.keys.observer_key is None:
-            self._admit(client, remember=False)
+        with self._lock:
+            keys, generation = self.keys, self._generation
+        if keys.observer_key is None:
+            self._admit(client, keys=keys, generation=generation, remember=False)
             return
         folder = client.gui.add_folder("Access", order=-200)
         with folder:
@@ -115,9 +130,7 @@ class AccessGate:
             field.value = ""
             self._try(client, attempt)
 
-        threading.Thread(
-            target=self._ask_remembered, args=(client,), name="remembered-key", daemon=True
-        ).start()
+        self._askers.submit(self._ask_remembered, client)
 
     def _ask_remembered(self, client: viser.ClientHandle) -> None:
         try:
@@ -126,61 +139,87 @@ class AccessGate:
             return  # gone, or a browser without local storage: the panel stays
         if not remembered or self.guard.is_admitted(client.client_id):
             return
-        if self.keys.admits(remembered):
-            self._admit(client, remember=False)
-        else:
+        if not self._try(client, remembered, remembered_key=True):
             client.local_storage.remove_item(REMEMBERED_KEY)  # a key from before a rotation
 
-    def _try(self, client: viser.ClientHandle, attempt: str) -> None:
-        address = self.guard.address_of(client.client_id) or "unknown"
-        wait, whose = self.limiter.wait_s(address)
-        if wait > 0:
-            who = f"from {address}" if whose == "address" else "from several addresses"
-            client.add_notification(
-                "Not admitted",
-                f"too many wrong keys {who}; try again in {math.ceil(wait):.0f} s",
-                color="red",
-            )
-            return
-        keys = self.keys
-        is_token = keys.is_operator_token(attempt)
-        if not (is_token or keys.admits(attempt)):
+    def _check(self, address: str, attempt: str) -> tuple[str, Keys | None, int]:
+        """Check ``attempt`` from ``address`` against the keys now, under the lock the
+        keys change under: (what to tell the browser, or "" if it is in; the keys it
+        matched; their generation)."""
+        with self._lock:
+            wait, whose = self.limiter.wait_s(address)
+            if wait > 0:
+                who = f"from {address}" if whose == "address" else "from several addresses"
+                return f"too many wrong keys {who}; try again in {math.ceil(wait):.0f} s", None, 0
+            keys = self.keys
+            if keys.is_operator_token(attempt) or keys.admits(attempt):
+                self.limiter.succeeded(address)
+                return "", keys, self._generation
             lock = self.limiter.failed(address)
             count = self.limiter.failures(address)
-            log.warning("wrong observer key from %s (%d in a row from there)", address, count)
-            if lock > 0:
-                log.warning("keys from %s locked for %.0f s", address, lock)
-                text = f"wrong key; too many from {address}: try again in {lock:.0f} s"
-            else:
-                text = f"wrong key ({max(MAX_ATTEMPTS - count, 0)} attempts left)"
-            client.add_notification("Not admitted", text, color="red")
-            return
-        self.limiter.succeeded(address)
-        self._admit(client, remember=True)
-        if is_token and self.operator_login is not None:
-            self.operator_login(client, attempt)
+        log.warning("wrong observer key from %s (%d in a row from there)", address, count)
+        if lock > 0:
+            log.warning("keys from %s locked for %.0f s", address, lock)
+            return f"wrong key; too many from {address}: try again in {lock:.0f} s", None, 0
+        return f"wrong key ({max(MAX_ATTEMPTS - count, 0)} attempts left)", None, 0
 
-    def _admit(self, client: viser.ClientHandle, *, remember: bool) -> None:
+    def _try(
+        self, client: viser.ClientHandle, attempt: str, *, remembered_key: bool = False
+    ) -> bool:
+        """Admit ``client`` if ``attempt`` (typed, or what its browser remembered) is
+        the key or the token; returns whether it was."""
+        address = self.guard.address_of(client.client_id) or "unknown"
+        refusal, keys, generation = self._check(address, attempt)
+        if keys is None:
+            if not remembered_key:
+                client.add_notification("Not admitted", refusal, color="red")
+            elif refusal.startswith("wrong key"):
+                client.add_notification(
+                    "Not admitted",
+                    "the key this browser remembered is no longer the key (it was changed): "
+                    "enter the new one",
+                    color="yellow",
+                )
+            return False
+        if not self._admit(client, keys=keys, generation=generation, remember=not remembered_key):
+            return False
+        if keys.is_operator_token(attempt) and self.operator_login is not None:
+            self.operator_login(client, attempt)
+        return True
+
+    def _admit(
+        self,
+        client: viser.ClientHandle,
+        *,
+        keys: Keys,
+        generation: int,
+        remember: bool,
+    ) -> bool:
+        """Admit ``client``, if the keys are still the ``generation`` it was checked
+        against (a rotation in between cuts it instead); returns whether it is in."""
         with self._lock:
             if client.client_id in self._admitted:
-                return
+                return True
+            if generation != self._generation:
+                return False  # the keys changed while it was checked
             self._admitted[client.client_id] = client
             panel = self._panels.pop(client.client_id, None)
         if client.client_id not in self.server.get_clients():
             self._disconnected(client)  # it left while its key was checked
-            return
+            return False
         self.guard.admit(client.client_id)
         log.info("client %d admitted", client.client_id)
         if panel is not None:
             panel.remove()
-        if remember and self.keys.observer_key is not None:
-            client.local_storage.set_item(REMEMBERED_KEY, self.keys.observer_key)
+        if remember and keys.observer_key is not None:
+            client.local_storage.set_item(REMEMBERED_KEY, keys.observer_key)
         for callback in self._admitted_callbacks:
             callback(client)
         if client.client_id not in self.server.get_clients():
             # viser runs this and the disconnect callback on its thread pool: if the
             # browser left meanwhile, its disconnect may have been handled already
             self._disconnected(client)
+        return True
 
     def _disconnected(self, client: viser.ClientHandle) -> None:
         with self._lock:

@@ -265,6 +265,7 @@ def open_console(
             on_error=lambda message: log.error("the access file is unusable: %s", message),
         ).start()
         app._closers.append(watcher.stop)
+    app._closers.append(doors.close)
     app._closers.append(writer.close)
     app._closers.append(timelines.close)
     app._closers.append(reader_lock.close)

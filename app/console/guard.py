@@ -191,6 +191,9 @@ class ConsoleGuard:
         self._tasks: set[asyncio.Task[None]] = set()
         self._websock = server._websock_server
         self._connections: dict[int, Any] = {}
+        # Found by the guarded consumer and producer before any socket counts as known:
+        # a socket registered below is then guarded, one before it is cut as unknown.
+        _GUARDS.add(self)
         self._websock.on_client_connect(self._socket_opened)
         self._websock.on_client_disconnect(self._socket_closed)
 
@@ -264,10 +267,15 @@ class ConsoleGuard:
         """Why ``websocket``'s ``Origin`` is refused, or ``None``."""
         if self.origins is None:
             return None
-        origin = _header(websocket, "Origin")
-        if origin is None or origin.lower().rstrip("/") in self.origins:
+        request = getattr(websocket, "request", None)
+        origins = request.headers.get_all("Origin") if request is not None else []
+        if not origins:
+            return None  # not a browser: browsers always send it on a websocket
+        if len(origins) > 1:
+            return "it sent more than one Origin"
+        if origins[0].lower().rstrip("/") in self.origins:
             return None
-        return f"its Origin {_short(origin)} is not this console's"
+        return f"its Origin {_short(origins[0])} is not this console's"
 
     def is_admitted(self, client_id: int) -> bool:
         """Whether ``client_id`` is sent the shared scene."""
@@ -748,7 +756,6 @@ def install_guard(server: viser.ViserServer, **limits: Any) -> ConsoleGuard:
     with _INSTALL_LOCK:
         _patch_viser()
         guard = ConsoleGuard(server, **limits)
-        _GUARDS.add(guard)
     # viser listens from its constructor on: a socket that connected before the guard
     # was there is read by viser's own consumer. Cut it (browsers reconnect by themselves).
     guard.abort_sockets(only_unknown=True)

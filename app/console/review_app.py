@@ -125,6 +125,7 @@ def open_review(
 
     doors.on_admitted(connected)
     doors.on_left(disconnected)
+    app._closers.append(doors.close)
     if access_file is not None:
         watcher = KeyWatcher(
             access_file,
