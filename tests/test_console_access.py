@@ -167,6 +167,7 @@ def test_the_right_key_admits_and_the_browser_remembers_it(rig: Rig) -> None:
         _enter(first, key)
         first.wait_replay_done(WAIT_S)
         _wait(lambda: _clouds(first) >= 1, "the live cloud")
+        _wait(lambda: REMEMBERED_KEY in first.local_storage, "the browser to remember the key")
         assert first.local_storage == {REMEMBERED_KEY: key}
         remembered = dict(first.local_storage)
     # a reload: the same browser's storage, no typing
@@ -183,6 +184,7 @@ def test_the_operator_token_at_the_door_admits_and_makes_the_operator(rig: Rig) 
         _wait(lambda: "E-STOP" in _labels(client), "the operator's E-STOP")
         assert rig.app.gate.roles.operator is not None
         # the token is not what the browser remembers: the observer key is
+        _wait(lambda: REMEMBERED_KEY in client.local_storage, "the browser to remember")
         assert client.local_storage == {REMEMBERED_KEY: rig.app.doors.keys.observer_key}
 
 
@@ -251,6 +253,8 @@ def test_rotating_the_keys_cuts_every_browser_and_the_old_ones_stop_working(rig:
         operator.wait_replay_done(WAIT_S)
         observer.wait_replay_done(WAIT_S)
         _wait(lambda: rig.app.gate.roles.operator is not None, "the operator")
+        # the key reaches the browser's storage on its own socket, after the replay began
+        _wait(lambda: REMEMBERED_KEY in observer.local_storage, "the observer to remember")
         remembered = dict(observer.local_storage)
 
         new = rotate_keys(rig.access_file)
