@@ -1082,8 +1082,14 @@ def test_a_plan_over_the_job_cap_is_refused_before_run_and_nothing_is_queued(
     operator.send_gui_update(panel.n_spokes._impl.uuid, {"value": 8})
     operator.send_gui_update(panel.spoke_step._impl.uuid, {"value": 2.0})
     operator.send_gui_update(panel.margin._impl.uuid, {"value": 3.0})
-    _wait(lambda: panel.preview is not None, 30, "the plan to come back")
-    assert panel.preview.probe_count <= limit and not panel.run_button.disabled
+
+    def back() -> bool:  # the three values are applied one by one: wait for the last
+        settled = (panel.n_spokes.value, panel.spoke_step.value, panel.margin.value)
+        ready = panel.preview is not None and not panel.run_button.disabled
+        return settled == (8, 2.0, 3.0) and ready
+
+    _wait(back, 30, "the plan back, Run enabled", details=lambda: panel.preview_text.content)
+    assert panel.preview is not None and panel.preview.probe_count <= limit
 
 
 def test_a_token_holder_who_leaves_mid_login_leaves_no_operator_behind(
