@@ -9,7 +9,6 @@ import base64
 import hashlib
 import logging
 import os
-import re
 import shutil
 import socket
 import ssl
@@ -30,6 +29,7 @@ from app.console.admission import REMEMBERED_KEY
 from app.console.app import ConsoleApp, open_console
 from app.console.review_app import ReviewApp, open_review
 from hardware.sim.scene import load_scene
+from tests.test_console_access import _clouds, _wait
 from tests.test_console_browser import ARGS, CHROMIUM, LOAD_TIMEOUT_MS, UI_TIMEOUT_MS
 
 pytestmark = pytest.mark.xdist_group("remote-proxy")
@@ -201,25 +201,6 @@ def remote(tmp_path_factory: pytest.TempPathFactory, tls: Tls) -> Iterator[Remot
         proxy.stop()
         root.removeHandler(handler)
         root.setLevel(previous_level)
-
-
-def _clouds(client: ViserWireClient) -> int:
-    """Live frames the client was told of (the Live status is updated for each one;
-    the cloud itself is sent only when it changed)."""
-    if "/stage/cloud" not in client.scene_names:
-        return 0
-    status = re.compile(r"frame \d+: [\d,]+ points")
-    return sum(
-        1 for m in client.messages if m.type == "GuiUpdateMessage" and status.search(str(m.data))
-    )
-
-
-def _wait(condition, what: str, timeout_s: float = WAIT_S) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not condition():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.05)
 
 
 def _no_secrets_anywhere(remote: Remote) -> None:
