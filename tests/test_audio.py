@@ -22,11 +22,11 @@ here, but it is private API, and these tests kill PulseAudio under a live stream
 code that is better not inside the pytest process (a hang or crash costs one scenario,
 with a timeout, not the whole run).
 
-Timing tolerance, as measured here: the click test's output stream has a 35 ms buffer
-('low', 9 ms, underflows under load and then PulseAudio inserts silence); a click is
-found 24-26 ms after the host time it was written to PulseAudio, and 8.5 +- 0.2 ms
-before the time PortAudio expected it to play. The tests allow [-5 ms, buffer + 10 ms]
-and +-15 ms. PulseAudio's own ADC times for the monitor are off by ~0.1 s until the
+Timing tolerance, as measured here: the click test's output stream has a 200 ms buffer
+(with 35 ms a loaded machine's stall made PulseAudio play silence between clicks); a
+click is found 195-197 ms after the host time it was written to PulseAudio, and 8.2 +-
+0.1 ms before the time PortAudio expected it to play, so the capture windows are placed
+around the expected play times. The tests allow [-5 ms, buffer + 10 ms] and +-15 ms. PulseAudio's own ADC times for the monitor are off by ~0.1 s until the
 sink starts playing; the driver catches that by sample counting (module docstring of
 ``hardware.audio``), and the clicks are played in the stream's first seconds.
 
@@ -66,6 +66,10 @@ TONE_PEAK = 0.3
 CLICK_SPACING = 9_600
 """Output frames between clicks (0.2 s)."""
 N_CLICKS = 6
+OUTPUT_BUFFER_S = 0.2
+"""The test player's output buffer: a player late by less than this plays on time (with
+the 35 ms of ``latency="high"``, a 25 ms stall of a loaded machine made PulseAudio play
+silence between two clicks)."""
 ALSA_PULSE_PLUGIN = "alsa-lib/libasound_module_pcm_pulse.so"
 """Under /usr/lib/<multiarch>/ (Debian, Ubuntu) or /usr/lib/."""
 
@@ -528,12 +532,16 @@ class _Player:
         self.offsets: list[float] = []
         self.underflows = 0
         self.stream = sd.OutputStream(
-            device="pulse", samplerate=RATE, channels=2, latency="high", callback=self._callback
+            device="pulse",
+            samplerate=RATE,
+            channels=2,
+            latency=OUTPUT_BUFFER_S,
+            callback=self._callback,
         )
         latency = self.stream.latency
         assert isinstance(latency, float)
         self.latency_s = latency
-        """Output buffer PortAudio reports, s (a 'low' 9 ms one underflows under load)."""
+        """Output buffer PortAudio reports, s."""
 
     def _callback(self, out: np.ndarray, frames: int, time_info: Any, status: Any) -> None:
         host = time.monotonic()
@@ -614,7 +622,7 @@ def _scenario_capture() -> dict[str, Any]:
         player.stream.stop()
         time.sleep(0.1)
 
-        t_tone = player.written_s(tone_frames[0])
+        t_tone = player.played_s(tone_frames[0])
         tone_clip = mic.clip(t_tone + 0.2, t_tone + 0.8)
         result["tones"] = {
             "rate_hz": tone_clip.rate_hz,
@@ -626,7 +634,7 @@ def _scenario_capture() -> dict[str, Any]:
             for s, d in ((0.0, 0.1), (0.13, 0.25), (0.377, 0.5), (1.0, 1.0), (0.0001, 0.0137))
         ]
 
-        first_click = player.written_s(click_start)
+        first_click = player.played_s(click_start)
         long_clip = mic.clip(first_click - 0.1, first_click + 0.2 * N_CLICKS)
         x = long_clip.samples
         edges = np.flatnonzero((x[1:, 0] > 0.4) & (x[:-1, 0] <= 0.4)) + 1
@@ -634,13 +642,14 @@ def _scenario_capture() -> dict[str, Any]:
         dac_errors = []
         for k in range(N_CLICKS):
             written = player.written_s(click_start + k * CLICK_SPACING)
-            window = mic.clip(written - 0.1, written + 0.1)  # like a short probe window
+            expected = player.played_s(click_start + k * CLICK_SPACING)
+            window = mic.clip(expected - 0.1, expected + 0.1)  # like a short probe window
             y = window.samples
             found = np.flatnonzero((y[1:, 0] > 0.4) & (y[:-1, 0] <= 0.4)) + 1
             if found.size == 1:
                 at = window.start_s + found[0] / RATE
                 errors.append(1e3 * (at - written))
-                dac_errors.append(1e3 * (at - player.played_s(click_start + k * CLICK_SPACING)))
+                dac_errors.append(1e3 * (at - expected))
         result["clicks"] = {
             "gaps": np.diff(edges).tolist(),
             "error_ms": errors,

@@ -280,7 +280,9 @@ def test_the_worker_forwards_live_force_during_each_descent(tmp_path):
     from app.bus import ForceSamples
     from hardware.sim.clock import SimClock
 
-    bench = SimBench("materials", seed=0, clock=SimClock(realtime=True, speed=8.0))
+    # real time, so the descent spans many of the forwarder's 0.1 s (wall) periods
+    # however fast the machine is
+    bench = SimBench("materials", seed=0, clock=SimClock(realtime=True, speed=1.0))
     bus = EventBus()
     live, done = [], []
     bus.subscribe(live.append, kinds=(ForceSamples,))
@@ -290,7 +292,7 @@ def test_the_worker_forwards_live_force_during_each_descent(tmp_path):
         centre = bench.scene.sample("tpu").center_xy_mm
         plan = raster(centre, n=1, m=1, step_mm=1.0)
         job = worker.submit(Job(id=1, spec=JobSpec(plan=plan.to_dict())))
-        assert job.wait(60) == JobState.COMPLETED, job.message
+        assert job.wait(300) == JobState.COMPLETED, job.message
     finally:
         worker.shutdown()
     assert len(live) >= 3  # several batches while the descent ran, not one at the end

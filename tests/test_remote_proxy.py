@@ -198,7 +198,8 @@ def remote(tmp_path_factory: pytest.TempPathFactory, tls: Tls) -> Iterator[Remot
     finally:
         app.close()
         bench.close()
-        proxy.stop()
+        # shown with a failing test's report: what nginx saw
+        print(f"nginx error log:\n{proxy.stop()}\naccess log:\n{proxy.access_log()}")
         root.removeHandler(handler)
         root.setLevel(previous_level)
 

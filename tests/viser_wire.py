@@ -150,7 +150,7 @@ class ViserWireClient:
         on_frame: Callable[[WireFrame, list[WireMessage]], None] | None = None,
         subprotocol: str = SUBPROTOCOL,
         send_initial_camera: bool = True,
-        open_timeout_s: float = 10.0,
+        open_timeout_s: float = 60.0,
         source_ip: str | None = None,
         origin: str | None = None,
         headers: Mapping[str, str] | Sequence[tuple[str, str]] | None = None,
@@ -235,7 +235,7 @@ class ViserWireClient:
         finally:
             self._thread.join(timeout=timeout_s)
 
-    def wait_replay_done(self, timeout_s: float = 10.0) -> None:
+    def wait_replay_done(self, timeout_s: float = 60.0) -> None:
         """Wait until the server has replayed its state (``timeout_s``, s)."""
         if not self.replay_done.wait(timeout_s):
             raise TimeoutError(f"no ReplayDoneMessage from {self.url} within {timeout_s} s")

@@ -208,9 +208,9 @@ class ReviewPanel:
         self._syncing = True
         try:
             self.probe_slider.value = moment.probes
-            self.time_slider.value = min(self.time_slider.max, round(moment.time_s, 1))
         finally:
             self._syncing = False
+        self._set_time_slider(moment.time_s)
         self._draw_scene(timeline, moment)
         meta = timeline.meta
         self.info.content = (
@@ -289,6 +289,11 @@ class ReviewPanel:
 
     def _run_play(self) -> None:
         period = 0.25
+        # The playhead runs on its own: a moment's time is its last event's, so stepping
+        # from the moment shown would never cross a gap between events longer than a
+        # step. Scrubbing while playing moves the playhead to where the reviewer went.
+        playhead = self.moment.time_s if self.moment else 0.0
+        shown = self.moment
         while self._playing.is_set() and not self._closed.is_set():
             timeline = self.timeline
             if timeline is None:
@@ -297,13 +302,27 @@ class ReviewPanel:
                 float(str(self.speed.value).rstrip("x")) if str(self.speed.value) in SPEEDS else 1.0
             )
             with self._lock:
-                now = (self.moment.time_s if self.moment else 0.0) + period * speed
-                if now > timeline.duration_s:
+                if self.moment is not shown:  # the reviewer scrubbed
+                    playhead = self.moment.time_s if self.moment else 0.0
+                playhead += period * speed
+                if playhead > timeline.duration_s:
+                    self.show(timeline.event_count)
                     self._playing.clear()
                     self.play.value = False
                     break
-                self.show(timeline.position_at(now))
+                position = timeline.position_at(playhead)
+                if self.moment is None or position != self.moment.events:
+                    self.show(position)
+                self._set_time_slider(playhead)
+                shown = self.moment
             self._closed.wait(period)
+
+    def _set_time_slider(self, time_s: float) -> None:
+        self._syncing = True
+        try:
+            self.time_slider.value = min(self.time_slider.max, round(time_s, 1))
+        finally:
+            self._syncing = False
 
     # -- re-classifying ------------------------------------------------------------------
 

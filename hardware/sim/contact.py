@@ -36,6 +36,8 @@ TIP_POINTS = 64
 """Sample points over the punch face; each carries 1/64 of its area."""
 BENCH_STIFFNESS_N_PER_MM = 150.0
 """Series stiffness of the frame, Z carriage and sensor beam, N/mm [estimate]."""
+NEWTON_TOLERANCE_MM = 1e-9
+"""The tip-height solve stops once its last Newton step is below this, mm."""
 
 REFERENCE_FEED_MM_S = 1.0
 REFERENCE_THRESHOLD_N = 1.0
@@ -116,7 +118,10 @@ class ContactPatch:
         for _ in range(8):
             per_point, slope = self._elastic_parts(zt)
             g = zt - zm - per_point.sum(axis=1) / k
-            zt = zt - g / (1.0 + slope.sum(axis=1) / k)
+            step = g / (1.0 + slope.sum(axis=1) / k)
+            zt = zt - step
+            if float(np.abs(step).max()) < NEWTON_TOLERANCE_MM:
+                break
         tip[active] = zt
         return tip
 

@@ -108,18 +108,24 @@ class SimMicrophones:
                     lo - event.start_index : hi - event.start_index
                 ]
         times = (first + np.arange(n)) / self._rate
+        t_first, t_after = first / self._rate, last / self._rate
         for segment in motion:
-            mask = (times >= segment.start_s) & (times < segment.end_s)
-            if not mask.any():
+            if segment.end_s <= t_first or segment.start_s >= t_after:
                 continue
-            tone = np.zeros(int(mask.sum()))
+            # the samples with start_s <= t < end_s: a slice, since times are sorted
+            lo = int(np.searchsorted(times, segment.start_s, side="left"))
+            hi = int(np.searchsorted(times, segment.end_s, side="left"))
+            if lo >= hi:
+                continue
+            during = times[lo:hi]
+            tone = np.zeros(hi - lo)
             for harmonic, level in ((1, 1.0), (2, 0.5), (3, 0.25)):
                 frequency = segment.step_rate_hz * harmonic
                 if frequency < self._rate / 2:
-                    tone += level * np.sin(2 * math.pi * frequency * times[mask])
+                    tone += level * np.sin(2 * math.pi * frequency * during)
             tone *= MOTOR_TONE_RMS * math.sqrt(2) / 1.15
-            out[mask, 0] += (tone * segment.gains[0]).astype(np.float32)
-            out[mask, 1] += (tone * segment.gains[1]).astype(np.float32)
+            out[lo:hi, 0] += (tone * segment.gains[0]).astype(np.float32)
+            out[lo:hi, 1] += (tone * segment.gains[1]).astype(np.float32)
         np.clip(out, -1.0, 1.0, out=out)
         return AudioClip(
             samples=out,

@@ -111,6 +111,10 @@ class Nginx:
                 self.public_url,
             ]
             self.cpu_s = self._tree_cpu_s(process.pid) - start
+        except BaseException:
+            log = errors.read_text() if errors.exists() else "(none)"
+            print(f"nginx error log:\n{log}", file=sys.stderr)
+            raise
         finally:
             process.terminate()
             process.wait(timeout=30)
