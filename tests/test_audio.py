@@ -26,8 +26,9 @@ Timing tolerance, as measured here: the click test's output stream has a 200 ms 
 (with 35 ms a loaded machine's stall made PulseAudio play silence between clicks); a
 click is found 195-197 ms after the host time it was written to PulseAudio, and 8.2 +-
 0.1 ms before the time PortAudio expected it to play, so the capture windows are placed
-around the expected play times. The tests allow [-5 ms, buffer + 10 ms] and +-15 ms. PulseAudio's own ADC times for the monitor are off by ~0.1 s until the
-sink starts playing; the driver catches that by sample counting (module docstring of
+around the expected play times. The tests allow [-5 ms, buffer + 10 ms] and +-15 ms.
+PulseAudio's own ADC times for the monitor are off by ~0.1 s until the sink starts
+playing; the driver catches that by sample counting (module docstring of
 ``hardware.audio``), and the clicks are played in the stream's first seconds.
 
 Needs ``pulseaudio`` and ALSA's pulse plugin (``libasound2-plugins``); ``tools/dev
