@@ -16,7 +16,8 @@ from typing import Annotated, Literal
 import numpy as np
 import tyro
 
-from app.benches import build_bench
+# Modules that build a bench (scipy, open3d: seconds to import) are imported where they
+# are used, so that --help, bad arguments and the file commands answer at once.
 from app.config import Config, ConfigError, SerialBenchConfig, SimBenchConfig, load_config
 from app.session import SessionError
 from hardware.errors import BenchError, SceneError
@@ -84,6 +85,8 @@ def probe(
 
     bench_config = _bench_config(bench, port, scene, seed, bench_file)
     settings = _probe_settings(_config(bench_file), force_threshold_n, feed_mm_s)
+    from app.benches import build_bench
+
     device = build_bench(bench_config)
     try:
         _attach_pose(device, calibration)
@@ -179,6 +182,8 @@ def serve(
         scene = bench_config.scene
     elif speed != 1.0:
         raise ValueError("--speed is for the simulated bench")
+    from app.benches import build_bench
+
     device = build_bench(bench_config)
     try:
         pose_source = _attach_pose(device, calibration)
@@ -527,6 +532,8 @@ def scan(
     bench_config = _bench_config(bench, port, scene, seed, bench_file)
     settings = _probe_settings(_config(bench_file), force_threshold_n, feed_mm_s)
     settings.validate(force_limit_n=4.5)
+    from app.benches import build_bench
+
     device = build_bench(bench_config)
     try:
         _attach_pose(device, calibration)
@@ -723,6 +730,8 @@ def calibrate(
 
     out = check_output(out, what="calibration", is_own=is_calibration_file, force=force)
     bench_config = _bench_config(bench, port, scene, seed, bench_file)
+    from app.benches import build_bench
+
     device = build_bench(bench_config)
     try:
         if device.camera is None:

@@ -130,7 +130,7 @@ def test_bench_delineation_prints_one_json_line_per_scene(tmp_path):
         figures = json.loads(line)
         assert figures["scene"] in {"concentric", "porcine"}
         raster = figures["raster"]
-        assert raster["probes"] > 100 and 0 < raster["mean_mm"] < 2.0
+        assert raster["probes"] > 40 and 0 < raster["mean_mm"] < 2.0
         assert raster["hausdorff_mm"] >= raster["mean_mm"]
         assert [s["n_spokes"] for s in figures["spokes"]] == [4, 8]
         counts = [a["probes"] for a in figures["active"]]

@@ -34,6 +34,20 @@ def test_help_lists_the_subcommands_with_one_line_help():
     assert "Palpate one point" in out
 
 
+def test_the_cli_loads_no_bench_library_until_a_command_needs_a_bench():
+    # --help, bad arguments and the file commands answer without scipy and open3d
+    # (3 s of imports on a 2-core machine)
+    code = (
+        "import sys, app.cli; "
+        "print(sorted(m for m in ('scipy.signal', 'open3d', 'viser', 'sklearn') "
+        "if m in sys.modules))"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT
+    )
+    assert done.stdout.strip() == "[]"
+
+
 def test_scenes_lists_the_bundled_scenes():
     rows = json.loads(run("scenes", "--json").stdout)
     assert [r["name"] for r in rows] == ["calibration", "concentric", "materials", "porcine"]

@@ -30,6 +30,22 @@ def test_headless_clock_jumps_and_realtime_clock_waits():
         slow.advance(-1.0)
 
 
+def test_a_realtime_clock_changes_speed_without_a_jump():
+    clock = SimClock(realtime=True, speed=1.0)
+    clock.advance(1.0)  # one wall second at the bench's pace
+    before = clock.now()
+    clock.set_speed(1000.0)
+    after = clock.now()
+    # rebased: only the wall time between the two calls counts, 1000-fold (a clock that
+    # kept its origin would jump by the whole second, 1000-fold: 1000 s)
+    assert before <= after < before + 100.0
+    clock.set_speed(0.001)
+    slow = clock.now()
+    assert after <= slow < after + 1.0
+    with pytest.raises(ValueError, match="speed must be > 0"):
+        clock.set_speed(0.0)
+
+
 def test_a_headless_raster_takes_far_less_wall_time_than_simulated_time():
     bench = SimBench("materials", seed=0)
     bench.home()

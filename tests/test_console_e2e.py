@@ -29,6 +29,8 @@ ROI_CENTRE_MM = (100.0, 100.0)
 ROI_RADIUS_MM = 9.0
 FINAL = ("completed", "failed", "cancelled", "interrupted")
 TOP_Z_MM = 17.0  # concentric: the TPU top
+SPEED = 15.0
+"""Simulated seconds per wall second (the E-stopped run goes at 3)."""
 
 
 def _wait(condition, timeout_s: float, what: str, step_s: float = 0.1):
@@ -94,7 +96,7 @@ def _coloured_pixels(image: np.ndarray, box, centre_px, radius_px: float) -> int
 
 @pytest.fixture
 def console_app(tmp_path, concentric_model):
-    bench = build_bench(SimBenchConfig(scene="concentric", realtime=True, speed=15.0))
+    bench = build_bench(SimBenchConfig(scene="concentric", realtime=True, speed=SPEED))
     bench.stage_from_camera = bench.camera.stage_from_camera  # type: ignore[attr-defined]
     app = open_console(
         bench,
@@ -167,7 +169,9 @@ def test_operator_draws_runs_spokes_e_stops_sees_colours_observer_watches(consol
         operator.wait_for_selector("text=probes")  # count and ETA shown
         planned = panel.preview.probe_count
 
-        # Run, and E-stop it while it runs.
+        # Run, and E-stop it while it runs: slowly enough that the whole plan takes
+        # about a minute, however long a loaded machine takes to deliver the click.
+        app.worker.motion.clock.set_speed(3.0)
         operator.get_by_role("button", name="Run").click()
         first = _wait(lambda: max(app.state.jobs, default=None), 10, "the job to be queued")
         _wait(lambda: app.state.jobs[first].done >= 2, 60, "the first probes")
@@ -179,6 +183,7 @@ def test_operator_draws_runs_spokes_e_stops_sees_colours_observer_watches(consol
         assert alarm is not None and "estop" in alarm.code
         stopped_at = app.state.jobs[first].done
         assert stopped_at < planned
+        app.worker.motion.clock.set_speed(SPEED)
         operator.wait_for_selector("text=press Home")
         _screenshot(operator, "operator-after-estop")
         time.sleep(1.0)

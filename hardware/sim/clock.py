@@ -24,6 +24,17 @@ class SimClock:
         self._now = start_s
         self._wall_origin = time.monotonic() - start_s / speed
 
+    def set_speed(self, speed: float) -> None:
+        """Run real time at ``speed`` simulated seconds per wall second from now on (the
+        simulated time goes on from where it is, without a jump)."""
+        if not speed > 0:
+            raise ValueError(f"the simulated clock's speed must be > 0, got {speed}")
+        with self._lock:
+            if self.realtime:
+                self._now = max(self._now, self._wall_now())
+            self.speed = speed
+            self._wall_origin = time.monotonic() - self._now / speed
+
     def _wall_now(self) -> float:
         return (time.monotonic() - self._wall_origin) * self.speed
 

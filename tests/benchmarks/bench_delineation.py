@@ -58,8 +58,8 @@ spokes probe count, and ``goal_met`` (ratio >= 10 and active better at every equ
 count). Saves ``delineation_<scene>.png`` (error against probes and against scan time)
 in ``--plot-dir`` (default: a new temporary directory). ``--quick`` uses smaller ROIs
 across the boundary and fewer densities and budgets (about two minutes on 2 cores);
-``--smoke`` adds a classifier trained on a third of the probes, for the test suite, which
-checks that every path runs, not the figures.
+``--smoke`` adds a classifier trained on a third of the probes and ROIs shrunk to 0.6 of
+their size, for the test suite, which checks that every path runs, not the figures.
 """
 
 from __future__ import annotations
@@ -131,6 +131,16 @@ def bundled_setups(quick: bool) -> list[Setup]:
             [0, 1, 2],
         ),
     ]
+
+
+SMOKE_ROI_SCALE = 0.6
+"""``--smoke`` shrinks each ROI about its centroid by this (still across the boundary)."""
+
+
+def _shrunk(roi: list[tuple[float, float]], scale: float) -> list[tuple[float, float]]:
+    """The polygon ``roi`` (stage mm) scaled by ``scale`` about its centroid."""
+    centre = Polygon(roi).centroid
+    return [(centre.x + scale * (x - centre.x), centre.y + scale * (y - centre.y)) for x, y in roi]
 
 
 def file_setup(path: str, quick: bool) -> Setup:
@@ -456,7 +466,9 @@ def main() -> None:
     plot_dir.mkdir(parents=True, exist_ok=True)
     setups = bundled_setups(args.quick) + [file_setup(p, args.quick) for p in args.scene]
     if args.smoke:
-        setups = [replace(s, training_probes=(4, 12)) for s in setups]
+        setups = [
+            replace(s, roi=_shrunk(s.roi, SMOKE_ROI_SCALE), training_probes=(4, 12)) for s in setups
+        ]
     if args.jobs > 1 and len(setups) > 1:
         with ProcessPoolExecutor(max_workers=min(args.jobs, len(setups))) as pool:
             futures = [pool.submit(evaluate, s, args.quick, plot_dir) for s in setups]
