@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
-from viser_wire import ViserWireClient
+from viser_wire import ViserWireClient, tls_client_context
 
 from app.access import Keys, load_or_create_keys
 from app.benches import build_bench
@@ -67,7 +67,7 @@ def tls(tmp_path_factory: pytest.TempPathFactory) -> Tls:
     certificate, key = folder / "cert.pem", folder / "key.pem"
     issued.cert_chain_pems[0].write_to_path(str(certificate))
     issued.private_key_pem.write_to_path(str(key))
-    context = ssl.create_default_context()
+    context = tls_client_context()
     authority.configure_trust(context)
     public_key = x509.load_pem_x509_certificate(certificate.read_bytes()).public_key()
     spki = public_key.public_bytes(

@@ -45,6 +45,7 @@ Times: ``received_s`` is ``time.time()`` (s, wall clock); ``received_perf_s`` is
 from __future__ import annotations
 
 import dataclasses
+import ssl
 import threading
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
@@ -121,6 +122,23 @@ class WireMessage:
     def buffer_nbytes(self, placeholder: Mapping[str, Any]) -> int:
         """Size of the array a placeholder in this message stands for, bytes."""
         return self.frame.buffer_nbytes[int(placeholder["__binary_index"])]
+
+
+def tls_client_context(cafile: str | None = None) -> ssl.SSLContext:
+    """A client context for ``wss://`` (trusting ``cafile``, or the system's CAs), at
+    most TLS 1.2.
+
+    websockets' threaded client starts its reader thread before it writes the upgrade
+    request, so one SSL object is read and written from two threads at once. Under TLS
+    1.3 the server's session tickets arrive after the TLS handshake, while the request
+    is being written, and under load the request was sometimes never sent: the
+    handshake hung (seen here through nginx: 597 bytes sent, the TLS handshake alone;
+    websockets issue 1387 reports the same timeout). TLS 1.2 sends nothing after its
+    handshake. The proxy offers both; Chromium's tests cover 1.3.
+    """
+    context = ssl.create_default_context(cafile=cafile)
+    context.maximum_version = ssl.TLSVersion.TLSv1_2
+    return context
 
 
 class ViserWireClient:

@@ -78,7 +78,7 @@ TESTS = Path(__file__).resolve().parents[1]
 if str(TESTS) not in sys.path:
     sys.path.insert(0, str(TESTS))
 
-from viser_wire import ViserWireClient, WireFrame, WireMessage  # noqa: E402
+from viser_wire import ViserWireClient, WireFrame, WireMessage, tls_client_context  # noqa: E402
 
 GOAL_HZ = 15.0
 GOAL_DELAY_MS = 66.0
@@ -102,9 +102,7 @@ def observe(
     ``Origin`` they send); print ``ready`` once all have the replayed scene, record
     every frame until a line arrives on stdin, then print one JSON object: each
     client's records (``Record``) and this process's CPU time (s)."""
-    import ssl
-
-    context = ssl.create_default_context(cafile=cafile) if cafile else None
+    context = tls_client_context(cafile) if cafile else None
     where: int | str = int(target) if target.isdigit() else target
     records: list[list[Record]] = [[] for _ in range(n_clients)]
 
