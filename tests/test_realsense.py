@@ -447,9 +447,16 @@ def test_a_recording_plays_back_through_the_pipeline(tmp_path: Path):
 
     by_number = {f.frame_number: f for f in played}
     assert [f.frame_number for f in played] == sorted(by_number)
-    assert {f.frame_number for f in live} <= set(by_number)
+    # Twice in the suite's runs so far (at a9e70ee and 2b7b4fa), the first frame the
+    # live syncer delivered was missing from librealsense's recording. From the
+    # recording's first frame on, it holds every frame seen live, and it starts at
+    # most one live frame late.
+    seen = sorted(f.frame_number for f in live)
+    assert min(by_number) <= seen[1], (seen, sorted(by_number))
+    recorded_live = [f for f in live if f.frame_number >= min(by_number)]
+    assert {f.frame_number for f in recorded_live} <= set(by_number), (seen, sorted(by_number))
     assert stats.dropped == 0
-    for frame in live:
+    for frame in recorded_live:
         again = by_number[frame.frame_number]
         np.testing.assert_array_equal(again.color, frame.color)
         np.testing.assert_array_equal(again.depth_mm, frame.depth_mm)
