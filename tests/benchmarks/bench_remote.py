@@ -114,17 +114,6 @@ class Nginx:
         except BaseException:
             log = errors.read_text() if errors.exists() else "(none)"
             print(f"nginx error log:\n{log}", file=sys.stderr)
-            sockets = subprocess.run(
-                [
-                    "ss",
-                    "-tnpi",
-                    f"( sport = :{self.port} or sport = :{console_port} "
-                    f"or dport = :{console_port} )",
-                ],
-                capture_output=True,
-                text=True,
-            ).stdout
-            print(f"sockets:\n{sockets}", file=sys.stderr)
             raise
         finally:
             process.terminate()
