@@ -566,11 +566,15 @@ class ActivePlan(Plan):
         return math.sqrt(self.region.area / max(1, self.config.budget))
 
     def estimated_duration_s(self, model: MotionModel = _MOTION) -> float:
-        """An estimate, s: the budget's probe cycles plus, before each probe but the
-        first, a move of sqrt(ROI area / budget) mm along both axes."""
+        """An estimate, s: the budget's probes at candidates spread over the region (in
+        their grid order, for the surface they meet), each but the first after a move
+        of sqrt(ROI area / budget) mm along both axes (``MotionModel.plan_duration_s``)."""
+        budget = self.config.budget
         step = self._typical_move_mm() / math.sqrt(2.0)
         move = model.move_time_s((0.0, 0.0), (step, step))
-        return self.config.budget * model.probe_s + (self.config.budget - 1) * move
+        candidates = self.candidates_xy_mm
+        spread = np.round(np.linspace(0, candidates.shape[0] - 1, budget)).astype(np.int64)
+        return model.plan_duration_s(candidates[spread], moves_s=np.full(budget - 1, move))
 
     def travel_mm(self) -> float:
         """An estimate, mm: budget − 1 moves of sqrt(ROI area / budget) mm."""

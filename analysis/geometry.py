@@ -294,6 +294,30 @@ class CloudProjector:
         return cloud
 
 
+STAGE_MARGIN_MM = 20.0
+"""How far the stage-frame crop reaches past the X and Y travel on each side, mm."""
+BELOW_TABLE_MM = 5.0
+"""How far below the table plane (Z = 0) the crop reaches, mm."""
+
+
+def stage_crop_box_mm(
+    travel_mm: Sequence[float],
+    *,
+    margin_mm: float = STAGE_MARGIN_MM,
+    below_mm: float = BELOW_TABLE_MM,
+) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """The stage-frame box (lower corner, upper corner), mm, that a camera cloud is
+    cropped to, live and in review: the X and Y travel widened by ``margin_mm`` on each
+    side, from ``below_mm`` under the table plane up to the Z travel (``travel_mm`` is
+    the stage's X, Y, Z travel, mm). What lies above the travel (the tool's body, its
+    bracket, the Z carriage) and off the table is left out. Pass it to
+    ``CloudProjector(..., crop_box_mm=...)``."""
+    tx, ty, tz = (float(t) for t in travel_mm)
+    if not (tx > 0 and ty > 0 and tz > 0):
+        raise ValueError(f"the stage travel must be positive on every axis, got {travel_mm}")
+    return (-margin_mm, -margin_mm, -below_mm), (tx + margin_mm, ty + margin_mm, tz)
+
+
 def voxel_decimate(cloud: Cloud, voxel_mm: float) -> Cloud:
     """One point per occupied ``voxel_mm`` cube (an arbitrary one of its points).
 

@@ -108,26 +108,244 @@ def _axis_times_s(distance_mm: np.ndarray, rate_mm_s: float, accel_mm_s2: float)
     return np.where(d >= rate_mm_s * rate_mm_s / accel_mm_s2, full, short)
 
 
+SiteLookup = Callable[[npt.NDArray[np.float64]], npt.NDArray[np.float64]]
+"""A per-target expectation: stage-frame (x, y) targets (N, 2) mm -> (N,) values."""
+
+NOMINAL_SURFACE_Z_MM = 10.0
+"""The surface a probe cycle expects when nothing better is known: a 10 mm sample, mm."""
+NOMINAL_STIFFNESS_N_PER_MM = 10.0
+"""The stiffness a probe cycle expects when nothing better is known (a printed lattice
+through the bench), N/mm."""
+
+
+def _axis_time_s(distance_mm: float, rate_mm_s: float, accel_mm_s2: float) -> float:
+    """``_axis_times_s`` for one distance, s."""
+    d = abs(distance_mm)
+    if d >= rate_mm_s * rate_mm_s / accel_mm_s2:
+        return d / rate_mm_s + rate_mm_s / accel_mm_s2
+    return 2.0 * math.sqrt(d / accel_mm_s2)
+
+
+def _site_values(value: float | SiteLookup, targets: np.ndarray, name: str) -> np.ndarray:
+    if not callable(value):
+        return np.full(targets.shape[0], float(value))
+    out = np.asarray(value(targets), dtype=np.float64).reshape(-1)
+    if out.shape != (targets.shape[0],):
+        raise PlanError(
+            f"motion model: the {name} lookup returned {out.shape[0]} values "
+            f"for {targets.shape[0]} targets"
+        )
+    return out
+
+
+@dataclass(frozen=True)
+class ProbeCycle:
+    """What the bench's Z axis does at each target, for timing (mm, mm/s, mm/s², N, s).
+
+    It follows the worker and the guarded probe (``hardware.interfaces.ProbeSettings``):
+    lift to the travel height if the next target needs a higher one; after the X/Y move,
+    seek the surface at ``seek_feed_mm_s`` (stopping ``stop_lag_s`` of travel plus the
+    deceleration past the contact), back off ``backoff_mm`` at the Z rate, descend again
+    at ``feed_mm_s`` until the force reaches ``force_threshold_n`` (``force_threshold_n``
+    / stiffness below the surface) or ``depth_limit_mm`` below the contact, decelerate,
+    dwell ``dwell_s``, wait for the audio window (``audio_after_stop_s`` past the stop)
+    and retract to the travel height. The first probe of a job starts from the safe
+    height; afterwards the tool travels ``travel_clearance_mm`` above the highest contact
+    so far (never above ``safe_z_mm``). A target whose surface is below ``min_z_mm`` is
+    not reached: the seek ends there without contact.
+
+    ``surface_z_mm`` (the height the tool meets at a target, stage frame) and
+    ``stiffness_n_per_mm`` (what it presses, the bench's compliance included) are the
+    expectation at every target: one number, or a ``SiteLookup`` from targets to values
+    (the simulated scene's surface, say).
+    """
+
+    seek_feed_mm_s: float = 4.0
+    feed_mm_s: float = 1.0
+    backoff_mm: float = 1.0
+    depth_limit_mm: float = 10.0
+    dwell_s: float = 0.2
+    contact_threshold_n: float = 0.05
+    force_threshold_n: float = 1.0
+    travel_clearance_mm: float = 5.0
+    z_rate_mm_s: float = 10.0
+    z_accel_mm_s2: float = 200.0
+    safe_z_mm: float = 60.0
+    min_z_mm: float = 0.5
+    stop_lag_s: float = 1.0 / (2.0 * math.pi * 42.2) + 1e-3
+    """Time from the force crossing a threshold to the stop command (the sensor's filter
+    and one sample), s."""
+    audio_after_stop_s: float = 0.0
+    """The audio window ends this long after the descent's stop; the worker waits for
+    it when that is later than the end of the dwell (0: the audio is there at once)."""
+    surface_z_mm: float | SiteLookup = NOMINAL_SURFACE_Z_MM
+    stiffness_n_per_mm: float | SiteLookup = NOMINAL_STIFFNESS_N_PER_MM
+
+    def __post_init__(self) -> None:
+        positive = (
+            "seek_feed_mm_s",
+            "feed_mm_s",
+            "depth_limit_mm",
+            "force_threshold_n",
+            "contact_threshold_n",
+            "z_rate_mm_s",
+            "z_accel_mm_s2",
+            "safe_z_mm",
+        )
+        for name in positive:
+            value = getattr(self, name)
+            if not math.isfinite(value) or value <= 0:
+                raise PlanError(f"probe cycle: {name} must be a positive number, got {value:g}")
+        for name in ("backoff_mm", "dwell_s", "travel_clearance_mm", "min_z_mm"):
+            value = getattr(self, name)
+            if not math.isfinite(value) or value < 0:
+                raise PlanError(f"probe cycle: {name} must be >= 0, got {value:g}")
+        for name in ("stop_lag_s", "audio_after_stop_s"):
+            value = getattr(self, name)
+            if not math.isfinite(value) or value < 0:
+                raise PlanError(f"probe cycle: {name} must be >= 0 s, got {value:g}")
+        for name in ("surface_z_mm", "stiffness_n_per_mm"):
+            value = getattr(self, name)
+            if not callable(value) and not math.isfinite(value):
+                raise PlanError(f"probe cycle: {name} must be finite or a lookup, got {value}")
+        stiffness = self.stiffness_n_per_mm
+        if not callable(stiffness) and stiffness <= 0:
+            raise PlanError(f"probe cycle: stiffness_n_per_mm must be > 0, got {stiffness:g}")
+
+    def z_feed_s(self, distance_mm: float, feed_mm_s: float) -> float:
+        """A guarded Z segment (seek, back-off) of ``distance_mm`` at ``feed_mm_s``: cruise
+        plus one ramp (as the bench times it), s."""
+        if distance_mm <= 0:
+            return 0.0
+        v = min(feed_mm_s, self.z_rate_mm_s)
+        return distance_mm / v + v / self.z_accel_mm_s2
+
+    def z_move_s(self, distance_mm: float) -> float:
+        """A Z move at the Z rate (trapezoidal, triangular when short), s."""
+        return _axis_time_s(distance_mm, self.z_rate_mm_s, self.z_accel_mm_s2)
+
+    def probe_s(self, start_z_mm: float, surface_z_mm: float, stiffness_n_per_mm: float) -> float:
+        """One guarded probe from ``start_z_mm`` over a surface at ``surface_z_mm`` of
+        ``stiffness_n_per_mm``, until the tool stops (seek, back-off, recorded descent,
+        dwell, the wait for the audio), s."""
+        return self._probe(start_z_mm, surface_z_mm, stiffness_n_per_mm)[0]
+
+    def recorded_s(
+        self, start_z_mm: float, surface_z_mm: float, stiffness_n_per_mm: float
+    ) -> float:
+        """How long the probe's recorded descent lasts (the trace: from the back-off to
+        the end of the dwell; 0 without contact), s."""
+        return self._probe(start_z_mm, surface_z_mm, stiffness_n_per_mm)[3]
+
+    def _probe(
+        self, start_z_mm: float, surface_z_mm: float, stiffness_n_per_mm: float
+    ) -> tuple[float, float | None, float, float]:
+        """(time s, contact height mm or ``None``, height where the tool stops mm,
+        recorded time s)."""
+        a = self.z_accel_mm_s2
+        v_seek = min(self.seek_feed_mm_s, self.z_rate_mm_s)
+        contact = surface_z_mm - self.contact_threshold_n / stiffness_n_per_mm
+        if contact < self.min_z_mm:
+            bottom = self.min_z_mm
+            return self.z_feed_s(start_z_mm - bottom, v_seek), None, bottom, 0.0
+        contact = min(contact, start_z_mm)  # already touching: no seek
+        overshoot = v_seek * self.stop_lag_s + v_seek * v_seek / (2.0 * a)
+        seek = self.z_feed_s(start_z_mm - (contact - overshoot), v_seek)
+        start = contact + self.backoff_mm
+        backoff = self.z_feed_s(start - (contact - overshoot), self.z_rate_mm_s)
+        v = min(self.feed_mm_s, self.z_rate_mm_s)
+        press = (self.force_threshold_n - self.contact_threshold_n) / stiffness_n_per_mm
+        press = min(press, self.depth_limit_mm, contact - self.min_z_mm)
+        travel = start - contact + press + v * self.stop_lag_s
+        ramp = v / a
+        if travel >= 0.5 * v * ramp:
+            to_stop = travel / v + 0.5 * ramp
+        else:
+            to_stop = math.sqrt(2.0 * travel / a)
+        decel = ramp
+        wait = max(0.0, self.audio_after_stop_s - decel - self.dwell_s)
+        stop_z = contact - press - v * self.stop_lag_s - 0.5 * v * ramp
+        recorded = to_stop + decel + self.dwell_s
+        return seek + backoff + recorded + wait, contact, stop_z, recorded
+
+    def steady_s(self) -> float:
+        """One cycle from the travel height back to it, without the X/Y move, over the
+        expected surface and stiffness (``NOMINAL_SURFACE_Z_MM`` and
+        ``NOMINAL_STIFFNESS_N_PER_MM`` in place of a lookup), s."""
+        surface = self.surface_z_mm if not callable(self.surface_z_mm) else NOMINAL_SURFACE_Z_MM
+        stiffness = self.stiffness_n_per_mm
+        if callable(stiffness):
+            stiffness = NOMINAL_STIFFNESS_N_PER_MM
+        travel = min(self.safe_z_mm, surface + self.travel_clearance_mm)
+        seconds, _contact, stop, _recorded = self._probe(travel, surface, stiffness)
+        return seconds + self.z_move_s(travel - stop)
+
+
 @dataclass(frozen=True)
 class MotionModel:
-    """Motion-time model of the X/Y stages and the probe cycle.
+    """Time model of a job on a bench: the X/Y stages, the probe cycle and the clock.
 
-    Each axis follows its own trapezoidal velocity profile (rate mm/s, acceleration
-    mm/s²); the axes start together and the slower one sets the move time. ``probe_s``
-    is one probe cycle (descend, press, dwell, retract), measured on the simulated bench.
+    Each X/Y axis follows its own trapezoidal velocity profile (rate mm/s, acceleration
+    mm/s²); the axes start together and the slower one sets the move time.
+
+    Without a ``cycle`` every probe costs ``probe_s`` (bench seconds) and the moves are
+    the straight ones between consecutive targets. With a ``cycle`` (``ProbeCycle``:
+    the probe settings, the Z axis and what the tool is expected to meet), a job is
+    timed as the worker runs it: ``setup_s`` (homing, when the stage is not homed), the
+    move from ``start_xy_mm`` at the safe height to the first target, at each target the
+    lift, the X/Y move at the travel height (with the Z axis, on a coordinated move) and
+    the probe cycle; after the last one the lift to the safe height and the move to
+    ``park_xy_mm``. ``probe_s`` is then derived: the cycle at a typical target
+    (``ProbeCycle.steady_s``), and a value given with a cycle is replaced.
+
+    The clock: a bench's own time (``bench_duration_s``) passes ``speed`` times faster
+    than the wall clock (a simulated bench in real time at ``speed``; 1 for a real bench
+    and for a headless simulator, whose estimate is in simulated seconds), and each probe
+    costs the host wall time on top that no motion overlaps (features, classification,
+    the session's commit; on a simulated bench, the simulation itself): ``host_s`` per
+    probe and ``host_s_per_recorded_s`` per second of its recorded descent (with a
+    cycle), so a job takes ``bench_duration_s / speed + probes * host_s + recorded *
+    host_s_per_recorded_s`` wall seconds (``plan_duration_s``).
     """
 
     xy_rate_mm_s: float = 25.0
     xy_accel_mm_s2: float = 200.0
     probe_s: float = 3.7
+    cycle: ProbeCycle | None = None
+    speed: float = 1.0
+    """Bench seconds per wall second."""
+    host_s: float = 0.0
+    """Wall seconds of host work per probe, not overlapped with motion."""
+    host_s_per_recorded_s: float = 0.0
+    """Wall seconds of host work per second of recorded descent (the trace and its audio
+    to compute, store and, on a simulated bench, simulate)."""
+    setup_s: float = 0.0
+    """Bench seconds before the first move (homing an unhomed stage)."""
+    start_xy_mm: tuple[float, float] | None = None
+    """Where the tool is (at the safe height) when the job starts; ``None``: above the
+    first target."""
+    park_xy_mm: tuple[float, float] | None = None
+    """Where the tool goes (at the safe height) after the last probe; ``None``: it stays
+    above the last target."""
 
     def __post_init__(self) -> None:
-        for name in ("xy_rate_mm_s", "xy_accel_mm_s2"):
+        for name in ("xy_rate_mm_s", "xy_accel_mm_s2", "speed"):
             value = getattr(self, name)
             if not math.isfinite(value) or value <= 0:
                 raise PlanError(f"motion model: {name} must be a positive number, got {value:g}")
-        if not math.isfinite(self.probe_s) or self.probe_s < 0:
-            raise PlanError(f"motion model: probe_s must be >= 0 s, got {self.probe_s:g}")
+        for name in ("probe_s", "host_s", "host_s_per_recorded_s", "setup_s"):
+            value = getattr(self, name)
+            if not math.isfinite(value) or value < 0:
+                raise PlanError(f"motion model: {name} must be >= 0 s, got {value:g}")
+        for name in ("start_xy_mm", "park_xy_mm"):
+            point = getattr(self, name)
+            if point is not None:
+                xy = tuple(float(v) for v in point)
+                if len(xy) != 2 or not all(math.isfinite(v) for v in xy):
+                    raise PlanError(f"motion model: {name} must be an (x, y) point, got {point}")
+                object.__setattr__(self, name, xy)
+        if self.cycle is not None:
+            object.__setattr__(self, "probe_s", self.cycle.steady_s())
 
     def move_time_s(self, a: npt.ArrayLike, b: npt.ArrayLike) -> float:
         """Time of the straight move from (x, y) ``a`` to (x, y) ``b`` (mm), s."""
@@ -138,14 +356,81 @@ class MotionModel:
             )
         return float(_axis_times_s(delta, self.xy_rate_mm_s, self.xy_accel_mm_s2).max())
 
-    def plan_duration_s(self, targets: npt.ArrayLike) -> float:
-        """Moves between consecutive targets ((N, 2) mm, from the first) plus one probe each, s."""
+    def plan_duration_s(
+        self, targets: npt.ArrayLike, *, moves_s: npt.ArrayLike | None = None
+    ) -> float:
+        """Wall time of a job probing ``targets`` ((N, 2) mm, in order), s:
+        ``bench_duration_s / speed`` plus the host's share (see the class)."""
         points = _as_points("motion model", "targets", targets, allow_empty=True)
         if points.shape[0] == 0:
             return 0.0
-        times = _axis_times_s(np.diff(points, axis=0), self.xy_rate_mm_s, self.xy_accel_mm_s2)
-        moves = float(times.max(axis=1).sum()) if times.size else 0.0
-        return moves + self.probe_s * points.shape[0]
+        bench, recorded = self._timeline(points, moves_s)
+        host = self.host_s * points.shape[0] + self.host_s_per_recorded_s * recorded
+        return bench / self.speed + host
+
+    def bench_duration_s(
+        self, targets: npt.ArrayLike, *, moves_s: npt.ArrayLike | None = None
+    ) -> float:
+        """The bench's own time for a job probing ``targets`` ((N, 2) mm, in order), s.
+
+        ``moves_s``: the X/Y move time before each target but the first ((N - 1,) s),
+        instead of the straight moves between consecutive targets (an adaptive plan's
+        typical move). Without a ``cycle``: the moves plus ``probe_s`` per target."""
+        points = _as_points("motion model", "targets", targets, allow_empty=True)
+        if points.shape[0] == 0:
+            return 0.0
+        return self._timeline(points, moves_s)[0]
+
+    def _timeline(self, points: np.ndarray, moves_s: npt.ArrayLike | None) -> tuple[float, float]:
+        """(the bench's time s, the recorded descents' time s) of a job at ``points``."""
+        n = points.shape[0]
+        if moves_s is None:
+            times = _axis_times_s(np.diff(points, axis=0), self.xy_rate_mm_s, self.xy_accel_mm_s2)
+            xy = times.max(axis=1) if times.size else np.zeros(0)
+        else:
+            xy = np.asarray(moves_s, dtype=np.float64).reshape(-1)
+            if xy.shape != (n - 1,) or not np.all(np.isfinite(xy)) or np.any(xy < 0):
+                raise PlanError(
+                    f"motion model: moves_s must be {n - 1} non-negative move times, "
+                    f"got {np.asarray(moves_s).shape}"
+                )
+        if self.cycle is None:
+            return float(xy.sum()) + self.probe_s * n, 0.0
+        return self._cycle_duration_s(points, xy)
+
+    def _cycle_duration_s(self, points: np.ndarray, xy_s: np.ndarray) -> tuple[float, float]:
+        cycle = self.cycle
+        assert cycle is not None
+        surface = _site_values(cycle.surface_z_mm, points, "surface_z_mm")
+        stiffness = _site_values(cycle.stiffness_n_per_mm, points, "stiffness_n_per_mm")
+        if np.any(~np.isfinite(stiffness) | (stiffness <= 0)):
+            raise PlanError("motion model: the stiffness lookup returned a value <= 0")
+        safe = cycle.safe_z_mm
+        total = self.setup_s
+        if self.start_xy_mm is not None:
+            total += self.move_time_s(self.start_xy_mm, points[0])
+        z = safe
+        highest: float | None = None
+        recorded = 0.0
+        for i in range(points.shape[0]):
+            travel = safe if highest is None else min(safe, highest + cycle.travel_clearance_mm)
+            if travel > z:
+                total += cycle.z_move_s(travel - z)
+                z = travel
+            if i > 0:
+                total += max(float(xy_s[i - 1]), cycle.z_move_s(z - travel))
+            seconds, contact, stop, trace_s = cycle._probe(
+                travel, float(surface[i]), float(stiffness[i])
+            )
+            total += seconds + cycle.z_move_s(travel - stop)
+            recorded += trace_s
+            z = travel
+            if contact is not None:
+                highest = contact if highest is None else max(highest, contact)
+        total += cycle.z_move_s(safe - z)
+        if self.park_xy_mm is not None:
+            total += self.move_time_s(points[-1], self.park_xy_mm)
+        return total, recorded
 
 
 @dataclass(frozen=True, eq=False, repr=False)
@@ -185,7 +470,7 @@ class Plan:
         return int(self.targets.shape[0])
 
     def estimated_duration_s(self, model: MotionModel = MotionModel()) -> float:
-        """Moves from the first target through the last plus one probe cycle per target, s."""
+        """Wall time of the job with ``model`` (``MotionModel.plan_duration_s``), s."""
         return model.plan_duration_s(self.targets)
 
     def travel_mm(self) -> float:

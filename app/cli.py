@@ -8,10 +8,10 @@ import signal
 import sys
 import tempfile
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import replace
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Literal, TextIO
 
 import numpy as np
 import tyro
@@ -132,6 +132,33 @@ def until_stopped() -> Iterator[threading.Event]:
         signal.signal(signal.SIGTERM, previous)
 
 
+TRAINING_LABEL = (
+    "training a classifier on the simulated scene's materials (first start; cached for next time)"
+)
+
+
+def training_progress(stream: TextIO) -> Callable[[int, int], None]:
+    """A ``progress(done, total)`` for ``train_scene_model`` that shows the training
+    probes on ``stream``: one line rewritten in place (``\\r``) on a terminal, else a
+    line at the start, at every further tenth of the probes and at the end."""
+    tty = stream.isatty()
+    shown = [-1]  # the last tenth printed (not on a terminal)
+
+    def report(done: int, total: int) -> None:
+        line = f"{TRAINING_LABEL}: {done}/{total} probes"
+        if tty:
+            stream.write(f"\r{line}" + ("\n" if done >= total else ""))
+        else:
+            tenth = done * 10 // max(total, 1)
+            if tenth <= shown[0] and done < total:
+                return
+            shown[0] = 10 if done >= total else tenth
+            stream.write(line + "\n")
+        stream.flush()
+
+    return report
+
+
 def serve(
     scene: str = "materials",
     host: str = "127.0.0.1",
@@ -159,7 +186,8 @@ def serve(
         calibration: Camera calibration file (default: the scene's nominal camera pose
             on the simulated bench; required for the camera view of a real bench).
         model: Trained model to colour probes with (default on the simulated bench: one
-            trained on the scene's materials at start-up).
+            trained on the scene's materials at the first start, then read from
+            $XDG_CACHE_HOME/delineate/models).
         session: Session directory to record into (default: a new one).
         speed: Simulated bench only: run this many times faster than the real bench.
         public_url: The https:// address of the reverse proxy in front (its origin is
@@ -191,11 +219,18 @@ def serve(
         if model is not None:
             the_model, model_source = load(model), str(model)
         elif device.kind == "sim":
-            from app.sim_model import train_scene_model
+            from app.model_cache import cached_scene_model
 
-            print("training a classifier on the simulated scene's materials…", flush=True)
-            the_model = train_scene_model(scene)
-            model_source = f"trained on the simulator ({', '.join(the_model.classes)})"
+            cached = cached_scene_model(scene, progress=training_progress(sys.stdout))
+            the_model = cached.model
+            classes = ", ".join(the_model.classes)
+            if cached.from_cache:
+                print(f"using the cached classifier ({cached.path})", flush=True)
+                model_source = f"trained on the simulator ({classes}), read from {cached.path}"
+            elif cached.path is None:
+                model_source = f"trained on the simulator ({classes}; not cached, see the warning)"
+            else:
+                model_source = f"trained on the simulator ({classes}), cached in {cached.path}"
         the_scene, travel = None, None
         if device.kind == "sim":
             the_scene = load_scene(scene)
@@ -570,8 +605,9 @@ def scan(
                 "label": label,
             }
             budget_note = " (its budget: it may stop sooner)" if plan == "active" else ""
+            summary = plan_summary(the_plan, motion_model_of(device, settings))
             print(
-                f"delineate: {plan_summary(the_plan, motion_model_of(device))}{budget_note}",
+                f"delineate: {summary}{budget_note}",
                 file=sys.stderr,
                 flush=True,
             )

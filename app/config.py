@@ -6,6 +6,11 @@ A bench file looks like::
     kind = "sim"          # or "serial"
     scene = "concentric"
     seed = 0
+    park_xy_mm = "auto"   # after a scan; or [x, y] (mm), or "none"
+
+    [bench.tool]          # the end effector, left out of the live cloud (mm)
+    shaft_radius_mm = 2.5
+    margin_mm = 3.0
 
     [probe]
     force_threshold_n = 1.0
@@ -28,6 +33,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+from app.tool_mask import ToolVolume
 from hardware.errors import SceneError
 from hardware.interfaces import ProbeSettings
 from hardware.sim.fields import load_toml
@@ -35,6 +41,34 @@ from hardware.sim.fields import load_toml
 
 class ConfigError(ValueError):
     """A bench file is malformed; the message names the field."""
+
+
+ParkSetting = tuple[float, float] | Literal["auto"] | None
+"""Where the tool waits after a scan job (at the safe height): ``"auto"`` (the corner of
+the X/Y travel farthest from the samples, see ``app.benches.auto_park_xy_mm``), an
+(x, y) point in the stage frame (mm) or ``None`` (``"none"`` in a bench file: the tool
+stays above the last target)."""
+
+
+def check_park(value: Any, where: str = "bench.park_xy_mm") -> ParkSetting:
+    """``value`` as a ``ParkSetting`` (``"none"`` is ``None``, a list a tuple), or a
+    ``ConfigError`` naming ``where``. Whether the point is in the travel is checked
+    against the bench (``app.benches.build_bench``)."""
+    if value is None or value == "none":
+        return None
+    if value == "auto":
+        return "auto"
+    if (
+        isinstance(value, (list, tuple))
+        and len(value) == 2
+        and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)
+        and all(math.isfinite(v) and v >= 0 for v in value)
+    ):
+        return (float(value[0]), float(value[1]))
+    raise ConfigError(
+        f'{where}: expected "auto", "none" or [x, y] (two numbers >= 0, mm, in the stage '
+        f"frame), got {value!r}"
+    )
 
 
 @dataclass(frozen=True)
@@ -50,10 +84,16 @@ class SimBenchConfig:
     """Run at wall-clock pace (for watching) instead of as fast as possible."""
     speed: float = 1.0
     """In real time, how many times faster than the real bench (1: its own pace)."""
+    park_xy_mm: ParkSetting = "auto"
+    """Where the tool waits after a scan job (see ``ParkSetting``)."""
+    tool: ToolVolume = field(default_factory=ToolVolume)
+    """The end effector the simulated camera renders, and the volume left out of the
+    live cloud (``[bench.tool]``)."""
 
     def __post_init__(self) -> None:
         if not (self.speed > 0 and self.speed <= 100):
             raise ValueError(f"bench.speed must be in (0, 100], got {self.speed}")
+        object.__setattr__(self, "park_xy_mm", check_park(self.park_xy_mm))
 
 
 @dataclass(frozen=True)
@@ -68,6 +108,14 @@ class SerialBenchConfig:
     """RealSense serial (`delineate devices` lists them); unset: the only one, if any."""
     audio_device: str | None = None
     """Audio input by (part of) its name; unset: the default input, if any."""
+    park_xy_mm: ParkSetting = "auto"
+    """Where the tool waits after a scan job (see ``ParkSetting``)."""
+    tool: ToolVolume = field(default_factory=ToolVolume)
+    """The end effector's volume, left out of the live cloud (``[bench.tool]``; the
+    defaults are the simulated bench's tool: measure yours)."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "park_xy_mm", check_park(self.park_xy_mm))
 
 
 BenchConfig = SimBenchConfig | SerialBenchConfig
@@ -109,6 +157,14 @@ def _build(cls: type, table: Any, where: str) -> Any:
         expected = type(default) if default is not None else None
         if expected is float and isinstance(value, int) and not isinstance(value, bool):
             value = float(value)
+        if isinstance(default, tuple) and isinstance(value, list):
+            if len(value) != len(default) or not all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) for v in value
+            ):
+                raise ConfigError(f"{where}.{key}: expected {len(default)} numbers, got {value!r}")
+            if not all(math.isfinite(v) for v in value):
+                raise ConfigError(f"{where}.{key}: must be finite numbers (got {value})")
+            value = tuple(float(v) for v in value)
         if expected is not None and not isinstance(value, expected):
             raise ConfigError(f"{where}.{key}: expected {expected.__name__}, got {value!r}")
         if isinstance(value, float) and not math.isfinite(value):
@@ -123,14 +179,26 @@ def parse_config(table: dict[str, Any], *, source: str = "bench file") -> Config
     for key in table:
         if key not in known:
             raise ConfigError(f"{source}: {key}: unknown table; known: {', '.join(sorted(known))}")
-    bench_table = dict(table.get("bench", {}))
+    bench_table = table.get("bench", {})
+    if not isinstance(bench_table, dict):
+        raise ConfigError(f"{source}: bench: expected a table")
+    bench_table = dict(bench_table)
     kind = bench_table.get("kind", "sim")
+    park = check_park(bench_table.pop("park_xy_mm", "auto"), f"{source}: bench.park_xy_mm")
+    tool_table = bench_table.pop("tool", {})
+    try:
+        tool: ToolVolume = _build(ToolVolume, tool_table, f"{source}: bench.tool")
+    except ValueError as error:
+        if isinstance(error, ConfigError):
+            raise
+        raise ConfigError(f"{source}: bench.tool: {error}") from None
     if kind == "sim":
         bench: BenchConfig = _build(SimBenchConfig, bench_table, f"{source}: bench")
     elif kind == "serial":
         bench = _build(SerialBenchConfig, bench_table, f"{source}: bench")
     else:
         raise ConfigError(f"{source}: bench.kind: must be 'sim' or 'serial' (got {kind!r})")
+    bench = dataclasses.replace(bench, park_xy_mm=park, tool=tool)
     probe = _build(ProbeSettings, table.get("probe", {}), f"{source}: probe")
     try:
         probe.validate(force_limit_n=4.5)

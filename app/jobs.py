@@ -32,6 +32,7 @@ from app.bus import (
     Progress,
 )
 from app.session import Session, SessionError, write_failure
+from app.tool_mask import ToolVolume, frame_without_tool
 from hardware.errors import BenchError
 from hardware.interfaces import AudioInput, LiveForce, Motion, ProbeSettings, StopReason
 
@@ -152,8 +153,19 @@ class Worker:
         model: Any = None,
         camera: Any = None,
         camera_to_stage: Any = None,
+        park_xy_mm: tuple[float, float] | None = None,
+        tool_volume: ToolVolume | None = None,
     ) -> None:
         self.motion = motion
+        self.tool_volume = tool_volume
+        """The end effector's volume: with a calibrated camera its pixels are taken out of
+        each keyframe's depth (``app.tool_mask.frame_without_tool``), as out of the live
+        cloud."""
+        self.park_xy_mm = park_xy_mm
+        """Where the tool waits (x, y mm, at the safe height) after a scan job completes or
+        is cancelled, out of the camera's view of the samples; ``None``: above the last
+        target. A job that fails (an E-stop, an alarm, a fault) leaves the tool where it
+        stopped."""
         self.camera = camera
         """An ``hardware.interfaces.Camera``: a keyframe is kept at the start of each job."""
         self.camera_to_stage = camera_to_stage
@@ -262,7 +274,7 @@ class Worker:
             if not self.motion.homed:
                 self.motion.home()
             if self.camera is not None:
-                frame = self.camera.read_latest(max_age_s=2.0)
+                frame = self._keyframe()
                 self.bus.publish(
                     KeyframeCaptured(self.clock(), job.id, frame, self.camera_to_stage)
                 )
@@ -312,13 +324,43 @@ class Worker:
             log.exception("job %d failed", job.id)
             final, message = JobState.FAILED, f"{type(error).__name__}: {error}"
         finally:
+            retracted = False
             try:
                 if self.motion.alarm() is None:
                     self.motion.retract()
+                    retracted = True
             except Exception as error:  # the bench may be gone; the state is still recorded
                 log.warning("could not retract after job %d: %s", job.id, error)
+            if retracted and final in (JobState.COMPLETED, JobState.CANCELLED):
+                final, message = self._park(job, final, message)
             self._estopped.clear()
             self._publish_state(job, final, message)
+
+    def _keyframe(self) -> Any:
+        """The camera's latest frame, without the tool's depth where its pose is known."""
+        tip = self.motion.position()
+        frame = self.camera.read_latest(max_age_s=2.0)
+        if self.tool_volume is None or self.camera_to_stage is None:
+            return frame
+        return frame_without_tool(frame, self.camera_to_stage, tip.as_array(), self.tool_volume)
+
+    def _park(self, job: Job, final: JobState, message: str) -> tuple[JobState, str]:
+        """Move the retracted tool to the park position (X/Y at the safe height); returns
+        the job's final state and message (an E-stop while parking fails the job)."""
+        if self.park_xy_mm is None or self._estopped.is_set():
+            return final, message
+        x, y = self.park_xy_mm
+        try:
+            self.motion.move_to(x, y, self.motion.safe_z_mm)
+        except Exception as error:  # the probes are recorded: say so, do not fail the scan
+            if self._estopped.is_set():
+                return JobState.FAILED, "E-stop"
+            log.warning("could not park after job %d: %s", job.id, error)
+            note = f"could not park: {type(error).__name__}: {error}"
+            return final, f"{message}; {note}" if message else note
+        if self._estopped.is_set():
+            return JobState.FAILED, "E-stop"
+        return final, message
 
     def _execute_task(self, job: Job) -> None:
         """A ``home`` or ``calibrate`` job: one action, the same states and exit record."""

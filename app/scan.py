@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -9,11 +10,19 @@ from typing import Any
 
 import numpy as np
 
-from analysis.planning import MotionModel, Plan, Workspace
+from analysis.planning import (
+    NOMINAL_STIFFNESS_N_PER_MM,
+    NOMINAL_SURFACE_Z_MM,
+    MotionModel,
+    Plan,
+    ProbeCycle,
+    Workspace,
+)
 from app.benches import Bench
 from app.bus import EventBus, JobStateChanged, ProbeCompleted, Progress
 from app.jobs import FINAL_STATES, Job, JobSpec, JobState, SessionWriter, Worker
 from app.session import Session, SessionError
+from hardware.interfaces import ProbeSettings
 
 
 @dataclass(frozen=True)
@@ -51,18 +60,68 @@ def workspace_of(bench: Bench) -> Workspace:
     )
 
 
-def motion_model_of(bench: Bench) -> MotionModel:
-    """The X/Y motion-time model of a bench: the slower axis's rate (mm/s) and acceleration
-    (mm/s²) of the simulated stage or of the firmware's settings (rates capped by its
-    step-rate limit); the probe cycle stays the default measured on the simulated bench."""
-    params = getattr(bench.motion, "params", None)
+HOST_S = {"sim": (0.04, 0.03), "serial": (0.05, 0.005)}
+"""Wall seconds of host work that no motion overlaps, by bench kind: per probe, and per
+second of its recorded descent (``MotionModel.host_s``, ``host_s_per_recorded_s``): the
+audio and force features, the classifier, the session's commit and, on the simulated
+bench, the simulation of the descent and its sound. The simulated bench's were measured
+through the console at 10x on the 2-core test machine (``bench_eta.py``, BENCHMARKS.md);
+the serial bench's are the host's share of ``bench_scan.py`` plus its command round
+trips (``bench_serial.py``), an estimate until measured on the bench."""
+
+DEFAULT_SURFACE_Z_MM = NOMINAL_SURFACE_Z_MM
+"""The surface height a bench that cannot look it up expects at every target, mm."""
+
+DEFAULT_STIFFNESS_N_PER_MM = NOMINAL_STIFFNESS_N_PER_MM
+"""The stiffness a bench that cannot look it up expects at every target, N/mm."""
+
+
+def motion_model_of(
+    bench: Bench,
+    probe: ProbeSettings | None = None,
+    *,
+    travel_clearance_mm: float = 5.0,
+    surface_z_mm: float | None = None,
+) -> MotionModel:
+    """The time model of a scan job on ``bench`` with ``probe`` settings (default
+    ``ProbeSettings()``), as the worker runs it now (see ``MotionModel``).
+
+    X/Y and Z rates (mm/s) and accelerations (mm/s²) are the simulated stage's or the
+    firmware's settings (rates capped by its step-rate limit); the safe height is the
+    bench's. The job starts where the tool is, after homing when the stage is not homed,
+    and ends at the bench's park position (``Bench.park_position``). On the simulated
+    bench the surface and stiffness at each target are the scene's (what the camera's
+    cloud and the sample's material say), and a simulator in real time runs at its
+    clock's speed; elsewhere every target is expected at ``surface_z_mm`` (the height
+    of the operator's drawing; default ``DEFAULT_SURFACE_Z_MM``) and
+    ``DEFAULT_STIFFNESS_N_PER_MM``."""
+    from analysis.features import AUDIO_POST_STOP_S
+
+    probe = probe or ProbeSettings()
+    motion = bench.motion
+    params = getattr(motion, "params", None)
+    surface: Any = DEFAULT_SURFACE_Z_MM if surface_z_mm is None else float(surface_z_mm)
+    stiffness: Any = DEFAULT_STIFFNESS_N_PER_MM
+    speed, kind = 1.0, "serial"
     if params is not None:
+        kind = "sim"
         rate = min(params.x.max_rate_mm_s, params.y.max_rate_mm_s)
         accel = min(params.x.accel_mm_s2, params.y.accel_mm_s2)
+        z_rate, z_accel = params.z.max_rate_mm_s, params.z.accel_mm_s2
+        safe_z = float(params.safe_z_mm)
+        min_z, audio_after = _sim_min_z_mm(), 0.0  # the simulated audio is there at once
+        truth = getattr(motion, "truth", None)
+        if truth is not None:
+            surface, stiffness = _scene_lookups(truth)
+        clock = getattr(motion, "clock", None)
+        if clock is not None and getattr(clock, "realtime", False):
+            speed = float(clock.speed)
+        chain = getattr(motion, "force_chain", None)
+        lag = 1.0 / (2.0 * math.pi * chain.cutoff_hz) + 1e-3 if chain is not None else None
     else:
         from hardware.arduino.driver import reachable_rate_mm_s
 
-        settings = getattr(bench.motion, "settings", {}) or {}
+        settings = getattr(motion, "settings", {}) or {}
         default = MotionModel()
         rate = min(
             reachable_rate_mm_s(settings, "x", default.xy_rate_mm_s),
@@ -72,15 +131,124 @@ def motion_model_of(bench: Bench) -> MotionModel:
             float(settings.get("accel_x", default.xy_accel_mm_s2)),
             float(settings.get("accel_y", default.xy_accel_mm_s2)),
         )
-    return MotionModel(xy_rate_mm_s=rate, xy_accel_mm_s2=accel)
+        z_rate = reachable_rate_mm_s(settings, "z", 10.0)
+        z_accel = float(settings.get("accel_z", 200.0))
+        safe_z = float(settings.get("travel_z", 80.0)) - float(settings.get("home_pulloff", 2.0))
+        min_z = 0.0  # the firmware's lowest Z soft limit
+        audio_after = AUDIO_POST_STOP_S if getattr(bench, "audio", None) is not None else 0.0
+        lag = None
+    cycle = ProbeCycle(
+        seek_feed_mm_s=probe.seek_feed_mm_s,
+        feed_mm_s=probe.feed_mm_s,
+        backoff_mm=probe.backoff_mm,
+        depth_limit_mm=probe.depth_limit_mm,
+        dwell_s=probe.dwell_s,
+        contact_threshold_n=probe.contact_threshold_n,
+        force_threshold_n=probe.force_threshold_n,
+        travel_clearance_mm=travel_clearance_mm,
+        z_rate_mm_s=z_rate,
+        z_accel_mm_s2=z_accel,
+        safe_z_mm=safe_z,
+        min_z_mm=min_z,
+        audio_after_stop_s=audio_after,
+        surface_z_mm=surface,
+        stiffness_n_per_mm=stiffness,
+        **({} if lag is None else {"stop_lag_s": lag}),
+    )
+    setup, start = _start_of_job(bench, kind)
+    park = getattr(bench, "park_position", None)
+    return MotionModel(
+        xy_rate_mm_s=rate,
+        xy_accel_mm_s2=accel,
+        cycle=cycle,
+        speed=speed,
+        host_s=HOST_S[kind][0],
+        host_s_per_recorded_s=HOST_S[kind][1],
+        setup_s=setup,
+        start_xy_mm=start,
+        park_xy_mm=park() if park is not None else None,
+    )
+
+
+def _sim_min_z_mm() -> float:
+    from hardware.sim.bench import Z_MIN_MM
+
+    return Z_MIN_MM
+
+
+def _scene_lookups(truth: Any) -> tuple[Any, Any]:
+    """The simulated scene's surface height (mm) and stiffness (N/mm) under the tip at
+    targets (N, 2) mm: the highest point under the tip's face, and the material there
+    in proportion to the share of the face that meets it (a tip hanging over an edge
+    presses with part of its face)."""
+    from hardware.sim.bench import TABLE_STIFFNESS_N_PER_MM
+    from hardware.sim.contact import tip_offsets
+    from hardware.sim.world import TABLE
+
+    offsets = tip_offsets()
+
+    def query(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        points = (np.asarray(xy, dtype=np.float64)[:, None, :] + offsets[None]).reshape(-1, 2)
+        hit = truth.surface(points)
+        heights = np.asarray(hit.height_mm, dtype=np.float64).reshape(-1, offsets.shape[0])
+        which = np.asarray(hit.sample_index).reshape(heights.shape)
+        top = heights.max(axis=1)
+        meets = heights >= top[:, None] - 1.0  # off an edge, not over a relief
+        highest = which[np.arange(top.size), heights.argmax(axis=1)]
+        material = np.array(
+            [
+                TABLE_STIFFNESS_N_PER_MM if i == TABLE else truth.materials[i].stiffness_n_per_mm
+                for i in highest
+            ]
+        )
+        return top, material * meets.mean(axis=1)
+
+    return (lambda xy: query(xy)[0]), (lambda xy: query(xy)[1])
+
+
+def _start_of_job(bench: Bench, kind: str) -> tuple[float, tuple[float, float] | None]:
+    """(bench seconds of homing before the first move, where the tool starts (x, y) mm)."""
+    motion = bench.motion
+    try:
+        homed = bool(getattr(motion, "homed", True))
+        position = motion.position() if hasattr(motion, "position") else None
+    except Exception:  # a bench that cannot say: no homing, start above the first target
+        return 0.0, None
+    if homed:
+        return 0.0, None if position is None else (position.x_mm, position.y_mm)
+    if position is None:
+        return 0.0, (0.0, 0.0)
+    here = position.as_array()
+    if kind == "sim":
+        from hardware.sim.stage import move_time
+
+        params = getattr(motion, "params", None)
+        assert params is not None
+        top = np.array([0.0, 0.0, params.z.travel_mm])
+        seconds = move_time(here, top, params)
+        seconds += 2.0 * move_time(np.zeros(3), np.full(3, 2.0), params)
+        seconds += move_time(np.zeros(3), np.array([0.0, 0.0, params.safe_z_mm]), params)
+        return seconds, (0.0, 0.0)
+    settings = getattr(motion, "settings", {}) or {}
+    feed = float(settings.get("home_feed", 5.0))
+    slow = float(settings.get("home_slow", 1.0))
+    pulloff = float(settings.get("home_pulloff", 2.0))
+    travel_z = float(settings.get("travel_z", 80.0))
+    seek = (max(0.0, travel_z - here[2]) + abs(here[0]) + abs(here[1])) / feed
+    return seek + 3 * (2 * pulloff / feed + 2 * pulloff / slow), (pulloff, pulloff)
 
 
 def plan_summary(plan: Plan, motion_model: MotionModel, *, emphasis: str = "") -> str:
     """One line: the plan's probe count (wrapped in ``emphasis``, e.g. ``**``), its
-    estimated time with ``motion_model`` and its travel (mm)."""
+    estimated wall time with ``motion_model`` (see ``motion_model_of``) and its travel
+    (mm)."""
     seconds = plan.estimated_duration_s(motion_model)
     minutes, rest = divmod(int(round(seconds)), 60)
-    eta = f"{minutes} min {rest:02d} s" if minutes else f"{rest} s"
+    hours, minutes_left = divmod(minutes, 60)
+    if hours:
+        eta = f"{hours} h {minutes_left:02d} min"
+    else:
+        eta = f"{minutes} min {rest:02d} s" if minutes else f"{rest} s"
     count = f"{emphasis}{plan.probe_count} probes{emphasis}"
     return f"{plan.kind}: {count}, about {eta}, {plan.travel_mm():.0f} mm of travel"
 
@@ -148,9 +316,13 @@ def run_job(
         bench.audio,
         bus,
         model=model,
-        motion_model=motion_model_of(bench),
+        motion_model=motion_model_of(
+            bench, spec.probe, travel_clearance_mm=spec.travel_clearance_mm
+        ),
         camera=bench.camera if calibrated else None,
         camera_to_stage=bench.stage_from_camera if calibrated else None,
+        park_xy_mm=bench.park_position(),
+        tool_volume=bench.tool_volume(),
     )
     job = worker.submit(
         Job(id=job_id, spec=spec, start_index=start_index, replay_results=replay_results)

@@ -509,8 +509,18 @@ class Session:
             job = self._db.execute("SELECT job_id FROM probes WHERE id=?", (probe_id,)).fetchone()
             self._event("prediction", job[0] if job else None, probe_id, payload)
 
-    def record_keyframe(self, job_id: int | None, frame: RgbdFrame, transform: np.ndarray) -> int:
-        """Store an RGB-D keyframe (colour PNG, 16-bit depth PNG in mm) with its pose."""
+    def record_keyframe(
+        self,
+        job_id: int | None,
+        frame: RgbdFrame,
+        transform: np.ndarray,
+        *,
+        tool_mm: tuple[float, float, float] | None = None,
+    ) -> int:
+        """Store an RGB-D keyframe (colour PNG, 16-bit depth PNG in mm) with its pose.
+        ``tool_mm``: where the tool tip was (stage frame, mm) when the frame was taken,
+        if known; kept in the keyframe's event (``tool_mm``) so a review can mask the
+        tool out of the cloud as the live feed does."""
         color = _png(frame.color)
         depth = _png(np.clip(np.round(frame.depth_mm), 0, 65535).astype(np.uint16))
         intrinsics = asdict(frame.intrinsics)
@@ -529,7 +539,10 @@ class Session:
                 ),
             )
             keyframe_id = int(cursor.lastrowid or 0)
-            self._event("keyframe", job_id, None, {"keyframe_id": keyframe_id})
+            payload: dict[str, Any] = {"keyframe_id": keyframe_id}
+            if tool_mm is not None:
+                payload["tool_mm"] = [float(v) for v in tool_mm]
+            self._event("keyframe", job_id, None, payload)
         return keyframe_id
 
     # -- reading back for resume ----------------------------------------------------

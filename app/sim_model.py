@@ -22,6 +22,7 @@ Two kinds of training probe:
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 
 import numpy as np
 
@@ -32,6 +33,11 @@ from hardware.sim.bench import SimBench
 from hardware.sim.scene import Scene
 
 log = logging.getLogger(__name__)
+
+PER_MATERIAL = 12
+"""Whole contacts per material that ``train_scene_model`` probes by default."""
+PER_EDGE = 36
+"""Edge probes per sample outline that ``train_scene_model`` probes by default."""
 
 
 def exposed_points(
@@ -111,15 +117,20 @@ def _probe_row(bench: SimBench, x: float, y: float) -> dict[str, float] | None:
 def train_scene_model(
     scene: Scene | str,
     *,
-    per_material: int = 12,
-    per_edge: int = 36,
+    per_material: int = PER_MATERIAL,
+    per_edge: int = PER_EDGE,
     kind: str = "svm",
     seed: int = 0,
+    progress: Callable[[int, int], None] | None = None,
 ) -> Model:
     """An SVM (or MLP) over all sensors, trained on ``per_material`` simulated whole
     contacts of each material the scene has and ``per_edge`` edge probes across each
     sample's outline (see the module's docstring); raises ``ValueError`` for a scene with
-    one material."""
+    one material.
+
+    ``progress``, if given, is called with (probes done, probes asked): with 0 before the
+    first probe, then after each one, the refused and contactless ones included; the
+    model is fitted after the last call."""
     bench = SimBench(scene, seed=seed + 7)
     bench.home()
     rows: list[dict[str, float]] = []
@@ -135,17 +146,21 @@ def train_scene_model(
     edges = edge_points(bench, per_edge, seed=seed)
     wanted += edges
     refused = 0
-    for x, y, material in wanted:
+    if progress is not None:
+        progress(0, len(wanted))
+    for done, (x, y, material) in enumerate(wanted, start=1):
         try:
             row = _probe_row(bench, x, y)
         except AlarmError:  # e.g. a soft edge over a rigid dish: the force limit tripped
             refused += 1
             bench.unlock()
             bench.home()
-            continue
+            row = None
         if row is not None:
             rows.append(row)
             labels.append(material)
+        if progress is not None:
+            progress(done, len(wanted))
     if refused:
         log.info("%d training probes tripped an alarm and were left out", refused)
     model, metrics = train(rows, labels, kind=kind, sensors="all", seed=seed, cv_folds=3)

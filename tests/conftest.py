@@ -2,8 +2,8 @@
 paper-style raster.
 
 Tests run in parallel (pytest-xdist, one worker per core). Nothing a test writes goes
-into the repository tree: the numba cache, the data home and the firmware build live in
-this run's temporary folder (see docs/TESTING.md).
+into the repository tree: the numba cache, the data, config and cache homes and the
+firmware build live in this run's temporary folder (see docs/TESTING.md).
 """
 
 from __future__ import annotations
@@ -27,15 +27,16 @@ FIRMWARE = Path(__file__).resolve().parents[1] / "firmware"
 
 
 def pytest_configure(config: pytest.Config) -> None:
-    """Point the numba cache, the data home and the config home of this run (and of
-    every xdist worker and subprocess it starts, which inherit the environment) at a
-    folder of its own."""
+    """Point the numba cache, the data home, the config home and the cache home of this
+    run (and of every xdist worker and subprocess it starts, which inherit the
+    environment) at a folder of its own."""
     if hasattr(config, "workerinput"):
         return  # a worker: the controller has set the environment it inherited
     run = Path(tempfile.mkdtemp(prefix="delineate-tests-"))
     os.environ.setdefault("NUMBA_CACHE_DIR", str(run / "numba-cache"))
     os.environ["XDG_DATA_HOME"] = str(run / "data-home")
     os.environ["XDG_CONFIG_HOME"] = str(run / "config-home")  # the access file
+    os.environ["XDG_CACHE_HOME"] = str(run / "cache-home")  # serve's cached classifiers
     os.environ["DELINEATE_TEST_RUN_DIR"] = str(run)
 
 
@@ -190,16 +191,23 @@ def mega(built: Path) -> Iterator[Any]:
     m.process.wait()
 
 
+SIMULATED_SILENCE_S = 12.0
+"""How long the driver of a simavr bench waits on a silent link, s (see ``bench``)."""
+
+
 @pytest.fixture
 def bench(mega: Any) -> Iterator[Any]:
     """The serial driver on ``mega``, connected and homed (fast homing rates), with a
     3 s host heartbeat: on a loaded 2-core VM the test's own process can stall for a
     second while simavr runs on, which would trip the firmware's 500 ms heartbeat in
-    tests about something else (the heartbeat tests set 500 ms again)."""
+    tests about something else (the heartbeat tests set 500 ms again). For the same
+    reason the driver waits ``SIMULATED_SILENCE_S`` of a silent link, not its 3 s: a
+    hung firmware's watchdog fires after 1.024 s of simulated time, which simavr on a
+    loaded machine has taken more than 3 s of wall time to reach."""
     from hardware.arduino.driver import SerialBench
     from tests.test_firmware_sim import fast_homing
 
-    b = SerialBench(mega.port, connect_timeout_s=10.0)
+    b = SerialBench(mega.port, connect_timeout_s=10.0, status_silence_s=SIMULATED_SILENCE_S)
     b._command("SET", "heartbeat_ms", 3000.0, timeout_s=2.0)
     fast_homing(b)
     b.home()

@@ -63,6 +63,18 @@ def test_bench_pointcloud_prints_one_json_line():
     assert min(figures["ours_ms"], figures["rs_pointcloud_ms"], figures["open3d_ms"]) > 0
     assert figures["max_disagreement_with_rs_mm"] < 1e-3  # the same points as librealsense
     assert figures["sim_camera_fps"] > 0
+    assert figures["tool_mask_ms"] > 0 and figures["tool_points_removed_median"] > 100
+    assert figures["tool_mask_full_frame_ms"] > 0 and figures["tool_crop_feed_ms"] > 0
+
+
+def test_bench_eta_prints_one_json_line():
+    figures = one_json_line("bench_eta.py")
+    headless = figures["headless_concentric_spokes"]
+    assert headless["state"] == "completed" and headless["bench_actual_s"] > 0
+    console = figures["console_10x"]
+    assert console["state"] == "completed" and console["speed"] == 10.0
+    assert console["wall_actual_s"] > 0 and console["live_frames"] > 0
+    assert figures["goal_abs_error"] == 0.15
 
 
 def test_bench_console_prints_one_json_line():
@@ -103,6 +115,15 @@ def test_bench_review_prints_one_json_line():
     assert figures["probes"] == 200
     assert figures["open_s"] > 0 and figures["jump_ms_median"] > 0
     assert isinstance(figures["meets_goal"], bool)
+
+
+def test_bench_cli_prints_one_json_line():
+    figures = one_json_line("bench_cli.py")
+    assert figures["runs"] == 2 and figures["goal_s"] == 1.0
+    assert 0 < figures["anchor_python_pass_s"] < figures["help_s"]
+    assert 0 < figures["anchor_python_pass_s"] < figures["scenes_s"]
+    assert figures["import_app_cli_s"] > 0 and isinstance(figures["meets_goal"], bool)
+    assert "serve_cold_s" not in figures  # only with --serve
 
 
 def test_bench_delineation_prints_one_json_line_per_scene(tmp_path):

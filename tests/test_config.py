@@ -64,6 +64,12 @@ max_job_hours = 2
         ("[console]\nmax_probes = 0\n", "console.max_probes: must be 1-1000000"),
         ("[console]\nmax_job_hours = -1\n", "console.max_job_hours: must be in (0, 168]"),
         ('[console]\nmax_probes = "all"\n', "console.max_probes: expected int"),
+        ('[bench]\npark_xy_mm = "corner"\n', 'bench.park_xy_mm: expected "auto", "none" or [x, y]'),
+        ("[bench]\npark_xy_mm = [10.0]\n", "bench.park_xy_mm: expected"),
+        ("[bench]\npark_xy_mm = [-1.0, 5.0]\n", "bench.park_xy_mm: expected"),
+        ("[bench.tool]\nbody_size_mm = [20, 20]\n", "bench.tool.body_size_mm: expected 3 numbers"),
+        ("[bench.tool]\nmargin_mm = -2\n", "bench.tool: tool volume: margin_mm must be in"),
+        ("[bench.tool]\nlength = 3\n", "bench.tool.length: unknown field"),
     ],
 )
 def test_errors_name_the_field(tmp_path, text, message):
@@ -78,3 +84,32 @@ def test_the_default_baud_is_the_firmwares():
     assert SerialBenchConfig().baud == BAUD
     config_h = (Path(__file__).resolve().parents[1] / "firmware/src/config.h").read_text()
     assert f"#define SERIAL_BAUD {BAUD}UL" in config_h
+
+
+def test_the_park_position_and_the_tool_are_bench_settings(tmp_path):
+    from app.tool_mask import ToolVolume
+
+    assert SimBenchConfig().park_xy_mm == "auto" and SerialBenchConfig().park_xy_mm == "auto"
+    assert SerialBenchConfig().tool == ToolVolume()
+    config = load_config(
+        write(
+            tmp_path,
+            """
+[bench]
+kind = "serial"
+park_xy_mm = [190, 10]
+
+[bench.tool]
+shaft_radius_mm = 3
+body_size_mm = [30, 30, 25]
+margin_mm = 4
+""",
+        )
+    )
+    assert isinstance(config.bench, SerialBenchConfig)
+    assert config.bench.park_xy_mm == (190.0, 10.0)
+    assert config.bench.tool == ToolVolume(
+        shaft_radius_mm=3.0, body_size_mm=(30.0, 30.0, 25.0), margin_mm=4.0
+    )
+    none = load_config(write(tmp_path, '[bench]\npark_xy_mm = "none"\n'))
+    assert none.bench.park_xy_mm is None

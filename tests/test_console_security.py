@@ -830,7 +830,8 @@ def attack(rig: Rig) -> Attack:
     observer_id = _wait(lambda: _client_tagged(app, OBSERVER_TAG), 30, "the observer")
     _wait(lambda: app.views.view(observer_id), 30, "the observer's view")
     classes = connected["classes"]
-    targets |= {"valid_class": classes[-1], "forged_class": "not-a-class"}
+    other = [c for c in classes if c != app.state.focus_class]  # not the shared default
+    targets |= {"valid_class": other[-1], "forged_class": "not-a-class"}
     before = _state(rig)
     assert not rig.events and before["scan jobs"] == {} and before["session jobs"] == []
 
@@ -960,7 +961,7 @@ def test_a_forged_colour_class_is_ignored(rig: Rig, attack: Attack) -> None:
     )
     assert f"P({view._class})" in view._colour_bar.content
     operator_view = rig.app.views.view(rig.operator_id)
-    assert operator_view is not None and operator_view._class == classes[0]
+    assert operator_view is not None and operator_view._class == rig.app.state.focus_class
 
 
 def test_malformed_messages_do_not_take_the_server_down(rig: Rig, attack: Attack) -> None:

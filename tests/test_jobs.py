@@ -329,3 +329,120 @@ def test_resume_continues_the_interrupted_job_then_the_ones_queued_behind_it(tmp
     assert [p["index"] for p in reader.probes(second)] == list(range(4))
     assert reader.job(first)["state"] == reader.job(second)["state"] == "completed"
     reader.close()
+
+
+# -- parking after a scan -----------------------------------------------------------------
+
+PARK = (190.0, 12.0)
+
+
+def parked_setup(tmp_path, *, n=3, bench=None):
+    bench = bench or SimBench("materials", seed=0)
+    plan = raster(bench.scene.sample("tpu").center_xy_mm, n, n, 1.0)
+    session = Session.create(tmp_path / "s", {"scene": "materials"})
+    spec = JobSpec(plan=plan.to_dict())
+    job_id = session.add_job("scan", spec.to_dict())
+    bus = EventBus()
+    writer = SessionWriter(session, bus)
+    events: list = []
+    bus.subscribe(events.append)
+    worker = Worker(bench, bench.audio, bus, park_xy_mm=PARK)
+    return bench, plan, session, spec, job_id, bus, writer, events, worker
+
+
+def test_after_a_scan_the_tool_parks_at_the_safe_height_and_the_job_completes(tmp_path):
+    bench, plan, session, spec, job_id, _bus, _writer, events, worker = parked_setup(tmp_path)
+    job = worker.submit(Job(id=job_id, spec=spec))
+    assert job.wait(120) == JobState.COMPLETED, job.message
+    worker.shutdown()
+    here = bench.position()
+    assert (here.x_mm, here.y_mm) == pytest.approx(PARK, abs=0.01)
+    assert here.z_mm == pytest.approx(bench.safe_z_mm)
+    # nothing but the scan's own events: no extra probe, the completion last and clean
+    assert [e.state for e in events if isinstance(e, JobStateChanged)] == [
+        "queued",
+        "running",
+        "completed",
+    ]
+    assert job.message == ""
+    assert sum(isinstance(e, ProbeCompleted) for e in events) == plan.probe_count
+    reader = SessionReader(session.directory)
+    assert [p["index"] for p in reader.probes(job_id)] == list(range(plan.probe_count))
+    assert reader.job(job_id)["state"] == "completed"
+
+
+def test_a_cancelled_scan_parks_too(tmp_path):
+    bench, plan, _session, spec, job_id, bus, _writer, _events, worker = parked_setup(tmp_path)
+    bus.subscribe(lambda e: e.done == 2 and worker.cancel(job_id), kinds=(Progress,), priority=-1)
+    job = worker.submit(Job(id=job_id, spec=spec))
+    assert job.wait(120) == JobState.CANCELLED
+    worker.shutdown()
+    assert job.probes_done < plan.probe_count
+    assert (bench.position().x_mm, bench.position().y_mm) == pytest.approx(PARK, abs=0.01)
+
+
+def test_an_estopped_scan_leaves_the_tool_where_it_stopped(tmp_path):
+    bench, _plan, _session, spec, job_id, bus, _writer, _events, worker = parked_setup(tmp_path)
+    stopped: list = []
+
+    def estop(event):
+        if event.done == 3:
+            worker.estop()
+            stopped.append(bench.position())
+
+    bus.subscribe(estop, kinds=(Progress,))
+    job = worker.submit(Job(id=job_id, spec=spec))
+    assert job.wait(120) == JobState.FAILED and job.message == "E-stop"
+    worker.shutdown()
+    assert bench.position() == stopped[0]  # no retract, no park
+
+
+def test_a_force_limit_alarm_leaves_the_tool_in_the_sample(tmp_path):
+    bench, plan, _session, spec, job_id, _bus, _writer, _events, worker = parked_setup(tmp_path)
+    bench.faults.spike_at_probe = 2
+    job = worker.submit(Job(id=job_id, spec=spec))
+    assert job.wait(120) == JobState.FAILED and "force limit" in job.message
+    worker.shutdown()
+    here = bench.position()
+    assert (here.x_mm, here.y_mm) == pytest.approx(tuple(plan.targets[2]), abs=0.01)
+    assert here.z_mm < bench.safe_z_mm - 30  # still down at the sample, as it stopped
+
+
+def test_an_estop_while_parking_fails_the_job_and_the_tool_stays(tmp_path):
+    class EstopAtPark(SimBench):
+        worker: Worker | None = None
+
+        def move_to(self, x_mm, y_mm, z_mm=None):
+            if (x_mm, y_mm) == PARK and self.worker is not None:
+                self.worker.estop()  # the operator presses it as the tool sets off
+            return super().move_to(x_mm, y_mm, z_mm)
+
+    bench = EstopAtPark("materials", seed=0)
+    bench, _plan, _session, spec, job_id, _bus, _writer, _events, worker = parked_setup(
+        tmp_path, n=2, bench=bench
+    )
+    bench.worker = worker
+    job = worker.submit(Job(id=job_id, spec=spec))
+    assert job.wait(120) == JobState.FAILED and job.message == "E-stop"
+    worker.shutdown()
+    assert (bench.position().x_mm, bench.position().y_mm) != pytest.approx(PARK, abs=1.0)
+    alarm = bench.alarm()
+    assert alarm is not None and alarm.code == "estop"
+
+
+def test_the_park_position_comes_from_the_bench_file_and_is_checked_against_the_travel():
+    from app.benches import auto_park_xy_mm, build_bench
+    from app.config import ConfigError, SimBenchConfig
+
+    # the corner farthest from the samples; of the corners as far, the one behind them
+    # as the camera sees them (materials: samples round (100, 100), camera at y = 15)
+    assert build_bench(SimBenchConfig(scene="materials")).park_position() == (195.0, 195.0)
+    assert auto_park_xy_mm((0.0, 200.0), (0.0, 200.0), (150.0, 150.0)) == (5.0, 5.0)
+    assert auto_park_xy_mm((0.0, 200.0), (0.0, 200.0), (100.0, 100.0), (180.0, 20.0)) == (
+        5.0,
+        195.0,
+    )
+    assert build_bench(SimBenchConfig(park_xy_mm=(10.0, 180.0))).park_position() == (10.0, 180.0)
+    assert build_bench(SimBenchConfig(park_xy_mm=None)).park_position() is None
+    with pytest.raises(ConfigError, match=r"bench.park_xy_mm: \(250, 10\) mm is outside"):
+        build_bench(SimBenchConfig(park_xy_mm=(250.0, 10.0)))

@@ -9,6 +9,7 @@ import base64
 import hashlib
 import logging
 import os
+import re
 import shutil
 import socket
 import ssl
@@ -234,7 +235,7 @@ def test_chromium_over_https_enters_as_operator_and_sees_the_live_cloud_over_wss
         page.wait_for_selector("text=This console is by invitation", timeout=LOAD_TIMEOUT_MS)
         # nothing of the scan yet: not the scene's description, not the live status
         assert page.get_by_text("TPU 5 % infill").count() == 0
-        assert page.get_by_text("points, cloud made in").count() == 0
+        assert page.get_by_text(re.compile(r"frame \d+: [\d,]+ points")).count() == 0
         page.get_by_role("textbox").first.fill(remote.app.token)
         page.get_by_role("button", name="Enter").click()
         page.wait_for_selector("text=E-STOP")

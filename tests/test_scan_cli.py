@@ -204,6 +204,7 @@ def test_bad_scans_are_refused_before_anything_moves(args, message, tmp_path):
 
 
 def test_plan_estimates_use_the_benchs_own_stage_speeds():
+    from dataclasses import replace
     from types import SimpleNamespace
 
     from analysis.planning import raster
@@ -222,7 +223,8 @@ def test_plan_estimates_use_the_benchs_own_stage_speeds():
     slow = motion_model_of(serial)  # pyright: ignore[reportArgumentType]
     assert (slow.xy_rate_mm_s, slow.xy_accel_mm_s2) == (12.5, 400.0)
     plan = raster((100.0, 100.0), 10, 10, 5.0)
-    assert plan.estimated_duration_s(slow) > plan.estimated_duration_s(model)
+    sim_stage = replace(slow, xy_rate_mm_s=model.xy_rate_mm_s, xy_accel_mm_s2=model.xy_accel_mm_s2)
+    assert plan.estimated_duration_s(slow) > plan.estimated_duration_s(sim_stage)
     assert plan_summary(plan, slow).startswith("raster: 100 probes, about ")
     # a rate setting above the firmware's 10 000 steps/s counts as what the axis reaches
     fast = {**settings, "rate_x": 60.0, "rate_y": 60.0, "steps_x": 320.0, "steps_y": 400.0}

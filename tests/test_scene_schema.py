@@ -161,6 +161,7 @@ def test_unknown_bundled_name_lists_the_bundled_scenes():
 def test_user_scene_with_its_own_material_needs_no_code(tmp_path):
     text = (SCENES_DIR / "concentric.toml").read_text()
     text = text.replace('material = "tpu"', 'material = "silicone"')
+    text = text.replace('boundary_of = "tpu"', 'boundary_of = "silicone"')
     text += """
 [materials.silicone]
 label = "Ecoflex 00-30"
@@ -199,3 +200,15 @@ mode_gains = [1.0, 0.5]
         SceneError, match=r"gel\.toml: materials\.gel\.mode_loss_factors: expected 2 numbers"
     ):
         load_scene(path)
+
+
+def test_the_boundary_material_defaults_to_the_last_samples_and_must_be_in_the_scene(tmp_path):
+    """``boundary_of``: what every browser colours by at first; a material the scene
+    does not have is refused by name."""
+    assert load_scene("concentric").boundary_of == "tpu"
+    assert load_scene("materials").boundary_of == "porcine"  # the last sample's
+    text = (SCENES_DIR / "concentric.toml").read_text()
+    wrong = tmp_path / "wrong.toml"
+    wrong.write_text(text.replace('boundary_of = "tpu"', 'boundary_of = "porcine"'))
+    with pytest.raises(SceneError, match="boundary_of: must be one of pla15, pla5, tpu"):
+        load_scene(wrong)

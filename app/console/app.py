@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from analysis.geometry import stage_crop_box_mm
 from app.access import Keys, KeyWatcher
 from app.benches import Bench
 from app.bus import CloudFrame, EventBus, JobStateChanged
@@ -21,11 +22,11 @@ from app.config import ConsoleConfig
 from app.console.admission import AccessGate
 from app.console.control import Controller
 from app.console.operator import LatestCloud, OperatorPanel
-from app.console.review import ReviewPanel, Timelines, list_session_dirs, review_models
+from app.console.review import ReviewPanel, Timelines, console_sessions, review_models
 from app.console.roles import OperatorGate, new_token
 from app.console.scan_state import ProbeMark, ScanState
 from app.console.server import Console, move_camera, show_live, start_console
-from app.console.views import ClientView, ViewRefresher
+from app.console.views import OPERATOR_HELP, ClientView, ViewRefresher
 from app.jobs import CalibrationFinished, SessionWriter, Worker
 from app.live import LiveFeed
 from app.scan import motion_model_of, workspace_of
@@ -140,7 +141,8 @@ def open_console(
     session = Session.create(session_dir, meta or {"bench": bench.kind, "scene": bench.scene})
     writer = SessionWriter(session, bus)
     classes = tuple(model.classes) if model is not None else ()
-    state = ScanState(classes=classes)
+    focus = scene.boundary_of if scene is not None and scene.boundary_of in classes else ""
+    state = ScanState(classes=classes, focus_class=focus)
     bus.subscribe(state.apply, priority=100)
     calibrated = bench.camera is not None and bench.stage_from_camera is not None
     worker = Worker(
@@ -150,6 +152,8 @@ def open_console(
         model=model,
         camera=bench.camera if bench.camera is not None else None,
         camera_to_stage=bench.stage_from_camera if calibrated else None,
+        park_xy_mm=bench.park_position(),
+        tool_volume=bench.tool_volume(),
     )
     motion = bench.motion
     force_limit = float(
@@ -162,6 +166,9 @@ def open_console(
         state,
         workspace=workspace_of(bench),
         motion_model=motion_model_of(bench),
+        motion_model_for=lambda probe, surface_z_mm: motion_model_of(
+            bench, probe, surface_z_mm=surface_z_mm
+        ),
         force_limit_n=force_limit,
         model_path=model_path,
         has_camera=bench.camera is not None,
@@ -174,7 +181,12 @@ def open_console(
     app_panels: dict[int, OperatorPanel] = {}
 
     def build_operator(client: Any) -> list[Any]:
-        panel = OperatorPanel(client, controller, cloud)
+        view = views.view(client.client_id)
+        panel = OperatorPanel(
+            client, controller, cloud, pinned=view.pinned if view is not None else None
+        )
+        if view is not None:
+            view.set_help(OPERATOR_HELP)
         app_panels[client.client_id] = panel
 
         class _Remove:
@@ -209,7 +221,7 @@ def open_console(
             client,
             view,
             timelines,
-            sessions=lambda: list_session_dirs(session_dir.parent),
+            sessions=lambda: console_sessions(session_dir),
             models=models,
             live_state=state,
         )
@@ -293,7 +305,8 @@ def open_console(
                 bench.stage_from_camera,
                 bus,
                 tool=bench.motion.position,
-                crop_box_mm=((-20.0, -20.0, -5.0), (travel[0] + 20, travel[1] + 20, travel[2])),
+                tool_volume=bench.tool_volume(),
+                crop_box_mm=stage_crop_box_mm(travel),
                 fps=live_fps,
             ).start()
 
@@ -301,6 +314,7 @@ def open_console(
         path = session.directory / f"calibration-job{event.job_id}.json"
         event.calibration.save(path)
         bench.stage_from_camera = np.asarray(event.calibration.stage_from_camera)
+        worker.camera_to_stage = bench.stage_from_camera  # the keyframes' pose from now on
         if app.feed is not None:
             app.feed.set_pose(bench.stage_from_camera)
         move_camera(console, bench.stage_from_camera)

@@ -9,6 +9,7 @@ browser's own limits said; a refusal is a ``ControlError`` (or the plan's own
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -26,6 +27,10 @@ DEFAULT_MAX_PROBES = 5000
 """Most probes in one job (the bench file's ``[console] max_probes``)."""
 DEFAULT_MAX_DURATION_S = 12 * 3600.0
 """Longest estimated duration of one job, s (``[console] max_job_hours``)."""
+
+MotionModelSource = Callable[[ProbeSettings | None, float | None], MotionModel]
+"""(probe settings or ``None`` for the defaults, surface height mm or ``None``) -> the
+bench's time model now (``app.scan.motion_model_of``)."""
 
 
 class ControlError(ValueError):
@@ -183,6 +188,7 @@ class Controller:
         workspace: Workspace,
         force_limit_n: float,
         motion_model: MotionModel | None = None,
+        motion_model_for: MotionModelSource | None = None,
         model_path: str | None = None,
         has_camera: bool = False,
         max_probes: int = DEFAULT_MAX_PROBES,
@@ -196,39 +202,72 @@ class Controller:
         self.workspace = workspace
         self.force_limit_n = force_limit_n
         self.motion_model = motion_model or MotionModel()
+        self.motion_model_for = motion_model_for
+        """The bench's time model for given probe settings and surface height, as it is
+        now (``app.scan.motion_model_of``); without it, ``motion_model`` always."""
         self.model_path = model_path
         self.has_camera = has_camera
 
-    def _submit(self, spec: JobSpec, plan: Plan | None, z_mm: float = 0.0) -> int:
+    def _submit(
+        self,
+        spec: JobSpec,
+        plan: Plan | None,
+        z_mm: float = 0.0,
+        target_z_mm: np.ndarray | None = None,
+    ) -> int:
         job_id = self.session.add_job(spec.kind, spec.to_dict())
-        self.state.job_planned(job_id, spec.kind, plan, z_mm=z_mm)
+        self.state.job_planned(job_id, spec.kind, plan, z_mm=z_mm, target_z_mm=target_z_mm)
         self.worker.submit(Job(id=job_id, spec=spec))
         return job_id
 
     def run_scan(
-        self, plan: Plan, probe: ProbeSettings, *, label: str | None = None, z_mm: float = 0.0
+        self,
+        plan: Plan,
+        probe: ProbeSettings,
+        *,
+        label: str | None = None,
+        z_mm: float = 0.0,
+        target_z_mm: np.ndarray | None = None,
     ) -> int:
-        """Queue ``plan`` as a scan job; returns its id."""
+        """Queue ``plan`` as a scan job; returns its id. ``z_mm`` or ``target_z_mm`` (one
+        per target): where the console draws the planned targets, mm."""
         plan.validate(self.workspace)
-        self.check_limits(plan)
         probe.validate(force_limit_n=self.force_limit_n)
+        self.check_limits(plan, probe, surface_z_mm=z_mm)
         if label is not None:
             label = label.strip() or None
             if label is not None and (len(label) > 64 or not label.replace("_", "").isalnum()):
                 raise ControlError("a label is up to 64 letters, digits or underscores")
         spec = JobSpec(plan=plan.to_dict(), probe=probe, model=self.model_path, label=label)
-        return self._submit(spec, plan, z_mm)
+        return self._submit(spec, plan, z_mm, target_z_mm)
 
-    def check_limits(self, plan: Plan) -> None:
+    def model_for(
+        self, probe: ProbeSettings | None = None, *, surface_z_mm: float | None = None
+    ) -> MotionModel:
+        """The time model of a scan with ``probe`` settings (default: the bench file's)
+        over a surface at ``surface_z_mm`` (the drawing's height, mm; used where the bench
+        cannot look the surface up)."""
+        if self.motion_model_for is None:
+            return self.motion_model
+        return self.motion_model_for(probe, surface_z_mm)
+
+    def check_limits(
+        self,
+        plan: Plan,
+        probe: ProbeSettings | None = None,
+        *,
+        surface_z_mm: float | None = None,
+    ) -> None:
         """A ``ControlError`` if ``plan`` has more probes or would take longer than one
-        job may (whatever its kind: the count and the estimate are the plan's own)."""
+        job may (whatever its kind: the count and the estimate are the plan's own; the
+        estimate with ``probe`` settings over a surface at ``surface_z_mm``, mm)."""
         count = plan.probe_count
         if count > self.max_probes:
             raise ControlError(
                 f"this {plan.kind} plan is {count:,} probes; one job may have at most "
                 f"{self.max_probes:,} (max_probes in the bench file's [console])"
             )
-        seconds = plan.estimated_duration_s(self.motion_model)
+        seconds = plan.estimated_duration_s(self.model_for(probe, surface_z_mm=surface_z_mm))
         if seconds > self.max_duration_s:
             raise ControlError(
                 f"this {plan.kind} plan would take about {seconds / 3600:.1f} h; one job may "
@@ -275,8 +314,16 @@ class Controller:
         """Stop the bench now (does not wait behind the queue)."""
         self.worker.estop()
 
-    def describe(self, plan: Plan) -> str:
-        return describe_plan(plan, self.motion_model)
+    def describe(
+        self,
+        plan: Plan,
+        probe: ProbeSettings | None = None,
+        *,
+        surface_z_mm: float | None = None,
+    ) -> str:
+        """The preview's line for ``plan`` with ``probe`` settings (default: the bench
+        file's) over a surface at ``surface_z_mm`` (mm; see ``model_for``)."""
+        return describe_plan(plan, self.model_for(probe, surface_z_mm=surface_z_mm))
 
 
 __all__ = [
@@ -285,6 +332,7 @@ __all__ = [
     "PLAN_KINDS",
     "ControlError",
     "Controller",
+    "MotionModelSource",
     "PlanError",
     "PlanParameters",
     "describe_plan",

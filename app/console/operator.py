@@ -10,9 +10,12 @@ the shared scene or GUI, so observers never get these controls.
 
 from __future__ import annotations
 
+import itertools
 import logging
+import math
 import threading
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -28,13 +31,21 @@ from app.console.control import (
     probe_settings,
 )
 from app.console.drawing import MODES, Drawing, DrawingError
-from app.console.picking import Pick, PickError, pick, screen_ray
+from app.console.picking import Pick, PickError, pick, screen_ray, surface_heights
 from hardware.interfaces import ProbeSettings
 
 log = logging.getLogger(__name__)
 MM = 0.001
-VERTEX_RGB = (255, 200, 0)
-PREVIEW_RGB = (255, 230, 120)
+VERTEX_RGB = (0, 200, 255)
+"""The drawn ROI or polyline and its vertices: cyan, unlike every material's colour."""
+PREVIEW_RGB = (230, 0, 230)
+"""Planned targets (magenta), as the scan draws them once it runs."""
+VERTEX_SIZE_MM = 2.0
+OVERLAY_LIFT_MM = 1.2
+"""Drawing and preview sit this far above the cloud's top under them, mm (its depth
+noise is about 1 mm), so the cloud never hides them."""
+OUTLINE_STEP_MM = 1.0
+"""The outline follows the surface in steps this long, mm."""
 
 
 class LatestCloud:
@@ -53,6 +64,34 @@ class LatestCloud:
             return self._points
 
 
+@dataclass
+class Limit:
+    """A number field's allowed range; what the server keeps when a browser sends more."""
+
+    handle: Any
+    name: str
+    unit: str
+    lo: float
+    hi: float
+    whole: bool
+    used: float
+    """The value in force (the last one in range), in ``unit``."""
+
+    def words(self, value: float) -> str:
+        unit = f" {self.unit}" if self.unit else ""
+        return f"{value:g}{unit}"
+
+
+KIND_PARAMETERS = {
+    "spokes": ("n_spokes", "spoke_step", "margin"),
+    "raster": ("raster_step",),
+    "polyline": ("spacing", "offset"),
+    "single": (),
+    "active": ("boundary_class", "budget", "tolerance"),
+}
+"""The Plan panel's fields each plan kind uses (the others are hidden)."""
+
+
 class OperatorPanel:
     """The controls of the one operator's browser."""
 
@@ -64,7 +103,10 @@ class OperatorPanel:
         *,
         base_probe: ProbeSettings | None = None,
         plane_z_mm: float = 0.0,
+        pinned: Any = None,
     ) -> None:
+        """``pinned``: the container (a tab of the browser's status panel) the E-STOP and
+        Home go into; without it the panel makes a floating one of its own."""
         self.client = client
         self.controller = controller
         self.cloud = cloud
@@ -72,17 +114,35 @@ class OperatorPanel:
         self.base_probe = base_probe or ProbeSettings()
         self.drawing = Drawing()
         self.preview: Plan | None = None
+        self.preview_heights: np.ndarray | None = None
         self._lock = threading.RLock()  # a control's handler may set another control
         gui = client.gui
         self.folders: list[Any] = []
 
+        # E-STOP and Home sit in the pinned status panel (never scrolled away); the
+        # rest is in the control panel.
+        own_panel = None
+        if pinned is None:
+            own_panel = gui.add_panel(order=-100)
+            pinned = own_panel.add_tab("Bench", viser.Icon.ALERT_OCTAGON)
+            own_panel.float(x=12, y=-12, width=320)
+        self._own_panel = own_panel
+        with pinned:
+            self.estop_button = gui.add_button(
+                "E-STOP",
+                color="red",
+                icon=viser.Icon.HAND_STOP,
+                hint="stops the bench at once and latches an alarm",
+                order=0,
+            )
+            self.home_button = gui.add_button(
+                "Home", hint="clears a latched alarm and homes", order=1
+            )
+        self.pinned_controls: list[Any] = [self.estop_button, self.home_button]
+
         bench = gui.add_folder("Bench", order=-10)
         self.folders.append(bench)
         with bench:
-            self.estop_button = gui.add_button(
-                "E-STOP", color="red", hint="stops the bench at once and latches an alarm"
-            )
-            self.home_button = gui.add_button("Home", hint="clears a latched alarm and homes")
             self.calibrate_button = gui.add_button(
                 "Calibrate camera",
                 hint="needs the calibration target on the bench",
@@ -105,21 +165,27 @@ class OperatorPanel:
 
         plan = gui.add_folder("Plan", order=-8)
         self.folders.append(plan)
+        self.limits: dict[str, Limit] = {}
+        limit = self._limited
         with plan:
             self.kind = gui.add_dropdown("Plan", options=list(PLAN_KINDS), initial_value="spokes")
-            self.n_spokes = gui.add_number("Spokes", 8, min=2, max=64, step=1)
-            self.spoke_step = gui.add_number("Spoke step (mm)", 2.0, min=0.1, max=50.0, step=0.1)
-            self.margin = gui.add_number("Margin (mm)", 3.0, min=0.0, max=50.0, step=0.5)
-            self.raster_step = gui.add_number("Raster step (mm)", 2.0, min=0.1, max=50.0, step=0.1)
-            self.spacing = gui.add_number("Line spacing (mm)", 2.0, min=0.1, max=50.0, step=0.1)
-            self.offset = gui.add_number("Line offset (mm)", 0.0, min=0.0, max=20.0, step=0.5)
+            self.n_spokes = limit("Spokes", "", 8, 2, 64, whole=True)
+            self.spoke_step = limit("Spoke step", "mm", 2.0, 0.1, 50.0, step=0.1)
+            self.margin = limit("Margin", "mm", 3.0, 0.0, 50.0, step=0.5)
+            self.raster_step = limit("Raster step", "mm", 2.0, 0.1, 50.0, step=0.1)
+            self.spacing = limit("Line spacing", "mm", 2.0, 0.1, 50.0, step=0.1)
+            self.offset = limit("Line offset", "mm", 0.0, 0.0, 20.0, step=0.5)
             classes = list(controller.state.classes)
+            focus = controller.state.focus_class
             self.boundary_class = gui.add_dropdown(
-                "Boundary of", options=classes or ["(no classifier)"], hint="active search"
+                "Boundary of",
+                options=classes or ["(no classifier)"],
+                initial_value=focus if focus in classes else None,
+                hint="the class whose boundary the active search follows",
             )
-            self.budget = gui.add_number("Budget (probes)", 60, min=3, max=2000, step=1)
-            self.tolerance = gui.add_number(
-                "Tolerance (mm)", 0.0, min=0.0, max=20.0, step=0.1, hint="0: use the budget"
+            self.budget = limit("Budget", "probes", 60, 3, 2000, whole=True)
+            self.tolerance = limit(
+                "Tolerance", "mm", 0.0, 0.0, 20.0, step=0.1, hint="0: use the whole budget"
             )
             self.label = gui.add_text("Label (for training)", initial_value="")
             self.preview_text = gui.add_markdown("draw an ROI to see the plan")
@@ -127,16 +193,21 @@ class OperatorPanel:
 
         probe = gui.add_folder("Probe settings", order=-7, expand_by_default=False)
         self.folders.append(probe)
+        contact = self.base_probe.contact_threshold_n
         with probe:
-            self.depth_limit = gui.add_number(
-                "Depth limit (mm)", self.base_probe.depth_limit_mm, min=0.1, max=40.0, step=0.1
+            self.depth_limit = limit(
+                "Depth limit", "mm", self.base_probe.depth_limit_mm, 0.1, 40.0, step=0.1
             )
-            self.force_threshold = gui.add_number(
-                "Force threshold (N)", self.base_probe.force_threshold_n, min=0.1, step=0.1
+            self.force_threshold = limit(
+                "Force threshold",
+                "N",
+                self.base_probe.force_threshold_n,
+                math.floor(contact * 10 + 1) / 10,  # above the contact threshold
+                math.ceil(controller.force_limit_n * 10 - 1) / 10,  # below the force limit
+                step=0.1,
+                hint=f"below the bench's force limit of {controller.force_limit_n:g} N",
             )
-            self.feed = gui.add_number(
-                "Feed (mm/s)", self.base_probe.feed_mm_s, min=0.05, max=10.0, step=0.05
-            )
+            self.feed = limit("Feed", "mm/s", self.base_probe.feed_mm_s, 0.05, 10.0, step=0.05)
 
         job = gui.add_folder("Job", order=-6)
         self.folders.append(job)
@@ -148,6 +219,70 @@ class OperatorPanel:
             )
 
         self._wire()
+
+    # -- limits ---------------------------------------------------------------------------
+
+    def _limited(
+        self,
+        name: str,
+        unit: str,
+        initial: float,
+        lo: float,
+        hi: float,
+        *,
+        whole: bool = False,
+        step: float = 1.0,
+        hint: str | None = None,
+    ) -> Any:
+        """A number field whose range the server enforces. The browser is given no
+        min or max (it would clamp silently); the label shows the range, and a value
+        outside it is clamped here with a notification that says what was entered, what
+        is allowed and what is used."""
+        span = f"{lo:g} to {hi:g}" + (f" {unit}" if unit else "")
+        label = f"{name} ({unit})" if unit else name
+        handle = self.client.gui.add_number(
+            label,
+            initial,
+            step=1 if whole else step,
+            hint=f"{hint}; allowed: {span}" if hint else f"allowed: {span}",
+        )
+        key = name.lower()
+        self.limits[key] = Limit(handle, name, unit, lo, hi, whole, float(initial))
+        handle.on_update(lambda _e: self._guarded(lambda: self._enforce(key)))
+        return handle
+
+    def _enforce(self, key: str) -> None:
+        limit = self.limits[key]
+        raw = limit.handle.value
+        try:
+            value = float(raw)
+        except (TypeError, ValueError):
+            value = math.nan
+        if not math.isfinite(value):
+            limit.handle.value = limit.used
+            raise ControlError(
+                f"{limit.name}: {raw!r} is not a number; keeping {limit.words(limit.used)}"
+            )
+        used = min(max(value, limit.lo), limit.hi)
+        if limit.whole:
+            used = float(round(used))
+        limit.used = used
+        if used != value:
+            self.client.add_notification(
+                f"{limit.name} changed to {limit.words(used)}",
+                f"{limit.words(value)} was entered; {limit.name.lower()} must be between "
+                f"{limit.words(limit.lo)} and {limit.words(limit.hi)}, so "
+                f"{limit.words(used)} is used.",
+                color="yellow",
+                auto_close_seconds=10.0,
+            )
+            limit.handle.value = int(used) if limit.whole else used
+
+    def _show_kind_parameters(self) -> None:
+        kind = str(self.kind.value)
+        shown = set(KIND_PARAMETERS.get(kind, ()))
+        for name in {n for names in KIND_PARAMETERS.values() for n in names}:
+            getattr(self, name).visible = name in shown
 
     # -- wiring --------------------------------------------------------------------------
 
@@ -168,6 +303,8 @@ class OperatorPanel:
             self.cancel_button, lambda: self._notify_job("Cancelling", self.controller.cancel())
         )
         self.mode.on_update(lambda _e: self._guarded(self._mode_changed))
+        self.kind.on_update(lambda _e: self._show_kind_parameters())
+        self._show_kind_parameters()
         for handle in (
             self.kind,
             self.n_spokes,
@@ -179,6 +316,9 @@ class OperatorPanel:
             self.boundary_class,
             self.budget,
             self.tolerance,
+            self.depth_limit,
+            self.force_threshold,
+            self.feed,
         ):
             handle.on_update(lambda _e: self._guarded(self._update_preview))
         self.client.scene.on_click()(self._clicked)
@@ -263,13 +403,18 @@ class OperatorPanel:
         d = self.drawing
         outline = d.outline_mm()
         scene = self.client.scene
+        cloud = self.cloud.points()
         with self.client.atomic():
-            if len(outline):
+            if d.vertices:
+                vertices = np.asarray(d.vertices, dtype=np.float64)
+                top = surface_heights(cloud, vertices[:, :2], default_mm=0.0)
+                lifted = vertices.copy()
+                lifted[:, 2] = np.maximum(vertices[:, 2], top) + OVERLAY_LIFT_MM
                 scene.add_point_cloud(
                     "/stage/drawing/vertices",
-                    points=(np.asarray(d.vertices) * MM).astype(np.float32),
+                    points=(lifted * MM).astype(np.float32),
                     colors=VERTEX_RGB,
-                    point_size=1.6 * MM,
+                    point_size=VERTEX_SIZE_MM * MM,
                     point_shape="circle",
                     precision="float32",
                 )
@@ -280,15 +425,18 @@ class OperatorPanel:
                     colors=VERTEX_RGB,
                 )
             if len(outline) >= 2:
-                lifted = outline * MM + np.array([0.0, 0.0, 0.3 * MM])
-                segments = np.stack([lifted[:-1], lifted[1:]], axis=1).astype(np.float32)
+                path = _densified(outline, OUTLINE_STEP_MM)
+                top = surface_heights(cloud, path[:, :2], default_mm=0.0)
+                path[:, 2] = np.maximum(path[:, 2], top) + OVERLAY_LIFT_MM
+                path *= MM
+                segments = np.stack([path[:-1], path[1:]], axis=1).astype(np.float32)
             else:
                 segments = np.zeros((0, 2, 3), np.float32)
             scene.add_line_segments(
                 "/stage/drawing/outline",
                 points=segments,
                 colors=VERTEX_RGB,
-                thickness=2.5,
+                thickness=3.0,
                 thickness_units="screen",
             )
         n = len(d.vertices)
@@ -306,21 +454,16 @@ class OperatorPanel:
         self._update_preview()
 
     def _parameters(self) -> PlanParameters:
-        def number(handle: Any, name: str) -> float:
-            try:
-                return float(handle.value)
-            except (TypeError, ValueError):
-                raise ControlError(f"{name} must be a number, got {handle.value!r}") from None
-
+        used = {key: limit.used for key, limit in self.limits.items()}
         return PlanParameters(
-            n_spokes=int(number(self.n_spokes, "spokes")),
-            spoke_step_mm=number(self.spoke_step, "spoke step"),
-            margin_mm=number(self.margin, "margin"),
-            raster_step_mm=number(self.raster_step, "raster step"),
-            spacing_mm=number(self.spacing, "line spacing"),
-            offset_mm=number(self.offset, "line offset"),
-            budget=int(number(self.budget, "budget")),
-            tolerance_mm=number(self.tolerance, "tolerance"),
+            n_spokes=int(used["spokes"]),
+            spoke_step_mm=used["spoke step"],
+            margin_mm=used["margin"],
+            raster_step_mm=used["raster step"],
+            spacing_mm=used["line spacing"],
+            offset_mm=used["line offset"],
+            budget=int(used["budget"]),
+            tolerance_mm=used["tolerance"],
             boundary_class=str(self.boundary_class.value),
         ).checked()
 
@@ -349,7 +492,9 @@ class OperatorPanel:
                 classes=tuple(self.controller.state.classes),
                 max_probes=self.controller.max_probes,
             )
-            self.controller.check_limits(plan)
+            settings = self._probe_settings()
+            surface = self._drawing_height()
+            self.controller.check_limits(plan, settings, surface_z_mm=surface)
         except (ControlError, PlanError, DrawingError) as error:
             self.preview_text.content = f"cannot plan: {error}"
             scene.add_point_cloud(
@@ -357,18 +502,33 @@ class OperatorPanel:
             )
             return
         self.preview = plan
-        z = self._drawing_height()
-        points = np.column_stack([plan.targets, np.full(plan.probe_count, z + 0.4)]) * MM
+        self.preview_heights = self._target_heights(plan)
+        points = np.column_stack([plan.targets, self.preview_heights + OVERLAY_LIFT_MM]) * MM
         scene.add_point_cloud(
             "/stage/preview",
             points=points.astype(np.float32),
             colors=PREVIEW_RGB,
-            point_size=0.8 * MM,
+            point_size=1.0 * MM,
             point_shape="circle",
             precision="float32",
         )
-        self.preview_text.content = self.controller.describe(plan)
+        self.preview_text.content = self.controller.describe(plan, settings, surface_z_mm=surface)
         self.run_button.disabled = False
+
+    def _probe_settings(self) -> ProbeSettings:
+        """The probe settings in force (the bench file's, with the panel's values)."""
+        return probe_settings(
+            self.base_probe,
+            depth_limit_mm=self.limits["depth limit"].used,
+            force_threshold_n=self.limits["force threshold"].used,
+            feed_mm_s=self.limits["feed"].used,
+            force_limit_n=self.controller.force_limit_n,
+        )
+
+    def _target_heights(self, plan: Plan) -> np.ndarray:
+        """(N,) the cloud's top around each of ``plan``'s targets, mm (the drawing's
+        height where the cloud has none)."""
+        return surface_heights(self.cloud.points(), plan.targets, default_mm=self._drawing_height())
 
     def _drawing_height(self) -> float:
         if not self.drawing.vertices:
@@ -380,26 +540,39 @@ class OperatorPanel:
         plan = self.preview
         if plan is None:
             raise ControlError("nothing to run: draw an ROI or a polyline first")
-        settings = probe_settings(
-            self.base_probe,
-            depth_limit_mm=self.depth_limit.value,
-            force_threshold_n=self.force_threshold.value,
-            feed_mm_s=self.feed.value,
-            force_limit_n=self.controller.force_limit_n,
-        )
+        settings = self._probe_settings()
         label = str(self.label.value) if self.label.value else None
-        job_id = self.controller.run_scan(plan, settings, label=label, z_mm=self._drawing_height())
+        job_id = self.controller.run_scan(
+            plan,
+            settings,
+            label=label,
+            z_mm=self._drawing_height(),
+            target_z_mm=self.preview_heights,
+        )
         self.client.add_notification(
             "Scan queued", f"job {job_id}: {plan.probe_count} probes", auto_close_seconds=4.0
         )
 
     def remove(self) -> None:
         """Take the controls away (the operator left or logged out)."""
-        for folder in self.folders:
+        for folder in [*self.pinned_controls, self._own_panel, *self.folders]:
+            if folder is None:
+                continue
             try:
                 folder.remove()
             except Exception:
                 pass
+
+
+def _densified(path_mm: np.ndarray, step_mm: float) -> np.ndarray:
+    """``path_mm`` (N, 3) with points added so no segment is longer than ``step_mm``."""
+    path = np.asarray(path_mm, dtype=np.float64)
+    out = [path[:1]]
+    for a, b in itertools.pairwise(path):
+        n = max(1, int(np.ceil(np.linalg.norm(b[:2] - a[:2]) / step_mm)))
+        t = np.linspace(0.0, 1.0, n + 1)[1:, None]
+        out.append(a + (b - a) * t)
+    return np.concatenate(out)
 
 
 def _what_to_draw(kind: str) -> str:

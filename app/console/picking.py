@@ -132,3 +132,48 @@ def screen_ray(
     rotation = vtf.SO3(np.asarray(wxyz, dtype=np.float64)).as_matrix()
     d = rotation @ d_camera
     return np.asarray(position_m, dtype=np.float64), d / np.linalg.norm(d)
+
+
+def surface_heights(
+    points_mm: npt.NDArray[np.floating] | None,
+    xy_mm: npt.ArrayLike,
+    *,
+    radius_mm: float = 2.0,
+    default_mm: float = 0.0,
+    cell_mm: float = 1.0,
+) -> npt.NDArray[np.float64]:
+    """The top of the cloud around each of ``xy_mm`` (N, 2) mm: the highest cloud point
+    (stage frame, mm) within about ``radius_mm`` of it in X/Y, (N,) mm; ``default_mm``
+    where the cloud has no point that near (or there is no cloud).
+
+    Overlays drawn a little above these heights stay above the cloud's surface, where a
+    single drawing height would sink under a raised sample."""
+    xy = np.asarray(xy_mm, dtype=np.float64).reshape(-1, 2)
+    out = np.full(len(xy), float(default_mm))
+    if points_mm is None or len(xy) == 0:
+        return out
+    points = np.asarray(points_mm, dtype=np.float64).reshape(-1, 3)
+    lo = xy.min(axis=0) - radius_mm - cell_mm
+    hi = xy.max(axis=0) + radius_mm + cell_mm
+    near = np.all((points[:, :2] >= lo) & (points[:, :2] <= hi), axis=1)
+    near &= np.isfinite(points).all(axis=1)
+    points = points[near]
+    if len(points) == 0:
+        return out
+    shape = np.ceil((hi - lo) / cell_mm).astype(int) + 1
+    cells = np.floor((points[:, :2] - lo) / cell_mm).astype(int)
+    grid = np.full(tuple(shape), -np.inf)
+    np.maximum.at(grid, (cells[:, 0], cells[:, 1]), points[:, 2])
+    reach = int(np.ceil(radius_mm / cell_mm))
+    centre = np.floor((xy - lo) / cell_mm).astype(int)
+    best = np.full(len(xy), -np.inf)
+    for dx in range(-reach, reach + 1):
+        for dy in range(-reach, reach + 1):
+            if (dx * dx + dy * dy) * cell_mm**2 > (radius_mm + cell_mm) ** 2:
+                continue
+            i = np.clip(centre[:, 0] + dx, 0, shape[0] - 1)
+            j = np.clip(centre[:, 1] + dy, 0, shape[1] - 1)
+            best = np.maximum(best, grid[i, j])
+    found = np.isfinite(best)
+    out[found] = best[found]
+    return out

@@ -10,6 +10,7 @@ opened, and ``refresh()`` picks up what was added since.
 from __future__ import annotations
 
 import bisect
+import logging
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,6 +24,8 @@ from app.console.scan_state import ProbeMark, ScanState
 from app.session import SessionError, SessionReader
 from hardware.interfaces import AudioClip, ProbeTrace, RgbdFrame
 
+log = logging.getLogger(__name__)
+
 
 @dataclass(frozen=True)
 class Moment:
@@ -34,6 +37,9 @@ class Moment:
     probes: int
     keyframe_id: int | None
     tool_xy_mm: tuple[float, float] | None
+    keyframe_tool_mm: tuple[float, float, float] | None = None
+    """Where the tool tip was (stage frame, mm) when keyframe ``keyframe_id`` was
+    taken, if the session recorded it (``Session.record_keyframe(tool_mm=...)``)."""
 
 
 class SessionTimeline:
@@ -61,6 +67,10 @@ class SessionTimeline:
         self._z_cache: dict[int, float] = {}
         self._probe_positions: list[int] = []
         """Event position just after each probe event."""
+        self._predictions = 0
+        self.travel_mm = session_travel_mm(self.meta)
+        """The stage's X, Y, Z travel (mm) as the session recorded it; ``None`` for an
+        axis it does not say."""
         self.refresh()
 
     # -- loading -------------------------------------------------------------------------
@@ -83,6 +93,8 @@ class SessionTimeline:
                 self._events.append(event)
                 if event["kind"] == "probe":
                     self._probe_positions.append(len(self._events))
+                elif event["kind"] == "prediction":
+                    self._predictions += 1
             return len(new)
 
     @property
@@ -92,6 +104,11 @@ class SessionTimeline:
     @property
     def probe_count(self) -> int:
         return len(self._probe_positions)
+
+    @property
+    def classified(self) -> bool:
+        """Whether any probe of the session was classified when it was recorded."""
+        return self._predictions > 0
 
     @property
     def start_s(self) -> float:
@@ -126,6 +143,7 @@ class SessionTimeline:
         counts: dict[int, int] = {}
         seen_jobs: set[int] = set()
         keyframe_id, tool = None, None
+        keyframe_tool: tuple[float, float, float] | None = None
         for event in self._events[:position]:
             kind, payload = event["kind"], event["payload"]
             job_id: int = event["job_id"] if event["job_id"] is not None else 0
@@ -163,9 +181,10 @@ class SessionTimeline:
                 )
             elif kind == "keyframe":
                 keyframe_id = int(payload["keyframe_id"])
+                keyframe_tool = _point_mm(payload.get("tool_mm"))
         time_s = float(self._events[position - 1]["time_s"]) - self.start_s if position else 0.0
         probes = bisect.bisect_right(self._probe_positions, position)
-        return Moment(state, position, time_s, probes, keyframe_id, tool)
+        return Moment(state, position, time_s, probes, keyframe_id, tool, keyframe_tool)
 
     def _z(self, event: dict[str, Any]) -> float:
         """The probe's touch height, mm: from the event, or (sessions recorded before it
@@ -205,6 +224,60 @@ class SessionTimeline:
     def close(self) -> None:
         with self._lock:
             self._reader.close()
+
+
+def _positive(value: Any) -> float | None:
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        return None
+    return number if np.isfinite(number) and number > 0 else None
+
+
+def _point_mm(value: Any) -> tuple[float, float, float] | None:
+    """A stored (x, y, z) mm, or ``None`` if it is missing or not three finite numbers."""
+    try:
+        x, y, z = (float(v) for v in value)
+    except (TypeError, ValueError):
+        return None
+    return (x, y, z) if np.isfinite([x, y, z]).all() else None
+
+
+def session_travel_mm(meta: dict[str, Any]) -> tuple[float | None, float | None, float | None]:
+    """The stage's X, Y and Z travel (mm) a session's metadata tells, axis by axis
+    (``None`` where it says nothing), from the first that has it: ``travel_mm``
+    ([x, y, z]), ``workspace_mm`` (the X and Y workspace ``delineate scan`` stores: its
+    upper ends), ``firmware_settings`` (``travel_x``, ``travel_y``, ``travel_z`` of the
+    real bench), and on the simulated bench the scene's stage."""
+    axes: list[float | None] = [None, None, None]
+
+    def offer(values: list[Any]) -> None:
+        for k, value in enumerate(values):
+            if axes[k] is None:
+                axes[k] = _positive(value)
+
+    explicit = meta.get("travel_mm")
+    if isinstance(explicit, list | tuple) and len(explicit) == 3:
+        offer(list(explicit))
+    workspace = meta.get("workspace_mm")
+    if isinstance(workspace, dict):
+        ends = []
+        for name in ("x", "y"):
+            span = workspace.get(name)
+            ends.append(span[-1] if isinstance(span, list | tuple) and span else None)
+        offer([*ends, None])
+    settings = meta.get("firmware_settings")
+    if isinstance(settings, dict):
+        offer([settings.get(f"travel_{name}") for name in "xyz"])
+    if None in axes and meta.get("bench") == "sim" and meta.get("scene"):
+        from hardware.errors import SceneError
+        from hardware.sim.scene import load_scene
+
+        try:
+            offer(list(load_scene(str(meta["scene"])).stage.travel_mm))
+        except (SceneError, OSError, ValueError) as error:
+            log.info("the session's scene %r gives no stage travel: %s", meta["scene"], error)
+    return axes[0], axes[1], axes[2]
 
 
 def _plan_of(job: dict[str, Any]) -> Plan | None:

@@ -107,10 +107,17 @@ def open_review(
         console=console, timelines=timelines, views=views, sessions=sessions, doors=doors
     )
 
+    def offered() -> list[Path]:
+        """The sessions to offer now: a folder's are listed again (a scan recorded into
+        it while the review runs shows up); a single session is just itself."""
+        if sessions == [Path(path)]:
+            return sessions
+        return list_session_dirs(Path(path))
+
     def connected(client: Any) -> None:
-        view = ClientView(client, ScanState())
+        view = ClientView(client, ScanState(), live_force=False)
         views.add(client.client_id, view)
-        panel = ReviewPanel(client, view, timelines, sessions=lambda: sessions, models=listing)
+        panel = ReviewPanel(client, view, timelines, sessions=offered, models=listing)
         app.panels[client.client_id] = panel
         try:
             panel.open(sessions[0])

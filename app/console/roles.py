@@ -225,6 +225,7 @@ class OperatorGate:
         self._build_operator = build_operator
         self._panels: dict[int, list[Any]] = {}
         self._logins: dict[int, tuple[Any, Any, Any]] = {}
+        self._refusals: dict[int, list[Any]] = {}
         (on_connect or server.on_client_connect)(self._connected)
         (on_disconnect or server.on_client_disconnect)(self._disconnected)
 
@@ -252,8 +253,16 @@ class OperatorGate:
         address = self._address_of(client.client_id) or "unknown"
         outcome = self.roles.login(client.client_id, attempt, address)
         if outcome != "operator":
-            client.add_notification("Not the operator", outcome, color="red")
+            refusal = client.add_notification(
+                "Not the operator", outcome, color="red", auto_close_seconds=15.0
+            )
+            self._refusals.setdefault(client.client_id, []).append(refusal)
             return False
+        for refusal in self._refusals.pop(client.client_id, []):
+            try:  # an earlier wrong token's message would contradict the login
+                refusal.remove()
+            except Exception:
+                pass
         login = self._logins.pop(client.client_id, None)
         if login is not None:  # (None: it was the operator already)
             status, field, button = login
@@ -270,6 +279,7 @@ class OperatorGate:
 
     def _disconnected(self, client: viser.ClientHandle) -> None:
         self._logins.pop(client.client_id, None)
+        self._refusals.pop(client.client_id, None)
         if self.roles.leave(client.client_id):
             log.info("the operator (client %d) left", client.client_id)
         for handle in self._panels.pop(client.client_id, []):

@@ -81,6 +81,9 @@ class JobView:
     """The target being probed now, mm."""
     plan_z_mm: float = 0.0
     """Height at which to show the planned targets (where the ROI was drawn), mm."""
+    target_z_mm: npt.NDArray[np.float64] | None = None
+    """(N,) the surface's height at each planned target when it was planned, mm (the
+    targets are drawn just above it), or ``None``: at ``plan_z_mm``."""
 
 
 @dataclass(frozen=True)
@@ -105,6 +108,9 @@ class ScanState:
     """Jobs and probes of a session as events arrive; ``classes`` of the model, if any."""
 
     classes: tuple[str, ...] = ()
+    focus_class: str = ""
+    """The class of interest every browser colours by at first (the scene's boundary
+    material, or the plan's boundary class); empty: the first class."""
     jobs: dict[int, JobView] = field(default_factory=dict)
     probes: list[ProbeMark] = field(default_factory=list)
     latest_clip: tuple[tuple[int, int], AudioClip] | None = None
@@ -139,12 +145,27 @@ class ScanState:
         for listener in listeners:
             listener(what)
 
-    def job_planned(self, job_id: int, kind: str, plan: Plan | None, *, z_mm: float = 0.0) -> None:
+    def job_planned(
+        self,
+        job_id: int,
+        kind: str,
+        plan: Plan | None,
+        *,
+        z_mm: float = 0.0,
+        target_z_mm: npt.ArrayLike | None = None,
+    ) -> None:
         """Record a job's kind and plan (the bus's events do not carry them) and the
-        height (mm) its targets are shown at."""
+        height (mm) its targets are shown at: ``target_z_mm`` (N,) one per target, else
+        ``z_mm`` for all."""
+        heights = None
+        if target_z_mm is not None and plan is not None:
+            heights = np.asarray(target_z_mm, dtype=np.float64).reshape(-1)
+            if heights.shape != (plan.probe_count,) or not np.isfinite(heights).all():
+                heights = None
         with self._lock:
             view = self.jobs.setdefault(job_id, JobView(job_id, kind))
             view.kind, view.plan, view.plan_z_mm = kind, plan, z_mm
+            view.target_z_mm = heights
             if plan is not None:
                 view.total = plan.probe_count
         self._changed("jobs")

@@ -12,6 +12,7 @@ import logging
 import math
 import socket
 import threading
+import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 
@@ -171,13 +172,14 @@ def start_console(
 def _draw_scene(console: Console) -> None:
     server, scene = console.server, console.scene
     server.scene.set_up_direction("+z")
-    server.gui.configure_theme(show_share_button=False)
+    server.gui.configure_theme(show_share_button=False, control_width="large")
     nodes = console.nodes
     nodes["/stage"] = server.scene.add_frame(
-        "/stage", show_axes=True, axes_length=40.0 * MM, axes_radius=0.8 * MM
+        "/stage", show_axes=True, axes_length=AXIS_MM * MM, axes_radius=0.8 * MM
     )
     root_scale = MM
     travel = console.travel_mm
+    _draw_axis_labels(server, nodes, travel)
     edges = workspace_edges(travel) * root_scale
     nodes["/stage/workspace"] = server.scene.add_line_segments(
         "/stage/workspace",
@@ -230,11 +232,74 @@ def _draw_scene(console: Console) -> None:
         )
 
 
+AXIS_MM = 40.0
+"""Length of the drawn stage axes, mm."""
+TICK_MM = 50.0
+"""The scale's labelled ticks along the stage's X and Y edges, mm (the table's grid has
+10 mm cells and 50 mm sections)."""
+
+
+def _draw_axis_labels(
+    server: viser.ViserServer, nodes: dict[str, object], travel: tuple[float, float, float]
+) -> None:
+    """Name the stage axes at their tips and label the table's edges every ``TICK_MM``."""
+    for axis, tip in (("X", (1, 0, 0)), ("Y", (0, 1, 0)), ("Z", (0, 0, 1))):
+        name = f"/stage/axes/{axis}"
+        nodes[name] = server.scene.add_label(
+            name,
+            text=f"{axis} (mm)" if axis != "Z" else "Z",
+            position=np.asarray(tip, dtype=np.float64) * (AXIS_MM + 4.0) * MM,
+            font_screen_scale=0.8,
+            anchor="center-center",
+        )
+    for axis, length in (("x", travel[0]), ("y", travel[1])):
+        for value in np.arange(TICK_MM, length + 1e-6, TICK_MM):
+            at = (value, -6.0, 0.0) if axis == "x" else (-6.0, value, 0.0)
+            name = f"/stage/scale/{axis}{int(value)}"
+            nodes[name] = server.scene.add_label(
+                name,
+                text=f"{value:g}",
+                position=np.asarray(at) * MM,
+                font_screen_scale=0.7,
+                anchor="center-center",
+            )
+
+
+def overview_camera(
+    stage_from_camera: np.ndarray, look_at_mm: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """A viewer position (m) and look-at point (m) from which both the sample at
+    ``look_at_mm`` and the camera (pose ``stage_from_camera``, 4x4, mm) are in view:
+    behind the camera's side of the table, further out and turned 30 degrees about Z."""
+    camera_mm = np.asarray(stage_from_camera, dtype=np.float64)[:3, 3]
+    target = np.asarray(look_at_mm, dtype=np.float64)
+    offset = camera_mm - target
+    turn = math.radians(30.0)
+    c, s = math.cos(turn), math.sin(turn)
+    offset = np.array([c * offset[0] - s * offset[1], s * offset[0] + c * offset[1], offset[2]])
+    offset[:2] *= 2.2
+    offset[2] *= 1.15
+    return (target + offset) * MM, target * MM
+
+
 def _frustum_pose(stage_from_camera: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(wxyz, position in metres) of a 4x4 similarity ``T_stage_from_camera`` (mm)."""
     pose = np.asarray(stage_from_camera, dtype=np.float64)
     scale = float(np.cbrt(np.linalg.det(pose[:3, :3])))
     return vtf.SO3.from_matrix(pose[:3, :3] / scale).wxyz, pose[:3, 3] * MM
+
+
+def _scene_centre_mm(console: Console) -> np.ndarray:
+    """The middle of the samples (their footprints' bounding box), else of the travel,
+    at the table, mm."""
+    scene = console.scene
+    if scene is not None and scene.samples:
+        corners = np.concatenate(
+            [np.asarray(s.footprint_xy_mm, dtype=np.float64) for s in scene.samples]
+        )
+        centre = (corners.min(axis=0) + corners.max(axis=0)) / 2
+        return np.array([centre[0], centre[1], 0.0])
+    return np.array([console.travel_mm[0] / 2, console.travel_mm[1] / 2, 0.0])
 
 
 def move_camera(console: Console, stage_from_camera: np.ndarray) -> None:
@@ -283,9 +348,15 @@ def show_live(
             faces=np.asarray(mesh.faces, dtype=np.uint32),
             color=(176, 178, 184),
         )
+    look_at = _scene_centre_mm(console)
+    position, target = overview_camera(stage_from_camera, look_at)
+    server.initial_camera.position = tuple(position)
+    server.initial_camera.look_at = tuple(target)
+    server.initial_camera.up = (0.0, 0.0, 1.0)
     with server.gui.add_folder("Live"):
         status = server.gui.add_markdown("waiting for the camera…")
     nodes["gui/live"] = status
+    shown = {"frames": 0, "since": time.monotonic(), "fps": 0.0}
 
     def on_event(event: object) -> None:
         if isinstance(event, CloudFrame):
@@ -304,10 +375,19 @@ def show_live(
                 else:
                     handle.points = points  # type: ignore[attr-defined]
                     handle.colors = event.colors  # type: ignore[attr-defined]
-            status.content = (
-                f"frame {event.frame_number}: {len(points):,} points, "
-                f"cloud made in {event.render_ms:.1f} ms"
-            )
+            shown["frames"] += 1
+            elapsed = time.monotonic() - shown["since"]
+            if elapsed >= 2.0:
+                shown["fps"] = shown["frames"] / elapsed
+                shown["frames"], shown["since"] = 0, time.monotonic()
+            rate = f", {shown['fps']:.0f} frames/s" if shown["fps"] else ""
+            # when it came (to the tenth of a second: every frame's line differs, so a
+            # watcher sees the feed is alive even when the picture does not change); the
+            # frame number tells a watcher which frame's points it was sent
+            now = time.time()
+            at = time.strftime("%H:%M:%S", time.localtime(now)) + f".{int(now * 10) % 10}"
+            status.content = f"frame {event.frame_number}: {len(points):,} points{rate} · {at}"
+            log.debug("frame %d cloud made in %.1f ms", event.frame_number, event.render_ms)
             server.flush()  # send now rather than in viser's next 1/60 s batch
         elif isinstance(event, ToolMoved):
             handle = nodes.get("/stage/tool")

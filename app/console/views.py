@@ -31,22 +31,50 @@ from hardware.interfaces import AudioClip, ProbeTrace
 log = logging.getLogger(__name__)
 MM = 0.001
 UNCLASSIFIED_RGB = (150, 150, 150)
-PLANNED_RGB = (235, 235, 235)
-MARKER_RADIUS_MM = 0.6
+PLANNED_RGB = (230, 0, 230)
+"""Planned targets: magenta, unlike every material's colour and the probability map's."""
+BOUNDARY_RGB = (255, 225, 0)
+"""The estimated boundary: yellow, which stands out on grey, green, black, red-brown and
+white samples and on both ends of the probability colours."""
+MARKER_RADIUS_MM = 1.0
+PINNED_WIDTH_PX = 320
+OBSERVER_HELP = (
+    "You are watching the bench live. Probes are coloured by the classifier's "
+    "probability (bar under **Scan**); click one for its force curve and sound. "
+    "**Sessions** replays past scans."
+)
+OPERATOR_HELP = (
+    "Draw an ROI on the sample (**Draw**), check the plan's magenta targets, then "
+    "**Run**. **E-STOP** stops the bench at once."
+)
 LIFT_MM = 1.5
 """Probes, map and boundary are drawn this far above the probed surface, so the live
 cloud's depth noise (about 1 mm at the camera's distance) does not hide them."""
 
 
-def _colormap_lut() -> npt.NDArray[np.uint8]:
-    import matplotlib
+PROBABILITY_STOPS_RGB = ((35, 85, 255), (165, 60, 200), (235, 35, 35))
+"""Probability 0, 0.5 and 1: saturated blue, violet, red. No stop is pale, so a probe
+of either class is clearly coloured even a few pixels across and under the scene's
+lights (a diverging map's white middle made P near 0.3 look white)."""
 
-    cmap = matplotlib.colormaps["coolwarm"]
-    return (np.asarray(cmap(np.linspace(0.0, 1.0, 256)))[:, :3] * 255).round().astype(np.uint8)
+
+def _colormap_lut() -> npt.NDArray[np.uint8]:
+    stops = np.asarray(PROBABILITY_STOPS_RGB, dtype=np.float64)
+    at = np.linspace(0.0, 1.0, 256)
+    where = np.linspace(0.0, 1.0, len(stops))
+    channels = [np.interp(at, where, stops[:, k]) for k in range(3)]
+    return np.column_stack(channels).round().astype(np.uint8)
 
 
 LUT = _colormap_lut()
-"""(256, 3) RGB: probability 0 (blue) through 0.5 (grey) to 1 (red)."""
+"""(256, 3) RGB: probability 0 (blue) through 0.5 (violet) to 1 (red)."""
+
+
+def probability_cmap() -> Any:
+    """The console's probability colours as a matplotlib colormap (for figures)."""
+    from matplotlib.colors import ListedColormap
+
+    return ListedColormap(LUT / 255.0, name="delineate-probability")
 
 
 def probability_rgb(p: npt.ArrayLike) -> npt.NDArray[np.uint8]:
@@ -134,15 +162,35 @@ def wav_bytes(clip: AudioClip) -> bytes:
     return buffer.getvalue()
 
 
-def audio_html(clip: AudioClip) -> str:
-    """An audio player for the clip (the two microphones as left and right)."""
-    import base64
+LISTENING_PEAK_DBFS = -1.0
+"""The player's clips are scaled (one gain for both channels) so their louder peak is at
+this level: contact microphones record far below full scale (simulated probes peak near
+-50 dBFS), which would play as silence."""
 
-    data = base64.b64encode(wav_bytes(clip)).decode("ascii")
+
+def listening_gain_db(clip: AudioClip, peak_dbfs: float = LISTENING_PEAK_DBFS) -> float:
+    """The gain (dB, one for both channels, at most +60) that brings the clip's louder
+    peak to ``peak_dbfs``; 0 for a silent clip."""
+    peak = float(np.max(np.abs(clip.samples))) if clip.samples.size else 0.0
+    if not np.isfinite(peak) or peak <= 0.0:
+        return 0.0
+    return float(min(60.0, peak_dbfs - 20.0 * np.log10(peak)))
+
+
+def audio_html(clip: AudioClip) -> str:
+    """An audio player for the clip: the two microphones as left and right, both scaled
+    by one gain to a listening level (shown)."""
+    import base64
+    from dataclasses import replace
+
+    gain_db = listening_gain_db(clip)
+    loud = replace(clip, samples=(clip.samples * 10.0 ** (gain_db / 20.0)).astype(np.float32))
+    data = base64.b64encode(wav_bytes(loud)).decode("ascii")
     return (
-        '<div style="font-size:0.8em">listen (left and right microphones)</div>'
-        f'<audio controls preload="none" style="width:100%" src="data:audio/wav;base64,{data}">'
-        "</audio>"
+        '<div style="font-size:0.8em">listen: left and right microphones, '
+        f"{gain_db:+.0f} dB for listening</div>"
+        f'<audio controls preload="metadata" style="width:100%" '
+        f'src="data:audio/wav;base64,{data}"></audio>'
     )
 
 
@@ -180,14 +228,19 @@ class ClientView:
         load_clip: ClipLoader | None = None,
         load_trace: TraceLoader | None = None,
         order: float = 10.0,
+        live_force: bool = True,
+        colour_class: str | None = None,
     ) -> None:
+        """``live_force``: show the live force of a bench (not in a review without one).
+        ``colour_class``: the class to colour by at first (default: the state's
+        boundary class, else its first)."""
         self.client = client
         self.state = state
         self.load_clip = load_clip
         self.load_trace = load_trace
         self._lock = threading.Lock()
         self._dirty = {"jobs", "probes", "progress", "force"}
-        self._class: str | None = state.classes[0] if state.classes else None
+        self._class: str | None = _default_class(state, colour_class)
         self._selected: tuple[int, int] | None = None
         self._shown_probes = -1
         self._shown_map: tuple[Any, ...] | None = None
@@ -197,16 +250,36 @@ class ClientView:
         self._probes_handle: Any = None
         self._handles: list[Any] = []
         gui = client.gui
+        # Safety and state never scroll away: a small panel of its own, floating over
+        # the bottom left of the 3D view, clear of the notifications at the top (the
+        # operator's E-STOP joins it; see OperatorPanel).
+        self.pinned_panel = gui.add_panel(order=-100)
+        self.pinned = self.pinned_panel.add_tab("Bench status", viser.Icon.ACTIVITY)
+        with self.pinned:
+            self._status = gui.add_markdown("**Idle**: no job yet", order=10)
+            self._progress = gui.add_progress_bar(0.0, animated=False, order=11, visible=False)
+            self._queue = gui.add_markdown("", order=12)
+            self._about = gui.add_markdown(OBSERVER_HELP, order=20)
+        self.pinned_panel.float(x=12, y=-12, width=PINNED_WIDTH_PX)
         self._status_folder = gui.add_folder("Scan", order=order)
         with self._status_folder:
-            self._status = gui.add_markdown("no job yet")
-            self._progress = gui.add_progress_bar(0.0, animated=False)
-            self._queue = gui.add_markdown("")
+            classes = list(state.classes)
             self._class_dropdown = gui.add_dropdown(
-                "Colour by", options=list(state.classes) or ["(no classifier)"]
+                "Colour by",
+                options=classes or ["(no classifier)"],
+                initial_value=self._class if self._class in classes else None,
+                visible=bool(classes),
             )
-            self._colour_bar = gui.add_html(colour_bar_html(self._class or "class"))
+            self._colour_bar = gui.add_html(
+                colour_bar_html(self._class or "class"), visible=bool(classes)
+            )
+            self._unclassified = gui.add_markdown(
+                "probes are not classified: no classifier is loaded", visible=not classes
+            )
             self._show_map = gui.add_checkbox("Probability map", initial_value=True)
+            self._live_force_note = gui.add_markdown(
+                "live force: shown while the tool descends", visible=live_force
+            )
             self._live_force = gui.add_uplot(
                 data=(np.zeros(1), np.zeros(1)),
                 series=(
@@ -216,10 +289,14 @@ class ClientView:
                 scales={"x": uplot.Scale(time=False, auto=True)},
                 title="live force",
                 aspect=2.0,
+                visible=False,
             )
         self._probe_folder = gui.add_folder("Probe", order=order + 1)
         with self._probe_folder:
-            self._probe_title = gui.add_markdown("no probe yet: the latest one shows here")
+            self._probe_title = gui.add_markdown(
+                "no probe yet: the latest probe shows here; click a probe in the scene to "
+                "show that one"
+            )
             self._curve = gui.add_uplot(
                 data=(np.zeros(1), np.zeros(1)),
                 series=(
@@ -229,14 +306,30 @@ class ClientView:
                 scales={"x": uplot.Scale(time=False, auto=True)},
                 title="force vs indentation",
                 aspect=1.6,
+                visible=False,
             )
             self._spectrogram = gui.add_image(
-                np.zeros((8, 8, 3), np.uint8), label="spectrograms (left, right; 0-8 kHz)"
+                np.zeros((8, 8, 3), np.uint8),
+                label="spectrograms (left, right; 0-8 kHz)",
+                visible=False,
             )
-            self._audio = gui.add_html("")
+            self._audio = gui.add_html("", visible=False)
             self._details = gui.add_markdown("")
+            self._mfcc_folder = gui.add_folder(
+                "MFCCs (advanced)", expand_by_default=False, visible=False
+            )
+            with self._mfcc_folder:
+                self._mfcc = gui.add_markdown("")
         self._class_dropdown.on_update(self._class_changed)
         self._show_map.on_update(lambda _event: self._mark_dirty("probes"))
+
+    def set_unclassified_note(self, text: str) -> None:
+        """What the Scan panel says when the probes have no probabilities (Markdown)."""
+        self._unclassified.content = text
+
+    def set_help(self, text: str) -> None:
+        """Replace the short explanation in the status panel (Markdown)."""
+        self._about.content = text
 
     # -- viewer choices ------------------------------------------------------------------
 
@@ -299,13 +392,20 @@ class ClientView:
             class_name = self._class
         if not dirty:
             return
-        if self.state.classes and self._class_dropdown.options != self.state.classes:
-            self._class_dropdown.options = self.state.classes
-            if class_name is None:
-                class_name = self.state.classes[0]
+        classes = tuple(self.state.classes)
+        if classes != tuple(self._class_dropdown.options) and (classes or class_name):
+            if classes:
+                self._class_dropdown.options = classes
+            if class_name not in classes:
+                class_name = _default_class(self.state, None)
                 with self._lock:
                     self._class = class_name
+            if class_name is not None:
+                self._class_dropdown.value = class_name
                 self._colour_bar.content = colour_bar_html(class_name)
+        self._class_dropdown.visible = bool(classes)
+        self._colour_bar.visible = bool(classes)
+        self._unclassified.visible = not classes
         probes, jobs = self.state.snapshot()
         if dirty & {"jobs", "progress"}:
             self._draw_status(jobs)
@@ -321,25 +421,18 @@ class ClientView:
 
     def _draw_status(self, jobs: dict[int, JobView]) -> None:
         current = self.state.current_job()
-        if current is None:
-            self._status.content = "no job yet"
-            self._progress.value = 0.0
-            self._queue.content = ""
-            return
-        total = current.total or 0
-        eta = f", about {current.eta_s:.0f} s left" if current.eta_s else ""
-        noun = {"scan": "scan", "home": "homing", "calibrate": "calibration"}[current.kind]
-        line = f"**job {current.id}** ({noun}): {current.state}"
-        if current.kind != "home" and total:
-            line += f" · {current.done}/{total} done{eta}"
-        if current.message:
-            line += f"\n\n{html.escape(current.message)}"
-        self._status.content = line
-        self._progress.value = 100.0 * current.done / total if total else 0.0
-        self._progress.animated = current.state == "running"
-        waiting = [v for v in jobs.values() if v.state == "queued"]
+        waiting = [v for v in jobs.values() if v.state == "queued" and v is not current]
+        self._status.content = status_words(current)
+        total = current.total if current is not None else None
+        running = current is not None and current.state in ("running", "paused")
+        self._progress.visible = bool(total) and running
+        if total and current is not None:
+            self._progress.value = 100.0 * current.done / total
+            self._progress.animated = current.state == "running"
         self._queue.content = (
-            "queued: " + ", ".join(f"job {v.id} ({v.kind})" for v in waiting) if waiting else ""
+            "next: " + ", ".join(f"job {v.id} ({_NOUNS.get(v.kind, v.kind)})" for v in waiting)
+            if waiting
+            else ""
         )
 
     def _draw_plan(self, jobs: dict[int, JobView]) -> None:
@@ -352,13 +445,16 @@ class ClientView:
                 )
             return
         targets = np.asarray(current.plan.targets, dtype=np.float64)
-        z = self.state.plan_height(current.id)
-        points = np.column_stack([targets, np.full(len(targets), z + LIFT_MM)]) * MM
+        if current.target_z_mm is not None and len(current.target_z_mm) == len(targets):
+            z = current.target_z_mm
+        else:
+            z = np.full(len(targets), self.state.plan_height(current.id))
+        points = np.column_stack([targets, z + LIFT_MM]) * MM
         scene.add_point_cloud(
             "/stage/plan",
             points=points.astype(np.float32),
             colors=PLANNED_RGB,
-            point_size=0.6 * MM,
+            point_size=1.0 * MM,
             point_shape="circle",
             precision="float32",
         )
@@ -432,8 +528,8 @@ class ClientView:
             scene.add_line_segments(
                 "/stage/boundary",
                 points=points.astype(np.float32),
-                colors=(20, 20, 20),
-                thickness=3.0,
+                colors=BOUNDARY_RGB,
+                thickness=4.0,
                 thickness_units="screen",
             )
         else:
@@ -446,6 +542,9 @@ class ClientView:
         _, t, f = live
         step = max(1, t.size // 1500)  # enough points for the plot's width
         self._live_force.data = (t[::step] - t[0], f[::step])
+        if not self._live_force.visible:
+            self._live_force.visible = True
+            self._live_force_note.visible = False
 
     def _draw_panel(self, probes: list[ProbeMark]) -> None:
         with self._lock:
@@ -473,16 +572,20 @@ class ClientView:
             depth = (z0 - trace.tool_z_mm[start : stop + 1]).astype(np.float64)
             force = trace.force_n[start : stop + 1].astype(np.float64)
             self._curve.data = (depth, force)
+            self._curve.visible = True
         else:
-            self._curve.data = (np.zeros(1), np.zeros(1))
+            self._curve.visible = False
         clip = self._clip_of(mark)
         if clip is not None and clip.samples.shape[0] >= 1024:
             self._spectrogram.image = spectrogram_image(clip)
             self._audio.content = audio_html(clip)
-        else:
-            self._spectrogram.image = np.full((8, 8, 3), 255, np.uint8)
-            self._audio.content = ""
+        self._spectrogram.visible = self._audio.visible = (
+            clip is not None and clip.samples.shape[0] >= 1024
+        )
         self._details.content = _details_markdown(mark)
+        mfcc = _mfcc_markdown(mark)
+        self._mfcc.content = mfcc
+        self._mfcc_folder.visible = bool(mfcc)
 
     def _clip_of(self, mark: ProbeMark) -> AudioClip | None:
         latest = self.state.latest_clip
@@ -502,11 +605,68 @@ class ClientView:
 
     def close(self) -> None:
         """Remove this view's GUI (the client's scene goes with the client)."""
-        for handle in (self._status_folder, self._probe_folder):
+        for handle in (self._status_folder, self._probe_folder, self.pinned_panel):
             try:
                 handle.remove()
             except Exception:
                 pass
+
+
+_NOUNS = {"scan": "scan", "home": "homing", "calibrate": "calibration"}
+_STATE_WORDS = {
+    "queued": "waiting to start",
+    "running": "running",
+    "paused": "paused",
+    "completed": "finished",
+    "cancelled": "cancelled",
+    "failed": "stopped",
+    "interrupted": "interrupted (the console stopped)",
+}
+
+
+def duration_words(seconds: float) -> str:
+    """``seconds`` as a person says it: "40 s", "3 min 20 s", "1 h 5 min"."""
+    seconds = max(0.0, float(seconds))
+    if seconds < 60:
+        return f"{seconds:.0f} s"
+    minutes, secs = divmod(int(round(seconds)), 60)
+    if minutes < 60:
+        return f"{minutes} min {secs:02d} s" if minutes < 10 else f"{minutes} min"
+    hours, minutes = divmod(minutes, 60)
+    return f"{hours} h {minutes} min"
+
+
+def status_words(current: JobView | None) -> str:
+    """The one-line status (Markdown) of the current job in plain words: what, its
+    state, probes done of the total and the time left; a stopped job's reason."""
+    if current is None:
+        return "**Idle**: no job yet"
+    noun = _NOUNS.get(current.kind, current.kind)
+    state = _STATE_WORDS.get(current.state, current.state)
+    if current.state == "failed":
+        head = f"**Alarm**: job {current.id} ({noun}) stopped"
+    else:
+        head = f"**{noun.capitalize()}** (job {current.id}): {state}"
+    parts = [head]
+    total = current.total or 0
+    if current.kind == "scan" and total:
+        parts.append(f"{current.done} of {total} probes done")
+        if current.state == "running" and current.eta_s:
+            parts.append(f"about {duration_words(current.eta_s)} left")
+    line = " · ".join(parts)
+    message = current.message
+    if message and not message.startswith(("from target", "resume from")):
+        line += f"\n\n{html.escape(message)}"
+    return line
+
+
+def _default_class(state: ScanState, wanted: str | None) -> str | None:
+    """The class a new view colours by: ``wanted``, else the state's class of interest,
+    else its first class (``None`` without classes)."""
+    for name in (wanted, state.focus_class):
+        if name and name in state.classes:
+            return name
+    return state.classes[0] if state.classes else None
 
 
 def _details_markdown(mark: ProbeMark) -> str:
@@ -522,13 +682,31 @@ def _details_markdown(mark: ProbeMark) -> str:
         lines.append("not classified (no model loaded)\n")
     else:
         lines.append("no features: the probe made no usable contact\n")
-    force = {k: v for k, v in mark.features.items() if not k.startswith("mfcc")}
+    force = {k: v for k, v in mark.features.items() if not _is_mfcc(k)}
     if force:
         lines.append("| feature | value |\n|---|---|")
         lines += [f"| {k} | {v:.4g} |" for k, v in sorted(force.items())]
-        mfcc = len(mark.features) - len(force)
-        if mfcc:
-            lines.append(f"\nplus {mfcc} MFCC means (both microphones)")
+    return "\n".join(lines)
+
+
+def _is_mfcc(name: str) -> bool:
+    return "mfcc" in name
+
+
+def _mfcc_markdown(mark: ProbeMark) -> str:
+    """The MFCC means as one table, a column per microphone ("" without any)."""
+    mfcc = {k: v for k, v in mark.features.items() if _is_mfcc(k)}
+    if not mfcc:
+        return ""
+    channels = sorted({k.split("_mfcc_")[0].removeprefix("mic_") for k in mfcc})
+    indices = sorted({k.split("_mfcc_")[-1] for k in mfcc})
+    lines = ["| MFCC | " + " | ".join(channels) + " |", "|---" * (len(channels) + 1) + "|"]
+    for i in indices:
+        cells = [
+            f"{mfcc[f'mic_{c}_mfcc_{i}']:.4g}" if f"mic_{c}_mfcc_{i}" in mfcc else ""
+            for c in channels
+        ]
+        lines.append(f"| {i} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 

@@ -149,10 +149,17 @@ class SerialBench:
         baud: int = wire.BAUD,
         connect_timeout_s: float = 8.0,
         clock: Callable[[], float] = time.monotonic,
+        status_silence_s: float = STATUS_SILENCE_S,
     ) -> None:
+        """``status_silence_s``: how long a motion command waits without a line from the
+        bench before it gives the link up, s (``STATUS_SILENCE_S``; longer for a bench
+        that runs behind real time, as the firmware does under a loaded simulator)."""
+        if not status_silence_s > 0:
+            raise ValueError(f"status_silence_s must be > 0 s, got {status_silence_s}")
         self.port = port
         self.baud = baud
         self.connect_timeout_s = connect_timeout_s
+        self.status_silence_s = float(status_silence_s)
         self.clock = clock
         self.malformed_lines = 0
         self.stray_samples = 0
@@ -562,7 +569,7 @@ class SerialBench:
             if pending.done.wait(wait):
                 return "runaway" if pending.runaway else "replied"
             now = time.monotonic()
-            if motion and now - max(self._heard_s, start) > STATUS_SILENCE_S:
+            if motion and now - max(self._heard_s, start) > self.status_silence_s:
                 return "silent"
             if now < deadline:
                 continue
@@ -613,7 +620,7 @@ class SerialBench:
         if outcome == "silent":
             return BenchTimeoutError(
                 f"{name}: the bench on {self.port} stopped answering status requests (not a "
-                f"line for {STATUS_SILENCE_S:g} s, after {waited_s:.1f} s of {name}){what}."
+                f"line for {self.status_silence_s:g} s, after {waited_s:.1f} s of {name}){what}."
                 + stopped
                 + advice
             )

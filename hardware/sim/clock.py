@@ -22,6 +22,7 @@ class SimClock:
         """In real time, simulated seconds per wall second (1: the bench's own pace)."""
         self._lock = threading.Lock()
         self._now = start_s
+        self._advanced = 0.0
         self._wall_origin = time.monotonic() - start_s / speed
 
     def set_speed(self, speed: float) -> None:
@@ -45,6 +46,15 @@ class SimClock:
                 self._now = max(self._now, self._wall_now())
             return self._now
 
+    @property
+    def advanced_s(self) -> float:
+        """Simulated time the devices have let pass (``advance``) since the clock was
+        made, s: the bench's own working time. Headless it is how far ``now()`` has
+        moved; in real time ``now()`` also moves while the host computes between
+        advances (it follows the wall clock), and this does not, whatever the load."""
+        with self._lock:
+            return self._advanced
+
     def advance(self, dt_s: float) -> float:
         """Let ``dt_s`` seconds pass (sleeping in real-time mode); returns the new time."""
         if dt_s < 0:
@@ -52,6 +62,7 @@ class SimClock:
         with self._lock:
             target = self._now + dt_s
             self._now = target
+            self._advanced += dt_s
         if self.realtime:
             delay = target - self._wall_now()
             if delay > 0:

@@ -125,6 +125,9 @@ class Scene:
     materials: dict[str, Material] = field(repr=False)
     seed: int = 0
     source: Path | None = None
+    boundary_of: str = ""
+    """The material whose boundary is sought (what the console colours by and an active
+    search looks for at first); the last sample's material unless the file says."""
 
     def sample(self, name: str) -> Sample:
         """The sample called ``name``; ``KeyError`` lists the names there are."""
@@ -179,6 +182,8 @@ def parse_scene(table: dict, *, source: Path | None = None) -> Scene:
     camera_fields = root.table("camera")
     assert camera_fields is not None
     camera = _parse_camera(camera_fields)
+    used = sorted({s.material for s in samples})
+    boundary_of = root.str("boundary_of", default=samples[-1].material, choices=used)
     root.reject_unknown()
     return Scene(
         name=name,
@@ -190,6 +195,7 @@ def parse_scene(table: dict, *, source: Path | None = None) -> Scene:
         materials=materials,
         seed=seed,
         source=source,
+        boundary_of=boundary_of,
     )
 
 

@@ -11,7 +11,13 @@ tool in view, 640x480): the median time per frame of
 
 The anchors are the two libraries in the same run; ``speedup_vs_best`` is the faster of
 them over ours (goal >= 3). ``sim_camera_fps`` is the simulated camera's frame rate with
-the tool moving (goal >= 15). Prints one JSON line.
+the tool moving (goal >= 15). The tool's own points: ``tool_mask_ms`` tests the cropped
+cloud against the tool's volume at the frame's tip (``app.tool_mask.inside_tool``),
+``tool_mask_full_frame_ms`` the uncropped cloud of every pixel, and ``tool_crop_feed_ms``
+is what the live feed pays per frame (``app.live.without_tool`` on the 1.5 mm decimated
+cloud at the tip before and after the frame, here 1 mm apart, colors and pixels
+compacted with the points). Goal: a small part of the 66 ms a frame has at 15 fps.
+Prints one JSON line.
 
     .venv/bin/python tests/benchmarks/bench_pointcloud.py [--quick]
 """
@@ -28,7 +34,10 @@ import numpy as np
 import open3d as o3d
 import pyrealsense2 as rs
 
-from analysis.geometry import CloudProjector
+from analysis.geometry import CloudProjector, voxel_decimate
+from app.live import without_tool
+from app.tool_mask import ToolVolume, inside_tool
+from hardware.interfaces import StagePosition
 from hardware.realsense_software import SoftwareD435i, depth_mm_to_z16
 from hardware.sim.camera import SimCamera
 from hardware.sim.scene import load_scene
@@ -107,6 +116,22 @@ def main() -> None:
 
     o3d_ms = median_ms(open3d_cloud, n_frames, repeats)
 
+    volume = ToolVolume()
+    clouds = [projector.points(d).points_mm for d in depths]
+    mask_ms = median_ms(lambda i: inside_tool(clouds[i], tips[i], volume), n_frames, repeats)
+    removed = [int(inside_tool(clouds[i], tips[i], volume).sum()) for i in range(n_frames)]
+    full = CloudProjector(camera.intrinsics, pose)
+    full_clouds = [full.points(d).points_mm for d in depths]
+    full_mask_ms = median_ms(
+        lambda i: inside_tool(full_clouds[i], tips[i], volume), n_frames, repeats
+    )
+    streamed = [voxel_decimate(projector.points(f.depth_mm, f.color), 1.5) for f in frames]
+    moved = [
+        {StagePosition(*tips[i]), StagePosition(tips[i][0] + 1.0, *tips[i][1:])}
+        for i in range(n_frames)
+    ]
+    feed_ms = median_ms(lambda i: without_tool(streamed[i], moved[i], volume), n_frames, repeats)
+
     # the three agree on where the points are (same pixels, same pose)
     reference = rs_cloud(0)
     valid = z16[0].ravel() > 0
@@ -126,6 +151,12 @@ def main() -> None:
                 "ours_points_median": int(np.median(ours_points)),
                 "max_disagreement_with_rs_mm": round(disagreement, 5),
                 "sim_camera_fps": round(sim_fps, 1),
+                "tool_mask_ms": round(mask_ms, 3),
+                "tool_points_removed_median": int(np.median(removed)),
+                "tool_mask_full_frame_ms": round(full_mask_ms, 3),
+                "full_frame_points_median": int(np.median([len(c) for c in full_clouds])),
+                "tool_crop_feed_ms": round(feed_ms, 3),
+                "streamed_points_median": int(np.median([len(c) for c in streamed])),
                 "goal_speedup_vs_best": 3,
                 "goal_sim_camera_fps": 15,
                 "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
