@@ -22,6 +22,7 @@ from tests.test_console_browser import ARGS, CHROMIUM, open_page
 from tests.test_console_e2e import FINAL, _client_of, _look_down, _screen_of, _screenshot, _wait
 
 VIEWPORT = {"width": 1600, "height": 1000}
+SMALL_VIEWPORT = {"width": 1200, "height": 800}
 SPEED = 20.0
 TOP_Z_MM = 17.0  # concentric: the TPU top
 CENTRE_MM = (100.0, 100.0)
@@ -110,6 +111,8 @@ def test_estop_in_view_vertices_visible_clamps_explained_and_active_plan_runs(co
         assert estop.evaluate(UNCOVERED), "the E-STOP is out of view or covered"
         _screenshot(page, "ux-scrolled")
         say("E-STOP in view")
+        # the rest at the e2e test's size: software WebGL costs CPU by the pixel
+        page.set_viewport_size(SMALL_VIEWPORT)
 
         # A value out of range is clamped, and the notification says what and why.
         depth = page.get_by_label("Depth limit (mm)")
@@ -192,5 +195,6 @@ def test_estop_in_view_vertices_visible_clamps_explained_and_active_plan_runs(co
         assert 3 <= len(done) <= BUDGET
         assert all(m.probabilities is not None for m in done if m.features)
         page.wait_for_selector(f"text=job {job}")
+        page.set_viewport_size(VIEWPORT)
         _screenshot(page, "ux-active-done")
         browser.close()
