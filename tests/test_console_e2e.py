@@ -7,6 +7,7 @@ Screenshots are kept in ``test-artifacts/console/`` (the README shows one).
 
 from __future__ import annotations
 
+import contextlib
 import io
 import math
 import threading
@@ -94,23 +95,26 @@ def _coloured_pixels(image: np.ndarray, box, centre_px, radius_px: float) -> int
     return int(((blue | red) & near).sum())
 
 
-@pytest.fixture
-def console_app(tmp_path, concentric_model):
-    bench = build_bench(SimBenchConfig(scene="concentric", realtime=True, speed=SPEED))
+@contextlib.contextmanager
+def concentric_console(session_dir: Path, model, speed: float):
+    """A console on the real-time simulated concentric stack at ``speed``, calibrated,
+    colouring by ``model``, its live cloud at 1 frame/s; closed with its bench."""
+    bench = build_bench(SimBenchConfig(scene="concentric", realtime=True, speed=speed))
     bench.stage_from_camera = bench.camera.stage_from_camera  # type: ignore[attr-defined]
     app = open_console(
-        bench,
-        load_scene("concentric"),
-        tmp_path / "session",
-        model=concentric_model,
-        port=0,
-        live_fps=1.0,
+        bench, load_scene("concentric"), session_dir, model=model, port=0, live_fps=1.0
     )
     try:
         yield app
     finally:
         app.close()
         bench.close()
+
+
+@pytest.fixture
+def console_app(tmp_path, concentric_model):
+    with concentric_console(tmp_path / "session", concentric_model, SPEED) as app:
+        yield app
 
 
 def _client_of(app: ConsoleApp, known: set[int]):

@@ -14,12 +14,16 @@ import time
 import numpy as np
 import pytest
 
-from app.benches import build_bench
-from app.config import SimBenchConfig
-from app.console.app import open_console
-from hardware.sim.scene import load_scene
 from tests.test_console_browser import ARGS, CHROMIUM, open_page
-from tests.test_console_e2e import FINAL, _client_of, _look_down, _screen_of, _screenshot, _wait
+from tests.test_console_e2e import (
+    FINAL,
+    _client_of,
+    _look_down,
+    _screen_of,
+    _screenshot,
+    _wait,
+    concentric_console,
+)
 
 VIEWPORT = {"width": 1600, "height": 1000}
 SMALL_VIEWPORT = {"width": 1200, "height": 800}
@@ -64,21 +68,8 @@ def _cyan_pixels(image: np.ndarray, centre_px, radius_px: float) -> int:
 
 @pytest.fixture
 def console_app(tmp_path, concentric_model):
-    bench = build_bench(SimBenchConfig(scene="concentric", realtime=True, speed=SPEED))
-    bench.stage_from_camera = bench.camera.stage_from_camera  # type: ignore[attr-defined]
-    app = open_console(
-        bench,
-        load_scene("concentric"),
-        tmp_path / "session",
-        model=concentric_model,
-        port=0,
-        live_fps=1.0,
-    )
-    try:
+    with concentric_console(tmp_path / "session", concentric_model, SPEED) as app:
         yield app
-    finally:
-        app.close()
-        bench.close()
 
 
 def test_estop_in_view_vertices_visible_clamps_explained_and_active_plan_runs(console_app):
