@@ -161,3 +161,16 @@ def test_bench_delineation_prints_one_json_line_per_scene(tmp_path):
         assert set(figures["probes_to_reach_raster"]) == {"spokes", "active"}
         assert isinstance(figures["goal_met"], bool)
         assert (tmp_path / f"delineation_{figures['scene']}.png").stat().st_size > 10_000
+
+
+def test_bench_network_prints_one_json_line():
+    figures = one_json_line("bench_network.py")
+    static = figures["static"]
+    assert 0 < static["bytes_per_s_per_observer"] < static["whole_cloud_bytes_per_s"]
+    assert 0 < static["within_voxel_share"] <= 1 and 0 < static["within_voxel_share_raw"] <= 1
+    shaped = figures["shaped"]
+    for client in ("operator", "observer_10mbit"):
+        assert shaped[client]["hz"] > 0 and shaped[client]["age_ms_p90"] > 0, client
+    assert figures["observers_many"]["min_client_hz"] > 0
+    assert figures["stalled"]["catch_up_s"] is not None
+    assert set(figures["meets_goal"]) >= {"static_bytes", "shaped_age", "many_observers"}

@@ -60,13 +60,15 @@ def test_the_console_shows_the_frustum_the_cloud_and_the_moving_tool(bench_and_c
         assert np.allclose(console.nodes["/stage/camera"].position, pose[:3, 3] * MM)
         feed = LiveFeed(camera, pose, bus, tool=bench.position, crop_box_mm=BOX)
         first = feed.step()
-        cloud = console.nodes["/stage/cloud"]
-        assert cloud.points.shape == (len(first.points_mm), 3)  # type: ignore[attr-defined]
+        stream = console.cloud
+        assert stream is not None and stream.frame_number == first.frame_number
+        tiled = [stream.tiles.tile(t) for t in range(stream.tiles.n_tiles)]
+        assert sum(len(t.points_mm) for t in tiled if t is not None) == len(first.points_mm)
         assert np.allclose(console.nodes["/stage/tool"].position, (0.070, 0.090, 0.040))
         bench.move_to(120.0, 60.0, 45.0)
         second = feed.step()
         assert np.allclose(console.nodes["/stage/tool"].position, (0.120, 0.060, 0.045))
-        assert cloud.points.shape == (len(second.points_mm), 3)  # type: ignore[attr-defined]
+        assert stream.frame_number == second.frame_number
         assert "points" in console.nodes["gui/live"].content  # type: ignore[attr-defined]
     finally:
         console.stop()
@@ -106,7 +108,8 @@ def test_a_camera_lost_mid_run_ends_the_feed_with_a_notice_and_the_console_lives
         assert not feed.running and feed.frames == 1
         assert lost and "unplugged" in lost[0].message
         assert "camera lost" in console.nodes["gui/live"].content  # type: ignore[attr-defined]
-        assert "/stage/cloud" in console.nodes  # the last cloud stays on screen
+        # the last cloud stays on screen
+        assert console.cloud is not None and console.cloud.frame_number >= 0
         import urllib.request
 
         assert urllib.request.urlopen(console.url, timeout=5).status == 200

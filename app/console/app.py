@@ -213,6 +213,10 @@ def open_console(
     models = review_models(model_dirs, [Path(model_path)] if model_path else [])
     reviews: dict[int, ReviewPanel] = {}
 
+    def _show_cloud(client_id: int, shown: bool) -> None:
+        if console.cloud is not None:
+            console.cloud.set_visible(client_id, shown)
+
     @doors.on_admitted
     def _(client: Any) -> None:
         view = ClientView(client, state, load_clip=reader_lock)
@@ -224,6 +228,7 @@ def open_console(
             sessions=lambda: console_sessions(session_dir),
             models=models,
             live_state=state,
+            live_cloud=lambda shown, client_id=client.client_id: _show_cloud(client_id, shown),
         )
         if client.client_id not in server.get_clients():
             # viser runs this on its thread pool: the browser may have left (and its

@@ -62,6 +62,8 @@ import viser.infra._infra as viser_infra
 from viser import _gui_handles, _messages
 from viser.infra import ClientId
 
+from app.console.link_meter import LinkMeter, MeteredSocket
+
 log = logging.getLogger(__name__)
 
 MAX_FRAME_BYTES = 1024 * 1024
@@ -191,6 +193,7 @@ class ConsoleGuard:
         self._tasks: set[asyncio.Task[None]] = set()
         self._websock = server._websock_server
         self._connections: dict[int, Any] = {}
+        self._meters: dict[int, LinkMeter] = {}
         # Found by the guarded consumer and producer before any socket counts as known:
         # a socket registered below is then guarded, one before it is cut as unknown.
         _GUARDS.add(self)
@@ -202,10 +205,27 @@ class ConsoleGuard:
     def _socket_opened(self, connection: Any) -> None:
         self._connections[connection.client_id] = connection
 
+    def link_meter(self, client_id: int) -> LinkMeter:
+        """The meter of ``client_id``'s socket (made on first use; dropped when it
+        closes)."""
+        with self._lock:
+            meter = self._meters.get(client_id)
+            if meter is None:
+                meter = self._meters[client_id] = LinkMeter()
+            return meter
+
+    def unsent_messages(self, client_id: int) -> int:
+        """Messages waiting in ``client_id``'s own (not the shared) viser buffer."""
+        state = self._websock._client_state_from_id.get(client_id)
+        if state is None:
+            return 0
+        return len(state.message_buffer.message_from_id)
+
     def _socket_closed(self, connection: Any) -> None:
         client_id = connection.client_id
         self._connections.pop(client_id, None)
         with self._lock:
+            self._meters.pop(client_id, None)
             self._registered.discard(client_id)
             self._admitted.discard(client_id)
             self._admit_events.pop(client_id, None)
@@ -706,7 +726,7 @@ async def _guarded_producer(
 ) -> None:
     """viser's producer for ``buffer``, after the guard's checks: nothing for a socket
     of a foreign origin (its consumer closes it), and the shared scene only once the
-    socket is admitted."""
+    socket is admitted. Its sends are metered (``LinkMeter``)."""
     assert _ORIGINAL_PRODUCER is not None
     guard = _guard_of(websocket, client_id)
     if guard is not None:
@@ -714,6 +734,7 @@ async def _guarded_producer(
             return
         if buffer is guard._websock._broadcast_buffer:
             await guard._wait_admitted(client_id)
+        websocket = MeteredSocket(websocket, guard.link_meter(client_id))
     await _ORIGINAL_PRODUCER(
         websocket, buffer, client_id, backlog_done_message=backlog_done_message
     )

@@ -202,6 +202,7 @@ class ReviewPanel:
         sessions: Callable[[], list[Path]],
         models: Callable[[], list[Path]] = list,
         live_state: ScanState | None = None,
+        live_cloud: Callable[[bool], None] | None = None,
         order: float = 30.0,
         relist_s: float = RELIST_S,
     ) -> None:
@@ -211,6 +212,8 @@ class ReviewPanel:
         self.sessions = sessions
         self.models = models
         self.live_state = live_state
+        self.live_cloud = live_cloud
+        """Shows (``True``) or hides this browser's live cloud (``None``: it has none)."""
         self.timeline: SessionTimeline | None = None
         self.moment: Moment | None = None
         self.reclassified: Reclassified | None = None
@@ -390,9 +393,8 @@ class ReviewPanel:
         with self.client.atomic():
             if cloud_key != self._shown_cloud:  # a new keyframe (or none): send it once
                 # Hide the live cloud and tool in this browser while it reviews.
-                scene.add_point_cloud(
-                    "/stage/cloud", points=np.zeros((0, 3), np.float32), colors=(0, 0, 0)
-                )
+                if self.live_cloud is not None:
+                    self.live_cloud(False)
                 scene.add_frame("/stage/tool", show_axes=False)
                 if cloud is not None:
                     points, colours = cloud
@@ -432,8 +434,10 @@ class ReviewPanel:
             return
         self.timeline, self.moment, self.reclassified = None, None, None
         self._shown_cloud = None
-        for name in ("/stage/cloud", "/stage/tool", "/stage/review_cloud", "/stage/review_tool"):
+        for name in ("/stage/tool", "/stage/review_cloud", "/stage/review_tool"):
             self._remove_node(name)
+        if self.live_cloud is not None:
+            self.live_cloud(True)
         # The live scan's own loaders: the reviewed session's reader would look a live
         # probe's id up in the wrong session (another probe's sound, or none).
         load_clip, load_trace = self._live_loaders

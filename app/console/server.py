@@ -23,6 +23,7 @@ import viser.transforms as vtf
 
 from app.access import allowed_origins, origin_of
 from app.bus import CloudFrame, DeviceLost, EventBus, ToolMoved
+from app.console.cloud_stream import CloudStream
 from app.console.guard import ConsoleGuard, install_guard
 from hardware.interfaces import CameraIntrinsics
 from hardware.sim.meshes import sample_meshes, workspace_edges
@@ -84,6 +85,8 @@ class Console:
     nodes: dict[str, object] = field(default_factory=dict)
     public_url: str | None = None
     """The address a reverse proxy in front serves the console at (``None``: none)."""
+    cloud: CloudStream | None = None
+    """The live cloud's per-browser stream (``show_live``)."""
 
     @property
     def urls(self) -> list[str]:
@@ -321,10 +324,13 @@ def show_live(
     *,
     tool_mesh: trimesh.Trimesh | None = None,
     audience: Callable[[], Mapping[int, viser.ClientHandle]] | None = None,
+    voxel_mm: float = 1.5,
 ) -> Callable[[], None]:
     """Show the camera frustum, the live cloud and the tool; follow the bus's
     ``CloudFrame``, ``ToolMoved`` and ``DeviceLost`` events. Returns an unsubscribe.
-    ``audience()``: the browsers a lost device is told to (default: every client)."""
+    ``audience()``: the browsers a lost device is told to (default: every client).
+    The cloud goes to each browser through ``console.cloud`` (``CloudStream``: tiles
+    sent when they change, at each link's pace); ``voxel_mm`` is the feed's voxel."""
     audience = audience or console.server.get_clients
     server, nodes = console.server, console.nodes
     rotation, position = _frustum_pose(stage_from_camera)
@@ -356,25 +362,20 @@ def show_live(
     with server.gui.add_folder("Live"):
         status = server.gui.add_markdown("waiting for the camera…")
     nodes["gui/live"] = status
+    guard = console.guard
+    stream = console.cloud = CloudStream(
+        server,
+        ((0.0, 0.0), (console.travel_mm[0], console.travel_mm[1])),
+        voxel_mm=voxel_mm,
+        meter_of=guard.link_meter,
+        unsent_of=guard.unsent_messages,
+        admitted=guard.is_admitted,
+    )
     shown = {"frames": 0, "since": time.monotonic(), "fps": 0.0}
 
     def on_event(event: object) -> None:
         if isinstance(event, CloudFrame):
-            points = np.ascontiguousarray(event.points_mm, dtype=np.float32) * np.float32(MM)
-            handle = nodes.get("/stage/cloud")
-            with server.atomic():  # points and colours of one frame go out together
-                if handle is None:
-                    nodes["/stage/cloud"] = server.scene.add_point_cloud(
-                        "/stage/cloud",
-                        points=points,
-                        colors=event.colors,
-                        point_size=1.5 * MM,
-                        point_shape="square",
-                        precision="float16",
-                    )
-                else:
-                    handle.points = points  # type: ignore[attr-defined]
-                    handle.colors = event.colors  # type: ignore[attr-defined]
+            stream.publish(event.frame_number, event.points_mm, event.colors)
             shown["frames"] += 1
             elapsed = time.monotonic() - shown["since"]
             if elapsed >= 2.0:
@@ -382,11 +383,11 @@ def show_live(
                 shown["frames"], shown["since"] = 0, time.monotonic()
             rate = f", {shown['fps']:.0f} frames/s" if shown["fps"] else ""
             # when it came (to the tenth of a second: every frame's line differs, so a
-            # watcher sees the feed is alive even when the picture does not change); the
-            # frame number tells a watcher which frame's points it was sent
+            # watcher sees the feed is alive even when the picture does not change)
             now = time.time()
             at = time.strftime("%H:%M:%S", time.localtime(now)) + f".{int(now * 10) % 10}"
-            status.content = f"frame {event.frame_number}: {len(points):,} points{rate} · {at}"
+            points = len(event.points_mm)
+            status.content = f"frame {event.frame_number}: {points:,} points{rate} · {at}"
             log.debug("frame %d cloud made in %.1f ms", event.frame_number, event.render_ms)
             server.flush()  # send now rather than in viser's next 1/60 s batch
         elif isinstance(event, ToolMoved):

@@ -43,9 +43,10 @@ process.
 
 ``breakdown`` says where the server's time goes, measured in this process without a
 network. For the same frames decimated at 1, 1.5, 2 and 3 mm it gives the points, the
-bytes of one client's messages, ``publish_ms`` (the bus callback: the mm→m scale,
-viser's float16 cast, compare and copies, and queueing) and ``encode_ms_per_client``
-(viser's per-client window encoding: placeholders, msgpack, zstd, the join).
+bytes of a whole frame's window (what a joining browser gets), ``publish_ms`` (the bus
+callback: the tiles' change detection and queueing, no browser connected) and
+``encode_ms_per_client`` (viser's window encoding of a whole frame: placeholders,
+msgpack, zstd, the join).
 
 Anchor: the goal figures. The goal is 15 Hz to every client, and a frame on the
 wire within one frame period (66 ms). ``meets_goal`` holds for a client count when
@@ -82,9 +83,11 @@ from viser_wire import ViserWireClient, WireFrame, WireMessage, tls_client_conte
 
 GOAL_HZ = 15.0
 GOAL_DELAY_MS = 66.0
-CLOUD = "/stage/cloud"
-STATUS = re.compile(r"^frame (\d+):")
-"""The Live markdown's text for a frame (``show_live``): ``frame N: ...``."""
+CLOUD = "/stage/cloud/"
+"""The live cloud's tiles (``CloudStream``): per-client nodes under this name."""
+STATUS = re.compile(r"^cloud frame (\d+) ")
+"""A browser's own **Your view** text, sent with the tiles of each frame it is given
+(``CloudStream``): ``cloud frame N · ...``."""
 
 Record = tuple[float, int, float, int, int, int]
 """One websocket frame at an observer: (receive perf_counter s, bytes, server stamp s,
@@ -112,7 +115,9 @@ def observe(
             status = -1
             for message in messages:
                 data = message.data
-                if message.type == "SceneNodeUpdateMessage" and data.get("name") == CLOUD:
+                if message.type == "SceneNodeUpdateMessage" and str(
+                    data.get("name", "")
+                ).startswith(CLOUD):
                     updates = data.get("updates", {})
                     if "points" in updates:
                         points += message.buffer_nbytes(updates["points"])
@@ -396,7 +401,6 @@ def breakdown(scene: Any, camera: Any, box: Any, n: int) -> list[dict[str, Any]]
         console, bus = start(scene, camera)
         try:
             publish(bus, frames, 0)
-            cloud = console.nodes[CLOUD]
             status_uuid = console.nodes["gui/live"]._impl.uuid  # type: ignore[attr-defined]
             publish_ms, encode_ms, sizes = [], [], []
             zstd = zstandard.ZstdCompressor(level=1)
@@ -404,10 +408,13 @@ def breakdown(scene: Any, camera: Any, box: Any, n: int) -> list[dict[str, Any]]
                 start_s = time.perf_counter()
                 publish(bus, frames, number)
                 publish_ms.append((time.perf_counter() - start_s) * 1e3)
-                # the window a client gets for this frame, as viser's producer encodes it
+                # the window of a whole frame (what a joining browser gets, and what
+                # every browser got each frame before the tiles), as viser encodes it
+                whole = frames.clouds[number % len(frames.clouds)]
+                points = (whole.points_mm * np.float32(0.001)).astype(np.float16)
                 window = [
-                    _messages.SceneNodeUpdateMessage(CLOUD, {"points": cloud.points.copy()}),
-                    _messages.SceneNodeUpdateMessage(CLOUD, {"colors": cloud.colors.copy()}),
+                    _messages.SceneNodeUpdateMessage(CLOUD, {"points": points}),
+                    _messages.SceneNodeUpdateMessage(CLOUD, {"colors": whole.colors.copy()}),
                     _messages.GuiUpdateMessage(
                         status_uuid, {"_markdown": f"frame {number}: 26,000 points"}
                     ),
