@@ -104,9 +104,9 @@ class LiveFeed:
             colors=cloud.colors,
             render_ms=(time.perf_counter() - started) * 1e3,
         )
-        self.bus.publish(event)
-        if after is not None:
+        if after is not None:  # first: the console draws the tool with the frame's cloud
             self.bus.publish(ToolMoved(frame.time_s, 0, after.x_mm, after.y_mm, after.z_mm))
+        self.bus.publish(event)
         self.frames += 1
         return event
 

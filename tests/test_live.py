@@ -33,7 +33,7 @@ def test_a_feed_step_publishes_a_cropped_decimated_cloud_and_the_tool(bench_and_
     bus.subscribe(seen.append)
     feed = LiveFeed(camera, camera.stage_from_camera, bus, tool=bench.position, crop_box_mm=BOX)
     event = feed.step()
-    cloud, tool = seen
+    tool, cloud = seen  # the tool first: the console moves it with the frame's cloud
     assert cloud is event and isinstance(cloud, CloudFrame) and isinstance(tool, ToolMoved)
     points = np.asarray(cloud.points_mm)
     assert 5_000 < len(points) < 200_000
@@ -64,10 +64,10 @@ def test_the_console_shows_the_frustum_the_cloud_and_the_moving_tool(bench_and_c
         assert stream is not None and stream.frame_number == first.frame_number
         tiled = [stream.tiles.tile(t) for t in range(stream.tiles.n_tiles)]
         assert sum(len(t.points_mm) for t in tiled if t is not None) == len(first.points_mm)
-        assert np.allclose(console.nodes["/stage/tool"].position, (0.070, 0.090, 0.040))
+        assert np.allclose(stream.tool_position_m, (0.070, 0.090, 0.040))  # type: ignore[arg-type]
         bench.move_to(120.0, 60.0, 45.0)
         second = feed.step()
-        assert np.allclose(console.nodes["/stage/tool"].position, (0.120, 0.060, 0.045))
+        assert np.allclose(stream.tool_position_m, (0.120, 0.060, 0.045))  # type: ignore[arg-type]
         assert stream.frame_number == second.frame_number
         assert "points" in console.nodes["gui/live"].content  # type: ignore[attr-defined]
     finally:

@@ -226,6 +226,7 @@ class ViserWireClient:
             compression=None,  # viser's server turns compression off
             proxy=None,  # websockets would otherwise honour http(s)_proxy for loopback
             open_timeout=open_timeout_s,
+            ping_interval=None,  # a browser never pings; it only answers the server's
             **extra,
         )
         self._thread = threading.Thread(

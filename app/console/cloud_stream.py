@@ -5,7 +5,7 @@ only when its content changed beyond the sensor's noise. Each browser has its ow
 of the tiles (per-client scene nodes under ``/stage/cloud``), so each is sent what it
 lacks when its link can take it:
 
-* A browser is *ready* when viser holds nothing unsent for it and its socket's backlog
+* A browser is *ready* when viser holds (almost) nothing unsent for it and its socket's backlog
   (``LinkMeter``: written, not yet confirmed by the browser) is at most
   ``backlog_bytes``. A frame that finds it busy is not queued: it is marked stale, and
   the browser gets the newest tiles as soon as its socket confirms the backlog.
@@ -18,11 +18,16 @@ lacks when its link can take it:
   frame it has, its update rate and how far behind it is (from the frame's time to the
   confirmation of the message that carried it).
 * A browser that connects gets every tile at once.
+* With ``tool_mesh``, each browser has its own tool, moved with the frame's tiles in
+  the same message: one message per browser and frame carries all that moves.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
+import math
+import statistics
 import threading
 import time
 from collections import deque
@@ -33,6 +38,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 import viser
+from viser import _messages
 
 from app.console.cloud_tiles import CloudTiles, TileContent
 from app.console.link_meter import LinkMeter
@@ -44,10 +50,16 @@ QUALITIES = ("auto", "full", "light")
 BACKLOG_BYTES = 64_000
 """A browser's socket may have this much unconfirmed before it is sent more: about
 50 ms of a 10 Mbit/s link, a few frames' changes, a fifth of a whole cloud."""
+UNSENT_MESSAGES = 16
+"""A browser is ready while viser holds at most this many messages for it (its own
+panels' updates may be passing through when a frame comes)."""
 AUTO_LIGHT_SKIPS = 0.4
 AUTO_FULL_SKIPS = 0.05
 AUTO_HOLD_S = 10.0
+TOOL_RGB = (176, 178, 184)
 STATS_WINDOW_S = 2.0
+STATUS_REFRESH_S = 0.5
+"""How often a browser's rate and delay in its panel are worked out again, s."""
 
 
 @dataclass
@@ -70,8 +82,12 @@ class _Viewer:
     quality: str = "auto"
     level: str = "full"
     level_since_s: float = 0.0
-    sent: dict[int, tuple[int, str]] = field(default_factory=dict)
-    nodes: dict[int, Any] = field(default_factory=dict)
+    sent_versions: npt.NDArray[np.int64] | None = None
+    """The version of each tile this browser has (-1: none), shape (n_tiles,)."""
+    sent_level: str = "full"
+    """The detail of the tiles it has (all alike: a change of detail resends them)."""
+    nodes: dict[int, str] = field(default_factory=dict)
+    """The scene name of each tile this browser has."""
     stale: bool = False
     frame_number: int = -1
     in_transit: deque[tuple[float, float, int]] = field(default_factory=deque)
@@ -80,6 +96,10 @@ class _Viewer:
     offers: deque[tuple[float, bool]] = field(default_factory=deque)
     delays: deque[tuple[float, float]] = field(default_factory=deque)
     status: Any = None
+    tool: Any = None
+    tool_version: int = -1
+    shown: ViewerStats = field(default_factory=ViewerStats)
+    stats_at: float = -math.inf
     started: bool = False
     hidden: bool = False
     lock: threading.Lock = field(default_factory=threading.Lock)
@@ -105,6 +125,7 @@ class CloudStream:
         admitted: Callable[[int], bool] = lambda _: True,
         backlog_bytes: int = BACKLOG_BYTES,
         clock: Callable[[], float] = time.perf_counter,
+        tool_mesh: tuple[npt.NDArray[np.float32], npt.NDArray[np.uint32]] | None = None,
     ) -> None:
         (x0, y0), (x1, y1) = area_mm
         self.server = server
@@ -120,6 +141,11 @@ class CloudStream:
         """When the newest frame was published (``clock``)."""
         self.changed_tiles: list[int] = []
         """The tiles the newest frame republished."""
+        self.tool_mesh = tool_mesh
+        self.tool_position_m: tuple[float, float, float] | None = None
+        """The tool's newest position (stage frame, m), drawn in each browser with the
+        frame's tiles (``move_tool``)."""
+        self._tool_version = 0
         self._viewers: dict[int, _Viewer] = {}
         self._lock = threading.Lock()
         self._tiles_lock = threading.Lock()
@@ -146,9 +172,36 @@ class CloudStream:
             self.frame_number = frame_number
             self.frame_time_s = self.clock() if frame_time_s is None else frame_time_s
             self.changed_tiles = changed
-        for viewer in self._current_viewers():
-            self._offer(viewer, fresh=True)
+        self._on_loop(self._offer_all)
         return changed
+
+    def _offer_all(self) -> None:
+        for viewer in self._current_viewers():
+            try:
+                self._offer(viewer, fresh=True)
+            except Exception:  # a browser that left meanwhile; its disconnect follows
+                log.debug("send to client %d failed", viewer.client.client_id, exc_info=True)
+
+    def _on_loop(self, call: Callable[[], None]) -> None:
+        """Run ``call`` on viser's event loop (where the sockets' confirmations arrive
+        and the messages are encoded), else here. One thread then does all the sending:
+        a second thread building messages would hold the interpreter while the loop
+        waits for it at every socket write."""
+        loop = getattr(self.server._websock_server, "_background_event_loop", None)  # pyright: ignore[reportPrivateUsage]
+        if loop is None or loop.is_closed():
+            call()
+            return
+        try:
+            loop.call_soon_threadsafe(call)
+        except RuntimeError:  # the loop closed meanwhile
+            pass
+
+    def move_tool(self, position_m: tuple[float, float, float]) -> None:
+        """The tool's new position (stage frame, m): each browser gets it with its next
+        update (the feed says where the tool is just before publishing the frame)."""
+        with self._tiles_lock:
+            self.tool_position_m = position_m
+            self._tool_version += 1
 
     def close(self) -> None:
         self._closed = True
@@ -183,9 +236,14 @@ class CloudStream:
             return
         with viewer.lock:
             viewer.hidden = not visible
+            scene = viewer.client.scene
             with viewer.client.atomic():
-                for handle in viewer.nodes.values():
-                    handle.visible = visible
+                for name in viewer.nodes.values():
+                    scene._queue_scene_message(  # pyright: ignore[reportPrivateUsage]
+                        _messages.SetSceneNodeVisibilityMessage(name, visible)
+                    )
+                if viewer.tool is not None:
+                    viewer.tool.visible = visible
         if visible:
             self._offer(viewer)
 
@@ -209,7 +267,7 @@ class CloudStream:
 
     def _ready(self, viewer: _Viewer) -> bool:
         client_id = viewer.client.client_id
-        if self.unsent_of(client_id) > 0:
+        if self.unsent_of(client_id) > UNSENT_MESSAGES:
             return False
         meter = self.meter_of(client_id)
         return meter is None or meter.unacked_bytes <= self.backlog_bytes
@@ -227,6 +285,7 @@ class CloudStream:
             ready = self._ready(viewer) and not viewer.hidden
             if fresh and not viewer.hidden:
                 viewer.offers.append((now, not ready))
+                self._trim(viewer, now)
             if not ready:
                 viewer.stale = True
                 return
@@ -255,17 +314,21 @@ class CloudStream:
         client = viewer.client
         with self._tiles_lock:
             frame_number, frame_time = self.frame_number, self.frame_time_s
+            tool_position, tool_version = self.tool_position_m, self._tool_version
+            versions = self.tiles.versions()
+            if viewer.sent_versions is None or viewer.sent_level != viewer.level:
+                viewer.sent_versions = np.full(len(versions), -1, dtype=np.int64)
+                viewer.sent_level = viewer.level
+            lacking = np.flatnonzero((versions >= 0) & (versions != viewer.sent_versions))
+            pick = self.tiles.light if viewer.level == "light" else self.tiles.tile
             wanted: list[tuple[int, TileContent]] = []
-            for tile in range(self.tiles.n_tiles):
-                content = (
-                    self.tiles.light(tile) if viewer.level == "light" else self.tiles.tile(tile)
-                )
-                if content is None:
-                    continue
-                if viewer.sent.get(tile) != (content.version, viewer.level):
+            for tile in lacking.tolist():
+                content = pick(tile)
+                if content is not None:
                     wanted.append((tile, content))
         viewer.stale = False
-        if not wanted and viewer.frame_number == frame_number:
+        tool_moved = tool_position is not None and viewer.tool_version != tool_version
+        if not wanted and viewer.frame_number == frame_number and not tool_moved:
             return
         with client.atomic():
             if not viewer.started:
@@ -284,35 +347,67 @@ class CloudStream:
                 def _(_: Any) -> None:
                     self.set_quality(client.client_id, str(dropdown.value))
 
+                if self.tool_mesh is not None:
+                    vertices, faces = self.tool_mesh
+                    viewer.tool = client.scene.add_mesh_simple(
+                        "/stage/tool", vertices=vertices, faces=faces, color=TOOL_RGB
+                    )
                 viewer.started = True
+            if tool_moved and viewer.tool is not None and tool_position is not None:
+                viewer.tool.position = tool_position
+                viewer.tool_version = tool_version
             for tile, content in wanted:
                 self._draw_tile(viewer, tile, content)
-                viewer.sent[tile] = (content.version, viewer.level)
+                viewer.sent_versions[tile] = content.version
             viewer.frame_number = frame_number
             viewer.sends.append(now)
             viewer.in_transit.append((now, frame_time, frame_number))
-            viewer.status.content = _status_text(self._stats(viewer, now))
+            if now - viewer.stats_at >= STATUS_REFRESH_S:
+                viewer.shown, viewer.stats_at = self._stats(viewer, now), now
+            viewer.status.content = _status_text(
+                dataclasses.replace(viewer.shown, frame_number=frame_number, level=viewer.level)
+            )
         client.flush()
 
     def _draw_tile(self, viewer: _Viewer, tile: int, content: TileContent) -> None:
-        points = content.points_mm * np.float32(MM)
-        colors = content.colors if content.colors is not None else (200, 200, 200)
-        handle = viewer.nodes.get(tile)
-        if handle is None:
+        """Create or update ``tile`` in ``viewer``'s scene.
+
+        The messages are made here and queued as viser's own handles queue theirs
+        (stamped with the browser's scope), without a handle per tile and browser: a
+        handle's creation costs ~0.7 ms (its type hints, its registry), 100 ms for a
+        browser's 144 tiles, and its setters cast, compare and copy the arrays for every
+        browser. The tile's arrays are made once and shared by every browser's message.
+        """
+        points = content.points_m_float16
+        colors = content.colors
+        if colors is None:
+            colors = np.full((len(points), 3), 200, dtype=np.uint8)
+        scene = viewer.client.scene
+        name = viewer.nodes.get(tile)
+        if name is None:
             tx, ty = divmod(tile, self.tiles.tiles_xy[1])
-            viewer.nodes[tile] = viewer.client.scene.add_point_cloud(
-                f"{ROOT}/{tx}_{ty}",
+            name = viewer.nodes[tile] = f"{ROOT}/{tx}_{ty}"
+            props = _messages.PointCloudProps(
                 points=points,
                 colors=colors,
                 point_size=self.voxel_mm * MM,
                 point_shape="square",
                 precision="float16",
+                scale=1.0,
+                point_shading="gradient",
+            )
+            scene._queue_scene_message(_messages.PointCloudMessage(name=name, props=props))  # pyright: ignore[reportPrivateUsage]
+            scene._queue_scene_message(  # pyright: ignore[reportPrivateUsage]
+                _messages.SetSceneNodeVisibilityMessage(name, not viewer.hidden)
             )
         else:
-            handle.points = points
-            handle.colors = colors
+            scene._queue_scene_message(  # pyright: ignore[reportPrivateUsage]
+                _messages.SceneNodeUpdateMessage(name, {"points": points, "colors": colors})
+            )
 
-    def _stats(self, viewer: _Viewer, now: float) -> ViewerStats:
+    @staticmethod
+    def _trim(viewer: _Viewer, now: float) -> None:
+        """Forget what is older than the stats window (holding its lock)."""
         since = now - STATS_WINDOW_S
         while viewer.sends and viewer.sends[0] < since:
             viewer.sends.popleft()
@@ -322,13 +417,16 @@ class CloudStream:
         # the transit list of a browser that never confirms stays one window long
         while len(viewer.in_transit) > 256:
             viewer.in_transit.popleft()
+
+    def _stats(self, viewer: _Viewer, now: float) -> ViewerStats:
+        self._trim(viewer, now)
         span = min(STATS_WINDOW_S, max(now - viewer.level_since_s, 1e-3))
         delays = [d for _, d in viewer.delays]
         skipped = sum(1 for _, busy in viewer.offers if busy)
         return ViewerStats(
             frame_number=viewer.frame_number,
             updates_per_s=len(viewer.sends) / max(span, 0.5),
-            delay_ms=float(np.median(delays)) if delays else None,
+            delay_ms=statistics.median(delays) if delays else None,
             level=viewer.level,
             skipped_share=skipped / len(viewer.offers) if viewer.offers else 0.0,
         )

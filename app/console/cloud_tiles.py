@@ -28,6 +28,7 @@ independently.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import numpy.typing as npt
@@ -43,6 +44,12 @@ class TileContent:
     points_mm: npt.NDArray[np.float32]
     colors: npt.NDArray[np.uint8] | None
     version: int
+
+    @cached_property
+    def points_m_float16(self) -> npt.NDArray[np.float16]:
+        """The points in metres as float16, as a browser is sent them (made once, shared
+        by every browser's message)."""
+        return (self.points_mm * np.float32(0.001)).astype(np.float16)
 
     @property
     def nbytes(self) -> int:
@@ -102,6 +109,7 @@ class CloudTiles:
         self._published_mean = np.full(n_cells, np.nan)
         self._published_count = np.zeros(n_cells)
         self._tiles: list[TileContent | None] = [None] * self.n_tiles
+        self._versions = np.full(self.n_tiles, -1, dtype=np.int64)
         self._light: dict[int, TileContent] = {}
         self.frames = 0
 
@@ -144,8 +152,9 @@ class CloudTiles:
         return coarse
 
     def versions(self) -> npt.NDArray[np.int64]:
-        """Each tile's published version (-1: never published), shape (n_tiles,)."""
-        return np.array([-1 if t is None else t.version for t in self._tiles], dtype=np.int64)
+        """Each tile's published version (-1: never published), shape (n_tiles,); a
+        copy."""
+        return self._versions.copy()
 
     def update(self, points_mm: npt.ArrayLike, colors: npt.ArrayLike | None = None) -> list[int]:
         """Take a new frame's cloud ((N, 3) stage frame, mm; colours (N, 3) uint8) and
@@ -181,6 +190,7 @@ class CloudTiles:
                 None if rgb is None else np.ascontiguousarray(rgb[rows]),
                 0 if previous is None else previous.version + 1,
             )
+            self._versions[t] = self._tiles[t].version  # type: ignore[union-attr]
             members = cells_per_tile[t]
             self._published_mean[members] = self._mean[members]
             self._published_count[members] = self._count[members]

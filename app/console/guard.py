@@ -194,6 +194,7 @@ class ConsoleGuard:
         self._websock = server._websock_server
         self._connections: dict[int, Any] = {}
         self._meters: dict[int, LinkMeter] = {}
+        self._metered: dict[int, MeteredSocket] = {}
         # Found by the guarded consumer and producer before any socket counts as known:
         # a socket registered below is then guarded, one before it is cut as unknown.
         _GUARDS.add(self)
@@ -214,6 +215,16 @@ class ConsoleGuard:
                 meter = self._meters[client_id] = LinkMeter()
             return meter
 
+    def metered(self, client_id: int, websocket: Any) -> MeteredSocket:
+        """``websocket`` of ``client_id`` wrapped in its meter (one wrapper per socket,
+        shared by its two producers, so their pings are paced together)."""
+        meter = self.link_meter(client_id)
+        with self._lock:
+            wrapped = self._metered.get(client_id)
+            if wrapped is None or wrapped.inner is not websocket:
+                wrapped = self._metered[client_id] = MeteredSocket(websocket, meter)
+            return wrapped
+
     def unsent_messages(self, client_id: int) -> int:
         """Messages waiting in ``client_id``'s own (not the shared) viser buffer."""
         state = self._websock._client_state_from_id.get(client_id)
@@ -226,6 +237,7 @@ class ConsoleGuard:
         self._connections.pop(client_id, None)
         with self._lock:
             self._meters.pop(client_id, None)
+            self._metered.pop(client_id, None)
             self._registered.discard(client_id)
             self._admitted.discard(client_id)
             self._admit_events.pop(client_id, None)
@@ -734,7 +746,7 @@ async def _guarded_producer(
             return
         if buffer is guard._websock._broadcast_buffer:
             await guard._wait_admitted(client_id)
-        websocket = MeteredSocket(websocket, guard.link_meter(client_id))
+        websocket = guard.metered(client_id, websocket)
     await _ORIGINAL_PRODUCER(
         websocket, buffer, client_id, backlog_done_message=backlog_done_message
     )

@@ -66,21 +66,68 @@ class LinkMeter:
 
 
 class MeteredSocket:
-    """A websocket whose ``send`` counts its bytes and pings after each message."""
+    """A websocket whose ``send`` counts its bytes and pings after them.
 
-    def __init__(self, websocket: Any, meter: LinkMeter) -> None:
-        self._websocket = websocket
+    A ping follows a message at once when ``ping_bytes`` were written since the last
+    ping or ``ping_interval_s`` has passed; otherwise one is sent when the interval
+    ends. Every message is therefore confirmed within about ``ping_interval_s`` plus the
+    link's delay, at about one ping per frame rather than one per message.
+    """
+
+    def __init__(
+        self,
+        websocket: Any,
+        meter: LinkMeter,
+        *,
+        ping_bytes: int = 16_384,
+        ping_interval_s: float = 0.05,
+    ) -> None:
+        self.inner = websocket
+        """The websocket itself."""
         self.meter = meter
+        self.ping_bytes = ping_bytes
+        self.ping_interval_s = ping_interval_s
+        self._last_ping_s = -1e9
+        self._last_ping_mark = 0
+        self._unpinged_start_s: float | None = None
+        """The start of the newest write no ping has followed yet (``None``: none)."""
+        self._deferred: asyncio.TimerHandle | None = None
+        self._tasks: set[asyncio.Task[None]] = set()
 
     async def send(self, data: Any) -> None:
         started = self.meter.clock()
-        await self._websocket.send(data)
+        await self.inner.send(data)
         mark = self.meter.wrote(len(data))
+        self._unpinged_start_s = started
+        now = self.meter.clock()
+        due = now - self._last_ping_s >= self.ping_interval_s
+        if due or mark - self._last_ping_mark >= self.ping_bytes:
+            await self._ping()
+        elif self._deferred is None:
+            wait = self.ping_interval_s - (now - self._last_ping_s)
+            self._deferred = asyncio.get_running_loop().call_later(wait, self._ping_later)
+
+    def _ping_later(self) -> None:
+        self._deferred = None
+        if self._unpinged_start_s is not None:
+            task = asyncio.ensure_future(self._ping())
+            self._tasks.add(task)  # the loop keeps only weak references to tasks
+            task.add_done_callback(self._tasks.discard)
+
+    async def _ping(self) -> None:
+        if self._deferred is not None:
+            self._deferred.cancel()
+            self._deferred = None
+        mark, started = self.meter.sent_bytes, self._unpinged_start_s
+        if started is None:
+            return
+        self._unpinged_start_s = None
         try:
-            waiter = await self._websocket.ping()
+            waiter = await self.inner.ping()
         except Exception:  # closing: the producer's next send raises for viser to handle
             return
         pinged = self.meter.clock()
+        self._last_ping_s, self._last_ping_mark = pinged, mark
 
         def answered(future: asyncio.Future[Any]) -> None:
             if not future.cancelled() and future.exception() is None:
@@ -89,4 +136,4 @@ class MeteredSocket:
         waiter.add_done_callback(answered)  # type: ignore[attr-defined]
 
     def __getattr__(self, name: str) -> Any:
-        return getattr(self._websocket, name)
+        return getattr(self.inner, name)

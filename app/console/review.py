@@ -395,7 +395,6 @@ class ReviewPanel:
                 # Hide the live cloud and tool in this browser while it reviews.
                 if self.live_cloud is not None:
                     self.live_cloud(False)
-                scene.add_frame("/stage/tool", show_axes=False)
                 if cloud is not None:
                     points, colours = cloud
                     scene.add_point_cloud(
@@ -434,7 +433,7 @@ class ReviewPanel:
             return
         self.timeline, self.moment, self.reclassified = None, None, None
         self._shown_cloud = None
-        for name in ("/stage/tool", "/stage/review_cloud", "/stage/review_tool"):
+        for name in ("/stage/review_cloud", "/stage/review_tool"):
             self._remove_node(name)
         if self.live_cloud is not None:
             self.live_cloud(True)

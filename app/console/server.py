@@ -316,6 +316,10 @@ def move_camera(console: Console, stage_from_camera: np.ndarray) -> None:
         handle.position = position  # type: ignore[attr-defined]
 
 
+LIVE_STATUS_S = 1.0
+"""The shared Live line is rewritten at most this often, s."""
+
+
 def show_live(
     console: Console,
     bus: EventBus,
@@ -345,14 +349,13 @@ def show_live(
         wxyz=rotation,
         position=position,
     )
+    tool_arrays = None
     if tool_mesh is not None:
         mesh = tool_mesh.copy()
         mesh.apply_scale(MM)
-        nodes["/stage/tool"] = server.scene.add_mesh_simple(
-            "/stage/tool",
-            vertices=np.asarray(mesh.vertices, dtype=np.float32),
-            faces=np.asarray(mesh.faces, dtype=np.uint32),
-            color=(176, 178, 184),
+        tool_arrays = (
+            np.asarray(mesh.vertices, dtype=np.float32),
+            np.asarray(mesh.faces, dtype=np.uint32),
         )
     look_at = _scene_centre_mm(console)
     position, target = overview_camera(stage_from_camera, look_at)
@@ -370,8 +373,9 @@ def show_live(
         meter_of=guard.link_meter,
         unsent_of=guard.unsent_messages,
         admitted=guard.is_admitted,
+        tool_mesh=tool_arrays,
     )
-    shown = {"frames": 0, "since": time.monotonic(), "fps": 0.0}
+    shown = {"frames": 0, "since": time.monotonic(), "fps": 0.0, "said": -math.inf}
 
     def on_event(event: object) -> None:
         if isinstance(event, CloudFrame):
@@ -382,18 +386,18 @@ def show_live(
                 shown["fps"] = shown["frames"] / elapsed
                 shown["frames"], shown["since"] = 0, time.monotonic()
             rate = f", {shown['fps']:.0f} frames/s" if shown["fps"] else ""
-            # when it came (to the tenth of a second: every frame's line differs, so a
-            # watcher sees the feed is alive even when the picture does not change)
-            now = time.time()
-            at = time.strftime("%H:%M:%S", time.localtime(now)) + f".{int(now * 10) % 10}"
-            points = len(event.points_mm)
-            status.content = f"frame {event.frame_number}: {points:,} points{rate} · {at}"
+            # the shared line once a second (each browser's own panel says which frame
+            # it has); with the time, so a watcher sees the feed is alive even when the
+            # picture does not change
+            if time.monotonic() - shown["said"] >= LIVE_STATUS_S:
+                shown["said"] = time.monotonic()
+                now = time.time()
+                at = time.strftime("%H:%M:%S", time.localtime(now))
+                points = len(event.points_mm)
+                status.content = f"frame {event.frame_number}: {points:,} points{rate} · {at}"
             log.debug("frame %d cloud made in %.1f ms", event.frame_number, event.render_ms)
-            server.flush()  # send now rather than in viser's next 1/60 s batch
         elif isinstance(event, ToolMoved):
-            handle = nodes.get("/stage/tool")
-            if handle is not None:
-                handle.position = (event.x_mm * MM, event.y_mm * MM, event.z_mm * MM)  # type: ignore[attr-defined]
+            stream.move_tool((event.x_mm * MM, event.y_mm * MM, event.z_mm * MM))
         elif isinstance(event, DeviceLost):
             status.content = f"**{event.device} lost**: {event.message}"
             for client in audience().values():

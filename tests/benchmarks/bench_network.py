@@ -50,6 +50,7 @@ import re
 import resource
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -96,7 +97,8 @@ def observe(port: int, specs: list[str]) -> None:
 
         return on_frame
 
-    clients = []
+    clients: list[ViserWireClient] = []
+    stalled_at: list[int] = []
     for index, spec in enumerate(specs):
         target = port
         if spec.startswith("shaped:"):
@@ -108,13 +110,34 @@ def observe(port: int, specs: list[str]) -> None:
             link = ShapedLink(port)
             links.append(link)
             stalled.append(link)
+            stalled_at.append(index)
             target = link.port
         clients.append(
             ViserWireClient(target, decode="headers", keep_messages=False, on_frame=recorder(index))
         )
     for client in clients:
         client.wait_replay_done(timeout_s=120.0)
+    stopping = threading.Event()
+    reconnected: list[float] = []
+
+    def reconnect_when_cut(index: int, link: ShapedLink) -> None:
+        """As a browser does: a socket the console cut is opened again."""
+        clients[index].closed.wait()
+        if stopping.is_set():
+            return
+        reconnected.append(time.perf_counter())
+        clients[index] = ViserWireClient(
+            link.port, decode="headers", keep_messages=False, on_frame=recorder(index)
+        )
+
+    watchers = [
+        threading.Thread(target=reconnect_when_cut, args=(i, link), daemon=True)
+        for i, link in zip(stalled_at, stalled, strict=True)
+    ]
+    for watcher in watchers:
+        watcher.start()
     print("ready", flush=True)
+    cpu_start = time.process_time()
     for line in sys.stdin:
         command = line.strip()
         if command == "pause":
@@ -126,11 +149,13 @@ def observe(port: int, specs: list[str]) -> None:
         elif command == "stop":
             break
         print("ok", flush=True)
+    stopping.set()
+    cpu_s = time.process_time() - cpu_start
     for client in clients:
         client.close()
     for link in links:
         link.close()
-    print(json.dumps({"records": records}), flush=True)
+    print(json.dumps({"records": records, "reconnected": reconnected, "cpu_s": cpu_s}), flush=True)
 
 
 # -- the server side ---------------------------------------------------------------------
@@ -161,12 +186,16 @@ class Observers:
         self._expect("ok")
 
     def stop(self) -> list[list[tuple[float, int, int]]]:
+        """Each client's records (and ``reconnected``: when cut sockets reconnected)."""
         assert self.process.stdin is not None and self.process.stdout is not None
         self.process.stdin.write("stop\n")
         self.process.stdin.flush()
         out = self.process.stdout.read()
         self.process.wait(timeout=30)
-        return json.loads(out.strip().splitlines()[-1])["records"]
+        result = json.loads(out.strip().splitlines()[-1])
+        self.reconnected: list[float] = result["reconnected"]
+        self.cpu_s: float = result["cpu_s"]
+        return result["records"]
 
 
 def _rss_mb() -> float:
@@ -279,24 +308,29 @@ def shaped_phase(scene: Any, camera: Any, frames: Any, seconds: float) -> dict[s
 
 
 def many_phase(scene: Any, camera: Any, frames: Any, n_clients: int, n: int) -> dict[str, Any]:
+    """``n_clients`` loopback observers: 3 s of warm-up (each gets its whole cloud),
+    then ``n`` measured frames."""
     console, bus = start(scene, camera)
     try:
         observers = Observers(console.server.get_port(), ["direct"] * n_clients)
+        warmup = int(3 * GOAL_HZ)
+        _stream(bus, frames, warmup)
         cpu_start = time.process_time()
-        published = _stream(bus, frames, n)
+        published = _stream(bus, frames, n, first=warmup)
         cpu = time.process_time() - cpu_start
         records = observers.stop()
     finally:
         console.stop()
-    steady = {k: v for k, v in published.items() if k >= 15}
-    rates = sorted(_client_figures(r, steady)["hz"] for r in records)
-    ages = [a for r in records if (a := _client_figures(r, steady)["age_ms_p90"]) is not None]
+    figures = [_client_figures(r, published) for r in records]
+    rates = sorted(f["hz"] for f in figures)
+    ages = [f["age_ms_p90"] for f in figures if f["age_ms_p90"] is not None]
     return {
         "observers": n_clients,
         "min_client_hz": rates[0],
         "median_client_hz": rates[len(rates) // 2],
         "age_ms_p90_worst": max(ages) if ages else None,
         "server_cpu_ms_per_frame": round(cpu / n * 1e3, 2),
+        "observer_process_cpu_ms_per_frame": round(observers.cpu_s / (warmup + n) * 1e3, 2),
     }
 
 
@@ -329,6 +363,7 @@ def stalled_phase(scene: Any, camera: Any, frames: Any, seconds: float) -> dict[
         "stalled_frames_while_stalled": len({k for _, k, _ in stalled if k in published}),
         "catch_up_s": None if catch_up is None else round(catch_up, 2),
         "age_ms_at_catch_up": None if caught is None else round(caught * 1e3, 1),
+        "reconnected": bool(observers.reconnected),
     }
 
 
