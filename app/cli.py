@@ -199,6 +199,7 @@ def serve(
     """
     from analysis.models import load
     from app.console.app import open_console
+    from app.heap import freeze_startup_objects
     from app.scan import workspace_of
     from app.session import new_session_dir
 
@@ -259,6 +260,7 @@ def serve(
             access_file=keys_file,
             public_url=public_url,
         )
+        freeze_startup_objects()
         where = (
             f"serial bench on {bench_config.port}"
             if isinstance(bench_config, SerialBenchConfig)

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from app.bus import CloudFrame, EventBus
+from app.console.cloud_stream import AUTO_LIGHT_SKIPS
 from app.console.cloud_tiles import CloudTiles
 from app.console.server import show_live, start_console
 from hardware.sim.camera import SimCamera
@@ -199,12 +200,19 @@ def test_a_slow_and_a_stalled_observer_hold_back_neither_the_other_nor_the_serve
         frozen_link.pause()
         frozen_id = max(console.server.get_clients())  # the newest client
         meter = console.guard.link_meter(frozen_id)
-        n = 45
-        for number in range(n):
+        stream = console.cloud
+        assert stream is not None
+        # its first whole cloud, never confirmed, counts against it after 0.2 s
+        stream.whole_grace_s = 0.2
+        number = 0
+        while number < 45 or stream.stats(frozen_id).skipped_share <= AUTO_LIGHT_SKIPS:  # type: ignore[union-attr]
+            assert number < 2000, "the frozen observer's frames never counted as skipped"
             # the box moves every frame: each frame changes tiles
-            bus.publish(_frame(number, (20.0 + number, 40.0), number))
+            bus.publish(_frame(number, (20.0 + number % 60, 40.0), number))
             # the unshaped client has every frame, whatever the others do
             _wait(lambda number=number: _cloud_frame(fast) == number, timeout_s=10.0)
+            number += 1
+        n = number
         # the slow one got fewer, newer updates, never an old backlog: it is
         # within a few frames of the newest once its link drains
         _wait(lambda: _cloud_frame(slow) == n - 1, timeout_s=30.0)
@@ -217,8 +225,6 @@ def test_a_slow_and_a_stalled_observer_hold_back_neither_the_other_nor_the_serve
         assert _cloud_frame(frozen) < n - 1
         frozen_link.resume()
         _wait(lambda: _cloud_frame(frozen) == n - 1, timeout_s=30.0)
-        stream = console.cloud
-        assert stream is not None
         # it fell behind, so its auto detail went light; it has every tile of the newest
         # frame at that detail
         stats = stream.stats(frozen_id)
@@ -258,3 +264,38 @@ def test_an_observer_choosing_light_detail_gets_a_coarser_cloud(live_console):
             if isinstance(v, str) and STATUS.search(v)
         ]
         assert "light detail" in status[-1] and "updates/s" in status[-1]
+
+
+def test_a_slow_observer_receiving_its_first_whole_cloud_does_not_count_as_falling_behind(
+    live_console,
+):
+    # 50 browsers joining together are each busy with a whole cloud for a while; were
+    # that counted, every one would turn light, then full again ten seconds later, all
+    # resending their whole clouds at once.
+    console, bus = live_console
+    port = console.server.get_port()
+    bus.publish(_frame(0, (40.0, 40.0), 0))
+    with (
+        ShapedLink(port, rate_bytes_per_s=100_000) as link,
+        ViserWireClient(port) as fast,
+        ViserWireClient(link.port) as slow,
+    ):
+        fast.wait_replay_done()
+        slow.wait_replay_done()
+        client_id = max(console.server.get_clients())  # the newest: the slow one
+        stream = console.cloud
+        assert stream is not None
+        # a still scene, each frame as soon as the unshaped client has the one before:
+        # the slow one's whole cloud (~90 kB) takes ~1 s of its link, and every frame
+        # meanwhile finds it busy
+        number = 1
+        while _cloud_frame(slow) < 0 or number < 40:
+            assert number < 5000, "the slow observer never got its first cloud"
+            bus.publish(_frame(number, (40.0, 40.0), number))
+            _wait(lambda number=number: _cloud_frame(fast) == number, timeout_s=10.0)
+            number += 1
+        _wait(lambda: _cloud_frame(slow) == number - 1)
+        stats = stream.stats(client_id)
+        assert stats is not None
+        assert stats.level == "full"
+        assert sum(_tile_points(slow).values()) == 100 * 100

@@ -17,7 +17,10 @@ lacks when its link can take it:
   the last seconds, full again after ``AUTO_HOLD_S`` of keeping up). The panel shows the
   frame it has, its update rate and how far behind it is (from the frame's time to the
   confirmation of the message that carried it).
-* A browser that connects gets every tile at once.
+* A browser that connects gets every tile at once. Frames that find it busy while that
+  whole cloud is on its way (at most ``WHOLE_GRACE_S``) do not count as falling
+  behind: 50 browsers joining together would otherwise all turn light, and all turn
+  full again together ten seconds later, one whole cloud each at once.
 * With ``tool_mesh``, each browser has its own tool, moved with the frame's tiles in
   the same message: one message per browser and frame carries all that moves.
 """
@@ -56,6 +59,9 @@ panels' updates may be passing through when a frame comes)."""
 AUTO_LIGHT_SKIPS = 0.4
 AUTO_FULL_SKIPS = 0.05
 AUTO_HOLD_S = 10.0
+WHOLE_GRACE_S = 2.0
+"""A whole cloud's sending (a browser's first, or after a change of detail) is not
+counted against the link for this long at most, s."""
 TOOL_RGB = (176, 178, 184)
 STATS_WINDOW_S = 2.0
 STATUS_REFRESH_S = 0.5
@@ -89,6 +95,8 @@ class _Viewer:
     nodes: dict[int, str] = field(default_factory=dict)
     """The scene name of each tile this browser has."""
     stale: bool = False
+    whole_sent_s: float | None = None
+    """When a whole cloud was last sent to it and is not yet confirmed (``None``: none)."""
     frame_number: int = -1
     in_transit: deque[tuple[float, float, int]] = field(default_factory=deque)
     """(push time, frame time, frame number) of updates not yet confirmed."""
@@ -126,6 +134,7 @@ class CloudStream:
         backlog_bytes: int = BACKLOG_BYTES,
         clock: Callable[[], float] = time.perf_counter,
         tool_mesh: tuple[npt.NDArray[np.float32], npt.NDArray[np.uint32]] | None = None,
+        whole_grace_s: float = WHOLE_GRACE_S,
     ) -> None:
         (x0, y0), (x1, y1) = area_mm
         self.server = server
@@ -142,6 +151,7 @@ class CloudStream:
         self.changed_tiles: list[int] = []
         """The tiles the newest frame republished."""
         self.tool_mesh = tool_mesh
+        self.whole_grace_s = whole_grace_s
         self.tool_position_m: tuple[float, float, float] | None = None
         """The tool's newest position (stage frame, m), drawn in each browser with the
         frame's tiles (``move_tool``)."""
@@ -283,7 +293,9 @@ class CloudStream:
         now = self.clock()
         with viewer.lock:
             ready = self._ready(viewer) and not viewer.hidden
-            if fresh and not viewer.hidden:
+            if viewer.whole_sent_s is not None and now - viewer.whole_sent_s > self.whole_grace_s:
+                viewer.whole_sent_s = None
+            if fresh and not viewer.hidden and viewer.whole_sent_s is None:
                 viewer.offers.append((now, not ready))
                 self._trim(viewer, now)
             if not ready:
@@ -302,6 +314,9 @@ class CloudStream:
             while viewer.in_transit and viewer.in_transit[0][0] <= meter.delivered_send_start_s:
                 _, frame_time, _ = viewer.in_transit.popleft()
                 viewer.delays.append((now, (now - frame_time) * 1e3))
+            whole = viewer.whole_sent_s
+            if whole is not None and whole <= meter.delivered_send_start_s:
+                viewer.whole_sent_s = None
             stale = viewer.stale
         if stale and self._ready(viewer):
             try:
@@ -319,6 +334,7 @@ class CloudStream:
             if viewer.sent_versions is None or viewer.sent_level != viewer.level:
                 viewer.sent_versions = np.full(len(versions), -1, dtype=np.int64)
                 viewer.sent_level = viewer.level
+                viewer.whole_sent_s = now
             lacking = np.flatnonzero((versions >= 0) & (versions != viewer.sent_versions))
             pick = self.tiles.light if viewer.level == "light" else self.tiles.tile
             wanted: list[tuple[int, TileContent]] = []

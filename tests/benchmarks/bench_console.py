@@ -222,6 +222,7 @@ def start(scene: Any, camera: Any, public_url: str | None = None) -> tuple[Any, 
     the address of a proxy in front (see ``start_console``)."""
     from app.bus import EventBus
     from app.console.server import show_live, start_console
+    from app.heap import freeze_startup_objects
     from hardware.sim.camera import ToolShape
 
     console = start_console(scene, port=0, public_url=public_url)
@@ -229,6 +230,7 @@ def start(scene: Any, camera: Any, public_url: str | None = None) -> tuple[Any, 
     show_live(
         console, bus, camera.stage_from_camera, camera.intrinsics, tool_mesh=ToolShape().mesh()
     )
+    freeze_startup_objects()  # as `delineate serve` does
     return console, bus
 
 
@@ -236,8 +238,9 @@ def publish(bus: Any, frames: Frames, number: int) -> None:
     """Publish the events of frame ``number`` (cycling through the distinct frames)."""
     k = number % len(frames.clouds)
     time_s = number / GOAL_HZ
-    bus.publish(dataclasses.replace(frames.clouds[k], frame_number=number, time_s=time_s))
+    # as the live feed does: the tool's move, then the frame it was seen in
     bus.publish(dataclasses.replace(frames.tools[k], time_s=time_s))
+    bus.publish(dataclasses.replace(frames.clouds[k], frame_number=number, time_s=time_s))
 
 
 Route = Callable[[int], contextlib.AbstractContextManager[list[str]]]

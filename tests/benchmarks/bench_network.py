@@ -203,16 +203,23 @@ def _rss_mb() -> float:
         return int(statm.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 1e6
 
 
-def _stream(bus: Any, frames: Any, n: int, first: int = 0) -> dict[int, float]:
-    """Publish frames ``first`` .. ``first + n - 1`` at 15 Hz; their publication times."""
+TAIL_FRAMES = 8
+"""Frames published after a measured window and not counted: the window's last frames
+are then measured as its others, with traffic after them (not cut off by the stop)."""
+
+
+def _stream(bus: Any, frames: Any, n: int, first: int = 0, tail: int = 0) -> dict[int, float]:
+    """Publish frames ``first`` .. ``first + n + tail - 1`` at 15 Hz; the publication
+    times of the first ``n``."""
     published: dict[int, float] = {}
     start_s = time.perf_counter()
-    for k in range(n):
+    for k in range(n + tail):
         number = first + k
         when = start_s + k / GOAL_HZ
         while (left := when - time.perf_counter()) > 0:
             time.sleep(left)
-        published[number] = time.perf_counter()
+        if k < n:
+            published[number] = time.perf_counter()
         publish(bus, frames, number)
     return published
 
@@ -251,7 +258,7 @@ def static_phase(scene: Any, camera: Any, frames: Any, n: int) -> dict[str, Any]
     console, bus = start(scene, camera)
     try:
         observers = Observers(console.server.get_port(), ["direct"])
-        published = _stream(bus, frames, n)
+        published = _stream(bus, frames, n, tail=TAIL_FRAMES)
         records = observers.stop()
         stream = console.cloud
         assert stream is not None
@@ -260,8 +267,9 @@ def static_phase(scene: Any, camera: Any, frames: Any, n: int) -> dict[str, Any]
         )
     finally:
         console.stop()
-    newest = frames.clouds[(n - 1) % len(frames.clouds)].points_mm
-    previous = frames.clouds[(n - 2) % len(frames.clouds)].points_mm
+    last = n + TAIL_FRAMES - 1
+    newest = frames.clouds[last % len(frames.clouds)].points_mm
+    previous = frames.clouds[(last - 1) % len(frames.clouds)].points_mm
     columns = {tuple(c) for c in np.floor(newest[:, :2] / 1.5).astype(np.int64)}
 
     def share(points: np.ndarray) -> float:
@@ -290,7 +298,7 @@ def shaped_phase(scene: Any, camera: Any, frames: Any, seconds: float) -> dict[s
     try:
         observers = Observers(console.server.get_port(), ["direct", f"shaped:{TEN_MBIT}:0.010"])
         rss_start = _rss_mb()
-        published = _stream(bus, frames, int(seconds * GOAL_HZ))
+        published = _stream(bus, frames, int(seconds * GOAL_HZ), tail=TAIL_FRAMES)
         rss_end = _rss_mb()
         records = observers.stop()
     finally:
@@ -316,7 +324,7 @@ def many_phase(scene: Any, camera: Any, frames: Any, n_clients: int, n: int) -> 
         warmup = int(3 * GOAL_HZ)
         _stream(bus, frames, warmup)
         cpu_start = time.process_time()
-        published = _stream(bus, frames, n, first=warmup)
+        published = _stream(bus, frames, n, first=warmup, tail=TAIL_FRAMES)
         cpu = time.process_time() - cpu_start
         records = observers.stop()
     finally:
@@ -329,8 +337,10 @@ def many_phase(scene: Any, camera: Any, frames: Any, n_clients: int, n: int) -> 
         "min_client_hz": rates[0],
         "median_client_hz": rates[len(rates) // 2],
         "age_ms_p90_worst": max(ages) if ages else None,
-        "server_cpu_ms_per_frame": round(cpu / n * 1e3, 2),
-        "observer_process_cpu_ms_per_frame": round(observers.cpu_s / (warmup + n) * 1e3, 2),
+        "server_cpu_ms_per_frame": round(cpu / (n + TAIL_FRAMES) * 1e3, 2),
+        "observer_process_cpu_ms_per_frame": round(
+            observers.cpu_s / (warmup + n + TAIL_FRAMES) * 1e3, 2
+        ),
     }
 
 
