@@ -89,6 +89,10 @@ class ShapedLink:
             upstream = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
             upstream.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, self.buffer_bytes)
             client.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, self.buffer_bytes)
+            # as the console's own sockets: no Nagle wait for the ACK of the previous
+            # chunk (with the client's delayed ACK, ~40 ms on a frame's last chunk)
+            for sock in (client, upstream):
+                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             try:
                 upstream.connect(self.target)
             except OSError:

@@ -311,7 +311,7 @@ def shaped_phase(scene: Any, camera: Any, frames: Any, seconds: float) -> dict[s
         "observer_10mbit": observer,
         "rss_mb_start": round(rss_start, 1),
         "rss_mb_end": round(rss_end, 1),
-        "rss_peak_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e3, 1),
+        "rss_peak_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 1e6, 1),
     }
 
 
