@@ -148,6 +148,9 @@ def test_an_operator_selects_a_box_and_probes_a_single_clicked_point(tmp_path):
                 panel.preview is None
                 or panel.preview.probe_count != 1
                 or abs(panel.preview.targets[0][0] - 130.0) > 0.5
+                # Run is enabled last, once the plan is described: a browser's user
+                # cannot click it before (viser drops a disabled button's click)
+                or panel.run_button.disabled
             ) and time.monotonic() < deadline:
                 time.sleep(0.05)
             target = panel.preview.targets[0]
