@@ -171,7 +171,14 @@ def triangulate(points_xy_mm: npt.ArrayLike) -> Any:
         simplices = Delaunay(points).simplices
     except QhullError as error:
         raise MapError(f"the probes cannot be triangulated: {error}") from None
-    return mtri.Triangulation(points[:, 0], points[:, 1], simplices)
+    triangulation = mtri.Triangulation(points[:, 0], points[:, 1], simplices)
+    try:
+        # built here, once: matplotlib refuses Qhull's near-flat slivers (a spoke's first
+        # probes and one beside them) only when it first locates a point
+        triangulation.get_trifinder()
+    except RuntimeError as error:
+        raise MapError(f"the probes' triangulation is degenerate ({error})") from None
+    return triangulation
 
 
 def interpolate_on(

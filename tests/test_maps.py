@@ -5,7 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from analysis.maps import Spoke, boundary_error_mm, radial_map, spoke_crossings
+from analysis.maps import (
+    MapError,
+    Spoke,
+    boundary_error_mm,
+    radial_map,
+    spoke_crossings,
+    triangulate,
+)
 
 
 def make_spokes():
@@ -52,7 +59,6 @@ from shapely.geometry import Point as _Point  # noqa: E402
 from shapely.geometry import box as _box  # noqa: E402
 
 from analysis.maps import (  # noqa: E402
-    MapError,
     boundary_errors,
     estimate_boundary,
     region_errors,
@@ -160,3 +166,15 @@ def test_a_boundary_needs_classified_probes():
         estimate_boundary(np.zeros((2, 2)), [None, None], class_name="a")
     with pytest.raises(MapError, match="only one class"):
         estimate_boundary(_grid_probes(), [{"a": 1.0}] * 441)
+
+
+def test_a_sliver_triangulation_is_refused_as_a_map_error_not_a_crash():
+    # the first twelve probes of a six-spoke scan: one whole spoke on a line, the next
+    # spoke's first four beside it; Qhull triangulates them, matplotlib's point location
+    # refuses the slivers ("Triangulation is invalid")
+    spoke = [(100.0 + k, 100.0) for k in range(8)]
+    beside = [(103.5, 106.0625), (103.0, 105.196875), (102.5, 104.33125), (102.0, 103.465625)]
+    with pytest.raises(MapError, match="degenerate"):
+        triangulate(spoke + beside)
+    # one probe more and it is an area again
+    triangulate([*spoke, *beside, (101.5, 102.596875)])
