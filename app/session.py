@@ -715,19 +715,32 @@ class SessionReader:
             for r in rows
         ]
 
-    def events(self) -> Iterator[dict[str, Any]]:
-        """The event log in order (the review timeline replays it)."""
+    def events(self, skipped: list[str] | None = None) -> Iterator[dict[str, Any]]:
+        """The event log in order (the review timeline replays it). ``skipped``: if
+        given, an event whose payload or time is unreadable is left out and described
+        there, instead of raising ``SessionError``."""
         try:
             for seq, t, kind, job, probe, payload in self._db.execute(
                 "SELECT seq, time_s, kind, job_id, probe_id, payload FROM events ORDER BY seq"
             ):
+                try:
+                    decoded = self._json(payload, f"event {seq}")
+                    if not isinstance(t, int | float) or not isinstance(decoded, dict):
+                        raise SessionError(
+                            f"{self.directory}: corrupt (event {seq} has no time or payload)"
+                        )
+                except SessionError as error:
+                    if skipped is None:
+                        raise
+                    skipped.append(f"event {seq} ({kind}): {error}")
+                    continue
                 yield {
                     "seq": seq,
                     "time_s": t,
                     "kind": kind,
                     "job_id": job,
                     "probe_id": probe,
-                    "payload": self._json(payload, f"event {seq}"),
+                    "payload": decoded,
                 }
         except sqlite3.DatabaseError as error:
             raise SessionError(f"{self.directory}: corrupt ({error})") from None

@@ -20,9 +20,9 @@ from app.console.views import (
     _mfcc_markdown,
     duration_words,
     listening_gain_db,
-    probability_rgb,
     status_words,
 )
+from app.probability_colours import probability_rgb
 from hardware.interfaces import AudioClip
 from tests.test_console_security import _notification_after
 from tests.viser_wire import ViserWireClient

@@ -21,7 +21,8 @@ from app.console.control import (
 from app.console.drawing import Drawing, DrawingError
 from app.console.picking import PickError, pick, pick_cloud, screen_ray
 from app.console.scan_state import ScanState
-from app.console.views import colour_bar_html, map_mesh, probability_rgb, spectrogram_image
+from app.console.views import colour_bar_html, map_mesh, spectrogram_image
+from app.probability_colours import probability_rgb
 from hardware.interfaces import AudioClip, ProbeSettings, ProbeTrace, StopReason
 
 # -- picking ------------------------------------------------------------------------------

@@ -461,7 +461,7 @@ def test_an_unclassified_session_says_so_and_a_chosen_model_colours_it(tmp_path)
     """A session recorded without a classifier says plainly how to colour it; picking a
     model and re-classifying colours its probes (and keeps them coloured while
     scrubbing). A classified session says nothing of the kind."""
-    from app.console.views import UNCLASSIFIED_RGB
+    from app.probability_colours import UNCLASSIFIED_RGB
 
     root = tmp_path / "runs"
     meta = {"bench": "sim", "scene": "materials"}

@@ -12,6 +12,7 @@ from __future__ import annotations
 import bisect
 import logging
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -40,6 +41,74 @@ class Moment:
     keyframe_tool_mm: tuple[float, float, float] | None = None
     """Where the tool tip was (stage frame, mm) when keyframe ``keyframe_id`` was
     taken, if the session recorded it (``Session.record_keyframe(tool_mm=...)``)."""
+
+
+class ScanReplay:
+    """Stored events (``SessionReader.events`` rows) fed in order into a fresh
+    ``ScanState``: the scan as the live console drew it, event by event.
+
+    ``jobs`` are the session's job rows by id, ``plans`` their plans (``None``: none
+    stored or unreadable), ``z_of`` a probe event's touch height (mm).
+    """
+
+    def __init__(
+        self,
+        jobs: dict[int, dict[str, Any]],
+        plans: dict[int, Plan | None],
+        z_of: Callable[[dict[str, Any]], float],
+    ) -> None:
+        self.jobs = jobs
+        self.plans = plans
+        self.z_of = z_of
+        self.state = ScanState()
+        self.keyframe_id: int | None = None
+        self.tool_xy_mm: tuple[float, float] | None = None
+        """Where the newest probe was (stage frame, mm)."""
+        self.keyframe_tool_mm: tuple[float, float, float] | None = None
+        self._index_of: dict[int, tuple[int, int]] = {}
+        self._counts: dict[int, int] = {}
+        self._seen_jobs: set[int] = set()
+
+    def feed(self, event: dict[str, Any]) -> None:
+        """Apply one stored event to ``state``."""
+        state = self.state
+        kind, payload = event["kind"], event["payload"]
+        job_id: int = event["job_id"] if event["job_id"] is not None else 0
+        if job_id not in self._seen_jobs and job_id in self.jobs:
+            self._seen_jobs.add(job_id)
+            job = self.jobs[job_id]
+            plan = self.plans.get(job_id)
+            state.job_planned(job_id, str(job["spec"].get("kind", job["kind"])), plan)
+        if kind == "job_state":
+            state.apply(
+                JobStateChanged(
+                    event["time_s"], job_id, payload["state"], payload.get("message", "")
+                )
+            )
+        elif kind == "probe":
+            mark = _mark(event, self.z_of(event))
+            self._index_of[event["probe_id"]] = mark.key
+            state.add_probe(mark)
+            self._counts[job_id] = self._counts.get(job_id, 0) + 1
+            plan = self.plans.get(job_id)
+            total = plan.probe_count if plan is not None else None
+            state.apply(Progress(event["time_s"], job_id, self._counts[job_id], total, None))
+            self.tool_xy_mm = (mark.x_mm, mark.y_mm)
+        elif kind == "prediction" and event["probe_id"] in self._index_of:
+            job, index = self._index_of[event["probe_id"]]
+            state.apply(
+                ProbeClassified(
+                    event["time_s"],
+                    job,
+                    index,
+                    payload["probabilities"],
+                    payload["predicted"],
+                    probe_id=event["probe_id"],
+                )
+            )
+        elif kind == "keyframe":
+            self.keyframe_id = int(payload["keyframe_id"])
+            self.keyframe_tool_mm = _point_mm(payload.get("tool_mm"))
 
 
 class SessionTimeline:
@@ -87,7 +156,7 @@ class SessionTimeline:
                 raise SessionError(f"{self.directory}: cannot read its events: {error}") from None
             for job_id, job in jobs.items():
                 if job_id not in self._plans:
-                    self._plans[job_id] = _plan_of(job)
+                    self._plans[job_id] = plan_of_job(job)
             self._jobs = jobs
             for event in new:
                 self._events.append(event)
@@ -138,53 +207,20 @@ class SessionTimeline:
     def moment(self, position: int) -> Moment:
         """The scan after the first ``position`` events."""
         position = max(0, min(int(position), len(self._events)))
-        state = ScanState()
-        index_of: dict[int, tuple[int, int]] = {}
-        counts: dict[int, int] = {}
-        seen_jobs: set[int] = set()
-        keyframe_id, tool = None, None
-        keyframe_tool: tuple[float, float, float] | None = None
+        replay = ScanReplay(self._jobs, self._plans, self._z)
         for event in self._events[:position]:
-            kind, payload = event["kind"], event["payload"]
-            job_id: int = event["job_id"] if event["job_id"] is not None else 0
-            if job_id not in seen_jobs and job_id in self._jobs:
-                seen_jobs.add(job_id)
-                job = self._jobs[job_id]
-                plan = self._plans.get(job_id)
-                state.job_planned(job_id, str(job["spec"].get("kind", job["kind"])), plan)
-            if kind == "job_state":
-                state.apply(
-                    JobStateChanged(
-                        event["time_s"], job_id, payload["state"], payload.get("message", "")
-                    )
-                )
-            elif kind == "probe":
-                mark = _mark(event, self._z(event))
-                index_of[event["probe_id"]] = mark.key
-                state.add_probe(mark)
-                counts[job_id] = counts.get(job_id, 0) + 1
-                plan = self._plans.get(job_id)
-                total = plan.probe_count if plan is not None else None
-                state.apply(Progress(event["time_s"], job_id, counts[job_id], total, None))
-                tool = (mark.x_mm, mark.y_mm)
-            elif kind == "prediction" and event["probe_id"] in index_of:
-                job, index = index_of[event["probe_id"]]
-                state.apply(
-                    ProbeClassified(
-                        event["time_s"],
-                        job,
-                        index,
-                        payload["probabilities"],
-                        payload["predicted"],
-                        probe_id=event["probe_id"],
-                    )
-                )
-            elif kind == "keyframe":
-                keyframe_id = int(payload["keyframe_id"])
-                keyframe_tool = _point_mm(payload.get("tool_mm"))
+            replay.feed(event)
         time_s = float(self._events[position - 1]["time_s"]) - self.start_s if position else 0.0
         probes = bisect.bisect_right(self._probe_positions, position)
-        return Moment(state, position, time_s, probes, keyframe_id, tool, keyframe_tool)
+        return Moment(
+            replay.state,
+            position,
+            time_s,
+            probes,
+            replay.keyframe_id,
+            replay.tool_xy_mm,
+            replay.keyframe_tool_mm,
+        )
 
     def _z(self, event: dict[str, Any]) -> float:
         """The probe's touch height, mm: from the event, or (sessions recorded before it
@@ -280,7 +316,8 @@ def session_travel_mm(meta: dict[str, Any]) -> tuple[float | None, float | None,
     return axes[0], axes[1], axes[2]
 
 
-def _plan_of(job: dict[str, Any]) -> Plan | None:
+def plan_of_job(job: dict[str, Any]) -> Plan | None:
+    """The plan a stored scan job ran (``None``: another kind of job, or none readable)."""
     plan = job["spec"].get("plan")
     if not plan or job["spec"].get("kind", "scan") != "scan":
         return None

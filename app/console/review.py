@@ -33,7 +33,8 @@ from analysis.geometry import Cloud, CloudProjector, stage_crop_box_mm, voxel_de
 from app.bus import ProbeClassified
 from app.console.replay import Moment, SessionTimeline
 from app.console.scan_state import ProbeMark, ScanState
-from app.console.views import ClientView, probability_cmap
+from app.console.views import ClientView
+from app.probability_colours import probability_cmap
 from app.session import DB_NAME, SessionError, SessionReader, session_in_use
 from hardware.interfaces import RgbdFrame
 
