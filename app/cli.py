@@ -918,11 +918,12 @@ def sessions(
 
 def export(
     session: Annotated[Path, tyro.conf.Positional],
-    to: Literal["parquet", "csv", "wav", "ply"],
+    to: Literal["parquet", "csv", "wav", "ply", "mcap"],
     out: Path,
     force: bool = False,
 ) -> None:
-    """Export a session: features (parquet, csv), audio (wav), keyframe clouds (ply).
+    """Export a session: features (parquet, csv), audio (wav), keyframe clouds (ply), or
+    the whole session as one recording for Foxglove and rerun (mcap).
 
     Args:
         session: The session directory.
@@ -933,15 +934,51 @@ def export(
             ever replaced).
     """
     from app.export import export_session
-    from app.outputs import check_output, is_export_folder, move_into
+    from app.outputs import OutputError, check_output, is_export_folder, move_into
 
     # an earlier export's folder takes more formats; a file it holds is replaced with --force
     target = check_output(out, what="export", is_own=is_export_folder, force=True, directory=True)
     target.mkdir(parents=True, exist_ok=True)
+    if to == "mcap" and (target / f"{session.resolve().name}.mcap").exists() and not force:
+        raise OutputError(
+            f"{target} already holds {session.resolve().name}.mcap; --force replaces it"
+        )
+    left_out: list[str] = []
+    bar = _EventsBar() if to == "mcap" and sys.stderr.isatty() else None
     with tempfile.TemporaryDirectory(prefix=".export.", dir=target) as scratch:
-        written = export_session(session, to, Path(scratch))
+        written = export_session(session, to, Path(scratch), left_out=left_out, progress=bar)
+        if bar is not None:
+            bar.close()
         move_into(written, target, force=force)
     print(f"wrote {len(written)} file(s) to {out}")
+    if left_out:
+        print(f"left out ({len(left_out)}; the rest is in the file):")
+        for line in left_out:
+            print(f"  {line}")
+
+
+class _EventsBar:
+    """``done of total events`` on stderr, redrawn at most every 1 %."""
+
+    def __init__(self) -> None:
+        self.shown = -1
+        self.drawn = False
+
+    def __call__(self, done: int, total: int) -> None:
+        percent = done * 100 // max(1, total)
+        if percent == self.shown:
+            return
+        self.shown = percent
+        width = 30
+        filled = width * done // max(1, total)
+        sys.stderr.write(f"\r[{'#' * filled}{'.' * (width - filled)}] {done}/{total} events")
+        sys.stderr.flush()
+        self.drawn = True
+
+    def close(self) -> None:
+        if self.drawn:
+            sys.stderr.write("\n")
+            sys.stderr.flush()
 
 
 def train(

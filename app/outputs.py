@@ -154,7 +154,7 @@ def is_calibration_file(path: Path) -> bool:
     return True
 
 
-EXPORT_PATTERNS = ("features.csv", "features.parquet", "*.wav", "*.ply")
+EXPORT_PATTERNS = ("features.csv", "features.parquet", "*.wav", "*.ply", "*.mcap")
 
 
 def is_export_folder(path: Path) -> bool:
