@@ -284,3 +284,23 @@ def test_an_export_never_writes_over_a_file_and_says_when_the_session_was_still_
         writer.close()
     assert any("still being written" in line for line in result.left_out)
     assert result.messages["/probe/trace"] > 20
+
+
+def test_the_shipped_foxglove_layout_is_the_one_built_and_shows_the_exported_topics():
+    from app.export_mcap import TOPICS
+    from app.foxglove_layout import session_layout
+
+    shipped = json.loads((ROOT / "docs" / "foxglove-layout.json").read_text())
+    assert shipped == json.loads(session_layout())  # regenerate: python -m app.foxglove_layout
+
+    def panels(node: dict) -> list[dict]:
+        if node.get("type") == "panel":
+            return [node]
+        return [p for item in node.get("items", []) for p in panels(item["content"])]
+
+    found = {p["panelType"]: p["config"] for p in panels(shipped["content"])}
+    assert found["ThreeDee"]["followTf"] == "stage"
+    shown = set(found["ThreeDee"]["topics"]) | {found["Table"]["topicPath"]}
+    shown |= {s["value"].split(".")[0] for s in found["Plot"]["paths"]}
+    shown |= {found["Audio"]["topic"], found["Log"]["topicToRender"]}
+    assert shown <= set(TOPICS)
