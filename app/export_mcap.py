@@ -263,7 +263,11 @@ class _Writer:
             result.left_out.append(
                 "anything recorded after the export began: the session was still being written"
             )
-        meta = reader.meta()
+        try:
+            meta = reader.meta()
+        except SessionError as error:
+            result.left_out.append(f"the session's metadata (its calibration, its scene): {error}")
+            meta = {}
         events = list(reader.events(skipped=result.left_out))
         try:
             jobs = {job["id"]: job for job in reader.jobs()}
@@ -311,22 +315,12 @@ class _Writer:
             if camera is not None:
                 self._camera_pose(np.asarray(camera, dtype=np.float64), start)
             for done, event in enumerate(events, start=1):
-                replay.feed(event)
-                when = clock.of_wall(float(event["time_s"]))
-                kind, job_id = event["kind"], event["job_id"]
-                if kind == "job_state":
-                    self._job_state(event, replay, heights, when)
-                elif kind == "probe":
-                    self._probe(event, replay, clock, when)
-                elif kind == "prediction":
-                    self._probe_result(event["probe_id"], replay, when)
-                    self._probe_sphere(event["probe_id"], replay, when)
-                    if job_id is not None:
-                        classified[job_id] += 1
-                        if classified[job_id] % BOUNDARY_EVERY == 0:
-                            self._boundary(job_id, replay, heights, when)
-                elif kind == "keyframe":
-                    self._keyframe(int(event["payload"]["keyframe_id"]), when)
+                try:
+                    self._event(event, replay, clock, heights, classified)
+                except (KeyError, TypeError, ValueError) as error:  # valid JSON, wrong fields
+                    result.left_out.append(
+                        f"event {event['seq']} ({event['kind']}): malformed ({error!r})"
+                    )
                 if self.progress is not None:
                     self.progress(done, len(events))
             end = clock.of_wall(float(events[-1]["time_s"])) if events else 0
@@ -335,6 +329,32 @@ class _Writer:
             for line in result.left_out:
                 self._log(f"left out of the export: {line}", "Warning", end)
         return result
+
+    def _event(
+        self,
+        event: dict[str, Any],
+        replay: ScanReplay,
+        clock: BenchClock,
+        heights: dict[int, float],
+        classified: Counter[int],
+    ) -> None:
+        """Feed one stored event to the replay and write what it adds to the scene."""
+        replay.feed(event)
+        when = clock.of_wall(float(event["time_s"]))
+        kind, job_id = event["kind"], event["job_id"]
+        if kind == "job_state":
+            self._job_state(event, replay, heights, when)
+        elif kind == "probe":
+            self._probe(event, replay, clock, when)
+        elif kind == "prediction":
+            self._probe_result(event["probe_id"], replay, when)
+            self._probe_sphere(event["probe_id"], replay, when)
+            if job_id is not None:
+                classified[job_id] += 1
+                if classified[job_id] % BOUNDARY_EVERY == 0:
+                    self._boundary(job_id, replay, heights, when)
+        elif kind == "keyframe":
+            self._keyframe(int(event["payload"]["keyframe_id"]), when)
 
     def _count(self, topic: str, n: int = 1) -> None:
         self.result.messages[topic] += n

@@ -176,7 +176,7 @@ def test_bench_delineation_prints_one_json_line_per_scene(tmp_path):
 
 
 def test_bench_network_prints_one_json_line():
-    figures = one_json_line("bench_network.py")
+    figures = one_json_line("bench_network.py", "--shaped-s", "3", "--stalled-s", "2")
     static = figures["static"]
     assert 0 < static["bytes_per_s_per_observer"] < static["whole_cloud_bytes_per_s"]
     assert 0 < static["within_voxel_share"] <= 1 and 0 < static["within_voxel_share_raw"] <= 1

@@ -204,8 +204,9 @@ def test_rerun_ingests_the_cloud_as_points_and_the_frames_as_transforms(recorded
         assert {"Transform3D:translation", "Transform3D:quaternion"} <= columns[topic], topic
 
 
-def _corrupt(session: Path) -> tuple[int, int]:
-    """Damage one probe's trace and one classification's payload; their ids."""
+def _corrupt(session: Path) -> tuple[int, int, int]:
+    """Damage one probe's trace, one classification's payload (not JSON) and another
+    probe's event (JSON without its fields); the two probes' ids and the event's seq."""
     db = sqlite3.connect(session / "session.sqlite")
     try:
         probe_id = db.execute("SELECT id FROM probes ORDER BY id LIMIT 1 OFFSET 2").fetchone()[0]
@@ -217,16 +218,21 @@ def _corrupt(session: Path) -> tuple[int, int]:
             "SELECT seq FROM events WHERE kind = 'prediction' ORDER BY seq LIMIT 1 OFFSET 4"
         ).fetchone()[0]
         db.execute("UPDATE events SET payload = '{not json' WHERE seq = ?", (seq,))
+        other = db.execute("SELECT id FROM probes ORDER BY id LIMIT 1 OFFSET 7").fetchone()[0]
+        db.execute(
+            "UPDATE events SET payload = '{\"index\": 7}' WHERE kind = 'probe' AND probe_id = ?",
+            (other,),
+        )
         db.commit()
     finally:
         db.close()
-    return probe_id, seq
+    return probe_id, other, seq
 
 
 def test_a_damaged_session_exports_what_is_whole_and_says_what_it_left_out(recorded, tmp_path):
     session = tmp_path / "damaged"
     shutil.copytree(recorded, session)
-    probe_id, seq = _corrupt(session)
+    probe_id, other, seq = _corrupt(session)
     out = tmp_path / "out"
     done = subprocess.run(
         [EXE, "export", str(session), "--to", "mcap", "--out", str(out)],
@@ -237,9 +243,10 @@ def test_a_damaged_session_exports_what_is_whole_and_says_what_it_left_out(recor
     )
     assert done.returncode == 0, done.stderr
     assert "Traceback" not in done.stderr
-    assert "left out (2; the rest is in the file)" in done.stdout
+    assert "left out (3; the rest is in the file)" in done.stdout
     assert f"the force trace of probe {probe_id}" in done.stdout
     assert f"event {seq} (prediction)" in done.stdout
+    assert "(probe): malformed (KeyError('x_mm'))" in done.stdout
     _, topics = _read(out / "damaged.mcap")
     reader = SessionReader(recorded)
     try:
@@ -247,11 +254,14 @@ def test_a_damaged_session_exports_what_is_whole_and_says_what_it_left_out(recor
     finally:
         reader.close()
     traced = [m["probe_id"] for _, m in topics["/probe/trace"]]  # type: ignore[index]
-    assert traced == [p["id"] for p in probes if p["id"] != probe_id]
-    # the other classifications are all there
-    assert len(topics["/probe/result"]) == 2 * len(probes) - 1
+    assert traced == [p["id"] for p in probes if p["id"] not in (probe_id, other)]
+    # every other probe and classification is there (the malformed probe's event took
+    # its classification with it: nothing says where that probe was)
+    results = {(m["probe_id"], m["probabilities"] is None) for _, m in topics["/probe/result"]}  # type: ignore[index]
+    assert len(topics["/probe/result"]) == 2 * len(probes) - 3 == len(results)
+    assert all(pid != other for pid, _ in results)
     logs = [m.message for _, m in topics["/log"]]  # type: ignore[attr-defined]
-    assert sum("left out of the export" in line for line in logs) == 2
+    assert sum("left out of the export" in line for line in logs) == 3
 
 
 def test_an_export_never_writes_over_a_file_and_says_when_the_session_was_still_recording(
