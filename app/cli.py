@@ -933,12 +933,26 @@ def export(
         force: Replace files of the same names an earlier export wrote (nothing else is
             ever replaced).
     """
-    from app.export import export_session
-    from app.outputs import OutputError, check_output, is_export_folder, move_into
+    from app.outputs import check_output, is_export_folder
 
     # an earlier export's folder takes more formats; a file it holds is replaced with --force
     target = check_output(out, what="export", is_own=is_export_folder, force=True, directory=True)
+    created = not target.exists()
     target.mkdir(parents=True, exist_ok=True)
+    try:
+        _export_into(session, to, target, force)
+    except BaseException:
+        if created and not any(target.iterdir()):
+            target.rmdir()  # a failed export leaves nothing behind
+        raise
+
+
+def _export_into(
+    session: Path, to: Literal["parquet", "csv", "wav", "ply", "mcap"], target: Path, force: bool
+) -> None:
+    from app.export import export_session
+    from app.outputs import OutputError, move_into
+
     if to == "mcap" and (target / f"{session.resolve().name}.mcap").exists() and not force:
         raise OutputError(
             f"{target} already holds {session.resolve().name}.mcap; --force replaces it"
@@ -950,7 +964,7 @@ def export(
         if bar is not None:
             bar.close()
         move_into(written, target, force=force)
-    print(f"wrote {len(written)} file(s) to {out}")
+    print(f"wrote {len(written)} file(s) to {target}")
     if left_out:
         print(f"left out ({len(left_out)}; the rest is in the file):")
         for line in left_out:

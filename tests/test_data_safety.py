@@ -347,6 +347,14 @@ def test_every_subcommand_with_broken_input_says_one_line_and_no_traceback(tmp_p
     assert done.stderr.strip(), "a failure must say what went wrong"
 
 
+def test_a_failed_export_leaves_no_folder_behind(tmp_path):
+    for to in ("csv", "mcap"):
+        out = tmp_path / f"out-{to}"
+        done = run("export", str(tmp_path / "nowhere"), "--to", to, "--out", str(out))
+        refused(done, "holds no session")
+        assert not out.exists(), to
+
+
 def test_debug_shows_the_traceback(tmp_path):
     env = {**os.environ, "DELINEATE_DEBUG": "1"}
     done = run("sessions", str(tmp_path / "nowhere"), env=env)
