@@ -478,7 +478,12 @@ def test_an_unclassified_session_says_so_and_a_chosen_model_colours_it(tmp_path)
                 _gui_id(client, "Re-classify with", "GuiDropdownMessage"), {"value": model.name}
             )
             client.click_button(_gui_id(client, "Re-classify and compare"))
-            _wait(lambda: panel.reclassified is not None, 60, "the re-classification")
+            # the re-classification is stored, then shown: wait for the panel to say it
+            _wait(
+                lambda: panel.reclassified is not None and "force.skops" in panel.info.content,
+                60,
+                "the re-classification shown",
+            )
             assert "not classified" not in panel.info.content
             assert "force.skops" in panel.info.content
             assert panel.moment is not None
