@@ -204,6 +204,17 @@ def test_rerun_ingests_the_cloud_as_points_and_the_frames_as_transforms(recorded
         assert {"Transform3D:translation", "Transform3D:quaternion"} <= columns[topic], topic
 
 
+def _export_command(session: Path, out: Path) -> subprocess.CompletedProcess[str]:
+    """``delineate export SESSION --to mcap --out OUT`` as a user runs it."""
+    return subprocess.run(
+        [EXE, "export", str(session), "--to", "mcap", "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=ROOT,
+    )
+
+
 def _corrupt(session: Path) -> tuple[int, int, int]:
     """Damage one probe's trace, one classification's payload (not JSON) and another
     probe's event (JSON without its fields); the two probes' ids and the event's seq."""
@@ -234,13 +245,7 @@ def test_a_damaged_session_exports_what_is_whole_and_says_what_it_left_out(recor
     shutil.copytree(recorded, session)
     probe_id, other, seq = _corrupt(session)
     out = tmp_path / "out"
-    done = subprocess.run(
-        [EXE, "export", str(session), "--to", "mcap", "--out", str(out)],
-        capture_output=True,
-        text=True,
-        timeout=600,
-        cwd=ROOT,
-    )
+    done = _export_command(session, out)
     assert done.returncode == 0, done.stderr
     assert "Traceback" not in done.stderr
     assert "left out (3; the rest is in the file)" in done.stdout
@@ -271,13 +276,7 @@ def test_an_export_never_writes_over_a_file_and_says_when_the_session_was_still_
     out.mkdir()
     taken = out / "scan.mcap"
     taken.write_bytes(b"someone's recording")
-    done = subprocess.run(
-        [EXE, "export", str(recorded), "--to", "mcap", "--out", str(out)],
-        capture_output=True,
-        text=True,
-        timeout=600,
-        cwd=ROOT,
-    )
+    done = _export_command(recorded, out)
     assert done.returncode == 2 and "--force replaces it" in done.stderr
     assert taken.read_bytes() == b"someone's recording"
     with pytest.raises(Exception, match="exist"):  # the writer itself refuses too
