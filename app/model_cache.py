@@ -8,7 +8,8 @@ it), one ``.skops`` file per key, and trained again only when the key changes. T
 is a SHA-256 over:
 
 * the scene: its file's bytes and the parsed scene (samples, materials, seed, ...);
-* the training parameters: seed, kind, whole contacts per material, edge probes;
+* the training parameters: seed, kind, whole contacts per material, edge probes, and
+  the noise profile when one is given;
 * the code that trains: the bytes of ``app/sim_model.py``, ``analysis/features.py``,
   ``analysis/models.py``, ``hardware/interfaces.py`` and every module and data file of
   ``hardware/sim`` (so any change to the simulator or the features retrains);
@@ -43,6 +44,7 @@ import hardware.interfaces
 import hardware.sim.scene
 from analysis.models import Model, load, save
 from app import sim_model
+from hardware.sim.noise import NoiseProfile
 from hardware.sim.scene import Scene, load_scene
 
 log = logging.getLogger(__name__)
@@ -104,6 +106,7 @@ def scene_model_key(
     kind: str = "svm",
     per_material: int = sim_model.PER_MATERIAL,
     per_edge: int = sim_model.PER_EDGE,
+    noise: NoiseProfile | None = None,
 ) -> str:
     """The cache key (64 hex digits) of ``train_scene_model`` with these arguments on
     ``scene`` (a Scene, a bundled scene's name or a scene file's path). Raises
@@ -122,6 +125,7 @@ def scene_model_key(
             "kind": kind,
             "per_material": per_material,
             "per_edge": per_edge,
+            "noise": None if noise is None else repr(noise),
         },
         "code": {f"{p.parent.name}/{p.name}": _digest(p) for p in training_sources()},
         "python": f"{sys.version_info.major}.{sys.version_info.minor}",
@@ -137,6 +141,7 @@ def cache_path(
     kind: str = "svm",
     per_material: int = sim_model.PER_MATERIAL,
     per_edge: int = sim_model.PER_EDGE,
+    noise: NoiseProfile | None = None,
     cache_dir: Path | None = None,
 ) -> Path:
     """Where :func:`cached_scene_model` keeps the model trained with these arguments:
@@ -144,7 +149,12 @@ def cache_path(
     the first 24 hex digits of :func:`scene_model_key`. Raises as that does."""
     the_scene = scene if isinstance(scene, Scene) else load_scene(scene)
     key = scene_model_key(
-        the_scene, seed=seed, kind=kind, per_material=per_material, per_edge=per_edge
+        the_scene,
+        seed=seed,
+        kind=kind,
+        per_material=per_material,
+        per_edge=per_edge,
+        noise=noise,
     )
     readable = re.sub(r"[^A-Za-z0-9_-]+", "_", f"{the_scene.name}-{kind}")[:60]
     directory = cache_dir if cache_dir is not None else default_cache_dir()
@@ -241,6 +251,7 @@ def cached_scene_model(
     kind: str = "svm",
     per_material: int = sim_model.PER_MATERIAL,
     per_edge: int = sim_model.PER_EDGE,
+    noise: NoiseProfile | None = None,
     cache_dir: Path | None = None,
     progress: Callable[[int, int], None] | None = None,
 ) -> CachedModel:
@@ -260,6 +271,7 @@ def cached_scene_model(
             kind=kind,
             per_material=per_material,
             per_edge=per_edge,
+            noise=noise,
             cache_dir=cache_dir,
         )
     except OSError as error:
@@ -276,6 +288,7 @@ def cached_scene_model(
         kind=kind,
         seed=seed,
         progress=progress,
+        noise=noise,
     )
     stored = path is not None and _write(model, path)
     return CachedModel(model, False, path if stored else None)

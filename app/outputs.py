@@ -170,3 +170,11 @@ def is_export_folder(path: Path) -> bool:
 def is_report_folder(path: Path) -> bool:
     """Whether ``path`` is a folder ``report`` wrote (its report.md and metrics.json)."""
     return (path / "report.md").is_file() and (path / "metrics.json").is_file()
+
+
+SWEEP_SPEC_COPY = "sweep.toml"
+
+
+def is_sweep_folder(path: Path) -> bool:
+    """Whether ``path`` is a folder ``sweep`` wrote (the copy of its spec it keeps)."""
+    return (path / SWEEP_SPEC_COPY).is_file()

@@ -30,6 +30,7 @@ from analysis.features import audio_window, probe_features
 from analysis.models import Model, train
 from hardware.errors import AlarmError
 from hardware.sim.bench import SimBench
+from hardware.sim.noise import NoiseProfile
 from hardware.sim.scene import Scene
 
 log = logging.getLogger(__name__)
@@ -122,6 +123,7 @@ def train_scene_model(
     kind: str = "svm",
     seed: int = 0,
     progress: Callable[[int, int], None] | None = None,
+    noise: NoiseProfile | None = None,
 ) -> Model:
     """An SVM (or MLP) over all sensors, trained on ``per_material`` simulated whole
     contacts of each material the scene has and ``per_edge`` edge probes across each
@@ -130,8 +132,9 @@ def train_scene_model(
 
     ``progress``, if given, is called with (probes done, probes asked): with 0 before the
     first probe, then after each one, the refused and contactless ones included; the
-    model is fitted after the last call."""
-    bench = SimBench(scene, seed=seed + 7)
+    model is fitted after the last call. ``noise``: the training bench's noise profile
+    (``hardware.sim.noise``; default: the default profile)."""
+    bench = SimBench(scene, seed=seed + 7, noise=noise)
     bench.home()
     rows: list[dict[str, float]] = []
     labels: list[str] = []

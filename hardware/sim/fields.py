@@ -66,6 +66,12 @@ class Fields:
         """The value of ``key`` as the file has it, unchecked (None if absent)."""
         return self._table.get(key)
 
+    def raw(self, key: str) -> Any:
+        """The value of ``key`` as the file has it (None if absent), marked as read: for a
+        field that may take more than one type, checked by the caller."""
+        self._used.add(key)
+        return self._table.get(key)
+
     def _get(self, key: str, default: Any) -> Any:
         self._used.add(key)
         if key in self._table:
