@@ -146,8 +146,8 @@ def test_bench_delineation_prints_one_json_line_per_scene(tmp_path):
                 str(BENCHMARKS / "bench_delineation.py"),
                 "--quick",
                 "--smoke",
-                "--plot-dir",
-                str(tmp_path),
+                "--out",
+                str(tmp_path / "sweep"),
             ],
             capture_output=True,
             text=True,
@@ -172,7 +172,8 @@ def test_bench_delineation_prints_one_json_line_per_scene(tmp_path):
         assert "probe_ratio_raster_over_active" in figures
         assert set(figures["probes_to_reach_raster"]) == {"spokes", "active"}
         assert isinstance(figures["goal_met"], bool)
-        assert (tmp_path / f"delineation_{figures['scene']}.png").stat().st_size > 10_000
+        assert Path(figures["plot"]).stat().st_size > 10_000
+        assert figures["ray_start_s"] > 0 and figures["workers"] == 2
 
 
 def test_bench_network_prints_one_json_line():
