@@ -1084,14 +1084,13 @@ def sweep(
 ) -> None:
     """Score plans on simulated scenes x noise profiles x seeds, one Ray task each.
 
-    Rows go to OUT/rows.parquet as tasks finish; running the same command again skips
-    what is done (and retries what failed). The end prints, per scene and plan, the
-    probes needed to reach the raster's boundary error (median and worst seed) and saves
-    plots in OUT/plots. The spec's format: docs/SWEEPS.md.
-
     Args:
-        spec: The sweep's TOML file.
-        out: The sweep's folder (default: SPEC-NAME-sweep in the current folder).
+        spec: The sweep's TOML file (docs/SWEEPS.md). The end prints, per scene and plan,
+            the probes needed to reach the raster's boundary error (median and worst
+            seed) and saves plots in OUT/plots.
+        out: The sweep's folder (default: SPEC-NAME-sweep in the current folder). Rows go
+            to OUT/rows.parquet as tasks finish; the same command again skips what is
+            done and retries what failed.
         workers: Ray workers on this machine (default: one per core); not with --address.
         address: HOST:PORT of a running Ray cluster's head (default: start Ray here,
             listening on loopback only).

@@ -41,6 +41,9 @@ INSTALL_HINT = (
 )
 LOOPBACK_SWITCH = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
 """Set to ``0`` before a local Ray starts: it then runs as one node on 127.0.0.1 only."""
+LOCAL_ENVIRONMENT = {LOOPBACK_SWITCH: "0", "RAY_USAGE_STATS_ENABLED": "0"}
+"""The environment a local Ray starts in (and its processes inherit): one node on
+loopback, and no usage report sent to Ray's makers (Ray sends one by default)."""
 
 
 class SweepError(ValueError):
@@ -78,9 +81,9 @@ def ray_instance(
         ray = import_ray()
         ray.init(address=address, log_to_driver=False, configure_logging=False)
     else:
-        previous = os.environ.get(LOOPBACK_SWITCH)
+        previous = {name: os.environ.get(name) for name in LOCAL_ENVIRONMENT}
         # read by Ray when imported, here and in every process the instance starts
-        os.environ[LOOPBACK_SWITCH] = "0"
+        os.environ.update(LOCAL_ENVIRONMENT)
         ray = import_ray()
         import ray._private.ray_constants as constants
 
@@ -110,10 +113,11 @@ def ray_instance(
     finally:
         ray.shutdown()
         if address is None:
-            if previous is None:
-                os.environ.pop(LOOPBACK_SWITCH, None)
-            else:
-                os.environ[LOOPBACK_SWITCH] = previous
+            for name, value in previous.items():
+                if value is None:
+                    os.environ.pop(name, None)
+                else:
+                    os.environ[name] = value
 
 
 def train_classifier(task: DelineationTask) -> Any:

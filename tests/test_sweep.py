@@ -30,20 +30,24 @@ from hardware.errors import SceneError
 pytestmark = pytest.mark.xdist_group("sweep")  # one Ray at a time: the machine has 2 cores
 
 ROOT = Path(__file__).resolve().parents[1]
+LOOPBACK = {"127.0.0.1", "::ffff:127.0.0.1", "::1"}
 DELINEATE = [sys.executable, "-m", "app.cli"]
 
-TINY = """\
+HEADER = """\
 seeds = [0, 1]
 training = [4, 4]
-
+"""
+CONCENTRIC = """
 [[scene]]
 name = "concentric"
 class = "tpu"
 roi = [[110, 96], [118, 96], [118, 104], [110, 104]]
-
+"""
+DISC_SCENE = """
 [[scene]]
 file = "disc.toml"   # no class or roi: the last sample's, in its bounding box + 4 mm
-
+"""
+PLANS = """
 [[plan]]
 kind = "raster"
 params = { step_mm = 2.0 }
@@ -53,6 +57,7 @@ kind = "active"
 budgets = [8, 12]
 params = { initial_probes = 6 }
 """
+TINY = HEADER + CONCENTRIC + DISC_SCENE + PLANS
 
 FAILING_PLUGIN = '''\
 """A lab's plan kind with a bug: it cannot be built for seed 1."""
@@ -104,6 +109,7 @@ class Watched:
         )
         self.seen: dict[int, psutil.Process] = {}
         self.listening: set[str] = set()
+        self.peers: set[str] = set()
 
     def sample(self) -> None:
         try:
@@ -117,6 +123,8 @@ class Watched:
                 for connection in child.net_connections(kind="inet"):
                     if connection.status == psutil.CONN_LISTEN:
                         self.listening.add(connection.laddr.ip)
+                    if connection.raddr:
+                        self.peers.add(connection.raddr.ip)
             except (psutil.NoSuchProcess, psutil.AccessDenied):
                 continue
 
@@ -196,9 +204,10 @@ def one_worker(tiny_spec, tmp_path_factory):
     finally:
         shutil.rmtree(temp, ignore_errors=True)
     assert len(watched.seen) > 3, "Ray's processes were not seen"
-    assert watched.listening and watched.listening <= {"127.0.0.1", "::ffff:127.0.0.1"}, (
+    assert watched.listening and watched.listening <= LOOPBACK, (
         f"the local Ray listened on {watched.listening}"
     )
+    assert watched.peers <= LOOPBACK, f"the sweep's processes talked to {watched.peers}"
     assert not watched.left_behind(), "the local Ray outlived the sweep"
     return out, read_rows(out / "rows.parquet"), stdout, stderr
 
@@ -263,7 +272,7 @@ def test_a_stopped_sweep_resumes_to_the_same_table(one_worker, tiny_spec, tmp_pa
     out = tmp_path / "stopped"
     temp = short_temp_dir()
     try:
-        watched = Watched(tiny_spec, out, "--workers", "1", "--ray-temp-dir", str(temp))
+        watched = Watched(tiny_spec, out, "--workers", "2", "--ray-temp-dir", str(temp))
         table = out / "rows.parquet"
         deadline = time.monotonic() + 240
         while not (table.exists() and read_rows(table)):
@@ -278,7 +287,7 @@ def test_a_stopped_sweep_resumes_to_the_same_table(one_worker, tiny_spec, tmp_pa
         kept = {r["task_id"] for r in read_rows(table)}
         assert 1 <= len(kept) < 8
 
-        done = sweep(tiny_spec, out, "--workers", "1", "--ray-temp-dir", str(temp))
+        done = sweep(tiny_spec, out, "--workers", "2", "--ray-temp-dir", str(temp))
     finally:
         shutil.rmtree(temp, ignore_errors=True)
     assert done.returncode == 0, done.stderr[-3000:]
@@ -334,14 +343,17 @@ def _namespace_prefix() -> list[str]:
     return base if os.geteuid() == 0 else [*base[:1], "--map-root-user", *base[1:]]
 
 
-def test_a_two_node_cluster_gives_the_same_rows(one_worker, tiny_spec, tmp_path):
+def test_a_two_node_cluster_gives_the_same_rows(one_worker, tmp_path):
     """``ray start --head`` and a second ``ray start --address`` node, one CPU each, in a
     network namespace of the test's own (only its loopback), then ``sweep --address``."""
     if shutil.which("unshare") is None or shutil.which("ip") is None:
         if os.environ.get("DELINEATE_TEST_SETUP"):
             pytest.fail("unshare and ip (util-linux, iproute2) are needed: run tools/dev test")
         pytest.skip("unshare or ip is missing")
-    reference = one_worker[1]
+    # the tiny sweep's concentric half: its four tasks, the same ids as the reference's
+    reference = [r for r in one_worker[1] if r["scene"] == "concentric"]
+    spec = tmp_path / "concentric.toml"
+    spec.write_text(HEADER + CONCENTRIC + PLANS)
     ray = Path(sys.executable).with_name("ray")
     temp = short_temp_dir()
     out = tmp_path / "cluster"
@@ -356,7 +368,7 @@ def test_a_two_node_cluster_gives_the_same_rows(one_worker, tiny_spec, tmp_path)
             {ray} start --address=127.0.0.1:6390 --num-cpus=1 --disable-usage-stats \\
                 > {tmp_path}/node.log 2>&1
             set +e
-            {" ".join(DELINEATE)} sweep {tiny_spec} --out {out} --address 127.0.0.1:6390
+            {" ".join(DELINEATE)} sweep {spec} --out {out} --address 127.0.0.1:6390
             code=$?
             ip -o addr show > {tmp_path}/addresses.txt
             {ray} stop --force > /dev/null 2>&1
