@@ -247,19 +247,21 @@ def auto_budgets(
     return tuple(sorted(b for b in budgets if b > initial_probes))
 
 
-def spoke_probe_counts(task: DelineationTask) -> list[int]:
-    """Probes of each of a spokes plan's counts on the task's ROI (planning only)."""
+def spokes_plans(task: DelineationTask) -> list[tuple[int, Plan]]:
+    """The spokes plan of each of the task's spoke counts on its ROI (planning only):
+    ``params.step_mm`` (default 1 mm) and ``params.margin_mm`` (default 0)."""
     _, workspace = stage_roi(task)
     step = float(task.plan.params.get("step_mm", 1.0))
     margin = float(task.plan.params.get("margin_mm", 0.0))
     return [
-        spokes(list(task.roi), count, step, margin, workspace=workspace).probe_count
+        (count, spokes(list(task.roi), count, step, margin, workspace=workspace))
         for count in task.plan.counts
     ]
 
 
-def _builder_arguments(task: DelineationTask, workspace: Workspace, budget: int | None) -> dict:
-    """The plan's params plus the task's context, where its builder takes them."""
+def builder_arguments(task: DelineationTask, workspace: Workspace, budget: int | None) -> dict:
+    """The plan's params plus the task's context (``CONTEXT_ARGUMENTS``), where its
+    builder takes them."""
     builder = PLAN_BUILDERS.get(task.plan.kind)
     if builder is None:
         load_plugins()
@@ -347,10 +349,7 @@ def run_task(task: DelineationTask, model: Model) -> list[dict[str, Any]]:
     elif plan.kind == "spokes":
         if not plan.counts:
             raise TaskError(f"{plan.label}: spokes needs counts (spokes per plan)")
-        step = float(plan.params.get("step_mm", 1.0))
-        margin = float(plan.params.get("margin_mm", 0.0))
-        for count in plan.counts:
-            built = spokes(list(task.roi), count, step, margin, workspace=workspace)
+        for count, built in spokes_plans(task):
             probabilities = [oracle(float(x), float(y)) for x, y in built.targets]
             rows.append(
                 {
@@ -363,7 +362,7 @@ def run_task(task: DelineationTask, model: Model) -> list[dict[str, Any]]:
             )
     else:
         top = max(plan.budgets) if plan.budgets else None
-        built = build_plan(plan.kind, **_builder_arguments(task, workspace, top))
+        built = build_plan(plan.kind, **builder_arguments(task, workspace, top))
         run = drive(built, oracle)
         for budget in plan.budgets or (None,):
             n = run.points.shape[0] if budget is None else min(budget, run.points.shape[0])

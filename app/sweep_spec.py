@@ -43,7 +43,6 @@ file and the field (``SceneError``); nothing runs until the whole spec is valid.
 
 from __future__ import annotations
 
-import inspect
 import math
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -52,13 +51,15 @@ from typing import Any
 import numpy as np
 from shapely.geometry import Polygon, box
 
-from analysis.planning import PLAN_BUILDERS, PlanError, Workspace, load_plugins, spokes
+from analysis.planning import PLAN_BUILDERS, PlanError, build_plan, load_plugins
 from app.delineation import (
     CONTEXT_ARGUMENTS,
     DelineationTask,
     PlanSpec,
     auto_budgets,
+    builder_arguments,
     raster_points,
+    spokes_plans,
     stage_roi,
 )
 from hardware.errors import SceneError
@@ -107,8 +108,9 @@ class SweepSpec:
         """One task per (scene, profile, plan, seed), in that nesting order."""
         out: list[DelineationTask] = []
         for scene in self.scenes:
+            plans = [(entry, self._resolved(entry, scene)) for entry in self.plans]
             for profile in self.profiles:
-                for entry in self.plans:
+                for entry, plan in plans:
                     for seed in entry.seeds:
                         out.append(
                             DelineationTask(
@@ -119,7 +121,7 @@ class SweepSpec:
                                 profile=profile.name,
                                 noise=profile,
                                 seed=seed,
-                                plan=self._resolved(entry, scene),
+                                plan=plan,
                                 training=scene.training,
                             )
                         )
@@ -130,26 +132,17 @@ class SweepSpec:
         if not entry.auto_budgets:
             return entry.plan
         roi, _ = stage_roi(_probe_task(scene, entry.plan))
-        spoke_probes: list[int] = []
-        for other in self.plans:
-            if other.plan.kind == "spokes":
-                spoke_probes += _spoke_counts(scene, other.plan)
+        spoke_probes = [
+            built.probe_count
+            for other in self.plans
+            if other.plan.kind == "spokes"
+            for _, built in spokes_plans(_probe_task(scene, other.plan))
+        ]
         initial = int(entry.plan.params.get("initial_probes", 0))
         budgets = auto_budgets(
             int(raster_points(roi).shape[0]), sorted(set(spoke_probes)), initial, entry.auto_tenths
         )
         return replace(entry.plan, budgets=budgets)
-
-
-def _spoke_counts(scene: SceneSpec, plan: PlanSpec) -> list[int]:
-    travel = scene.scene.stage.travel_mm
-    workspace = Workspace(x_mm=(0.0, float(travel[0])), y_mm=(0.0, float(travel[1])))
-    step = float(plan.params.get("step_mm", 1.0))
-    margin = float(plan.params.get("margin_mm", 0.0))
-    return [
-        spokes(list(scene.roi), n, step, margin, workspace=workspace).probe_count
-        for n in plan.counts
-    ]
 
 
 def load_spec(path: Path) -> SweepSpec:
@@ -336,7 +329,7 @@ def _plan(fields: Fields, index: int, seeds: tuple[int, ...]) -> PlanEntry:
             if not all(v == int(v) and v >= 1 for v in values):
                 raise fields.error("budgets", f"budgets are whole numbers >= 1, got {values}")
             budgets = tuple(sorted({int(v) for v in values}))
-    for forbidden in ("roi_xy_mm", "class_name", "seed", "budget", "workspace"):
+    for forbidden in CONTEXT_ARGUMENTS:
         if forbidden in params:
             raise fields.error(
                 f"params.{forbidden}", "is set by the sweep for each task; leave it out"
@@ -364,32 +357,14 @@ def _check_plan_on(scene: SceneSpec, entry: PlanEntry, prefix: str) -> None:
             unknown = set(plan.params) - {"step_mm", "margin_mm"}
             if unknown:
                 raise PlanError(f"spokes takes params step_mm and margin_mm, not {unknown}")
-            _spoke_counts(scene, plan)
+            spokes_plans(_probe_task(scene, plan))
         else:
-            builder = PLAN_BUILDERS[plan.kind]
-            accepted = inspect.signature(builder).parameters
-            context = {
-                k: v
-                for k, v in {
-                    "roi_xy_mm": [list(p) for p in scene.roi],
-                    "class_name": scene.class_name,
-                    "seed": 0,
-                    "budget": max(plan.budgets) if plan.budgets else None,
-                    "workspace": _workspace(scene),
-                }.items()
-                if k in accepted and k in CONTEXT_ARGUMENTS and v is not None
-            }
-            if entry.auto_budgets and "budget" in accepted:
-                context["budget"] = 100
-            inspect.signature(builder).bind(**plan.params, **context)
-            builder(**plan.params, **context)
+            task = _probe_task(scene, plan)
+            _, workspace = stage_roi(task)
+            budget = 100 if entry.auto_budgets else max(plan.budgets, default=None)
+            build_plan(plan.kind, **builder_arguments(task, workspace, budget))
     except (PlanError, TypeError, ValueError) as error:
         raise SceneError(f"{where}: {error}") from None
-
-
-def _workspace(scene: SceneSpec) -> Workspace:
-    travel = scene.scene.stage.travel_mm
-    return Workspace(x_mm=(0.0, float(travel[0])), y_mm=(0.0, float(travel[1])))
 
 
 def _probe_task(scene: SceneSpec, plan: PlanSpec) -> DelineationTask:
