@@ -17,17 +17,27 @@ Two kinds of training probe:
   contacts beyond the edge a third class. With edge probes its 0.5 line falls on the
   edge. Only the probe's force and sound are features, never its position, so this
   teaches what a partial contact looks like, not where any boundary is.
+
+The sensor set is chosen as a lab would on its own data: the one of ``SENSOR_CHOICES``
+with the best 3-fold cross-validated accuracy on the training probes, the simpler on a
+tie. Under the evidence noise profile the two microphones' 24 MFCCs mostly add
+dimensions to a training set of a few dozen probes: an SVM over all 27 features called
+the centre of a flush PLA 5 % inlay in PLA 15 % (docs/scenes/flush.toml) PLA 15 % with
+P = 0.91, 19 stiffness SDs away, and misread fat far from porcine's border. Measured
+(force / audio / all): flush 0.91 / 0.78 / 0.88 and porcine 0.97 / 0.64 / 0.90 choose
+force; concentric 0.82 / 0.83 / 0.84 keeps all.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Callable
 
 import numpy as np
 
 from analysis.features import audio_window, probe_features
-from analysis.models import Model, train
+from analysis.models import Metrics, Model, train
 from hardware.errors import AlarmError
 from hardware.sim.bench import SimBench
 from hardware.sim.noise import NoiseProfile
@@ -39,6 +49,8 @@ PER_MATERIAL = 12
 """Whole contacts per material that ``train_scene_model`` probes by default."""
 PER_EDGE = 36
 """Edge probes per sample outline that ``train_scene_model`` probes by default."""
+SENSOR_CHOICES = ("force", "audio", "all")
+"""The sensor sets ``train_scene_model`` chooses from, simplest first."""
 
 
 def exposed_points(
@@ -124,8 +136,10 @@ def train_scene_model(
     seed: int = 0,
     progress: Callable[[int, int], None] | None = None,
     noise: NoiseProfile | None = None,
+    sensors: str | None = None,
 ) -> Model:
-    """An SVM (or MLP) over all sensors, trained on ``per_material`` simulated whole
+    """An SVM (or MLP) over the sensor set that cross-validates best (``choose_sensors``),
+    trained on ``per_material`` simulated whole
     contacts of each material the scene has and ``per_edge`` edge probes across each
     sample's outline (see the module's docstring); raises ``ValueError`` for a scene with
     one material.
@@ -133,7 +147,8 @@ def train_scene_model(
     ``progress``, if given, is called with (probes done, probes asked): with 0 before the
     first probe, then after each one, the refused and contactless ones included; the
     model is fitted after the last call. ``noise``: the training bench's noise profile
-    (``hardware.sim.noise``; default: the default profile)."""
+    (``hardware.sim.noise``; default: the default profile). ``sensors``: a sensor set
+    of ``analysis.models.SENSOR_SETS`` instead of the cross-validated choice."""
     bench = SimBench(scene, seed=seed + 7, noise=noise)
     bench.home()
     rows: list[dict[str, float]] = []
@@ -166,15 +181,46 @@ def train_scene_model(
             progress(done, len(wanted))
     if refused:
         log.info("%d training probes tripped an alarm and were left out", refused)
-    model, metrics = train(rows, labels, kind=kind, sensors="all", seed=seed, cv_folds=3)
+    choices = SENSOR_CHOICES if sensors is None else (sensors,)
+    model, metrics = choose_sensors(rows, labels, kind=kind, seed=seed, choices=choices)
     log.info(
-        "trained a %s on %d simulated probes of %s (of %d asked, %d across edges): "
-        "held-out accuracy %.2f",
+        "trained a %s on %d simulated probes of %s (of %d asked, %d across edges), "
+        "sensors %s: held-out accuracy %.2f",
         kind,
         len(rows),
         ", ".join(materials),
         len(wanted),
         len(edges),
+        model.sensors,
         metrics.accuracy,
     )
     return model
+
+
+def choose_sensors(
+    rows: list[dict[str, float]],
+    labels: list[str],
+    *,
+    kind: str = "svm",
+    seed: int = 0,
+    choices: tuple[str, ...] = SENSOR_CHOICES,
+    folds: int = 3,
+) -> tuple[Model, Metrics]:
+    """The model of the simplest sensor set (``choices``, simplest first) whose
+    ``folds``-fold cross-validated accuracy is within one standard error of the best
+    set's (the one-standard-error rule of Hastie, Tibshirani and Friedman, *Elements of
+    Statistical Learning*, 7.10: on a few dozen probes, the extra dimensions of a richer
+    set must earn their keep by more than the noise of the estimate)."""
+    trained = []
+    for sensors in choices:
+        model, metrics = train(rows, labels, kind=kind, sensors=sensors, seed=seed, cv_folds=folds)
+        log.debug(
+            "sensors %s: cross-validated %.3f +- %.3f",
+            sensors,
+            metrics.cv_accuracy_mean,
+            metrics.cv_accuracy_sd,
+        )
+        trained.append((model, metrics))
+    best = max(trained, key=lambda t: t[1].cv_accuracy_mean)[1]
+    bar = best.cv_accuracy_mean - best.cv_accuracy_sd / math.sqrt(folds) - 1e-9
+    return next(t for t in trained if t[1].cv_accuracy_mean >= bar)

@@ -47,19 +47,70 @@ def test_edge_points_straddle_each_outline_and_carry_the_material_under_them():
 @pytest.fixture(scope="module")
 def models():
     return {
-        "whole contacts": train_scene_model("concentric", per_edge=0),
+        "whole contacts": train_scene_model("concentric", per_edge=0, sensors="all"),
         "with edges": train_scene_model("concentric"),
     }
 
 
 @pytest.mark.parametrize("angle_deg", [110.0, 290.0])
 def test_edge_probes_put_the_class_boundary_on_the_edge_not_inside_it(models, angle_deg):
-    # Whole contacts only: the SVM never saw a partial contact, so where it gives up on
-    # TPU is an accident of its margin (on the ideal bench 0.25-0.45 mm inside the edge,
-    # under the evidence noise about 0.8 mm outside). With edge probes: on the edge.
+    # Whole contacts only (all sensors, as the paper): the SVM never saw a partial
+    # contact, so where it gives up on TPU is an accident of its margin (on the ideal
+    # bench 0.25-0.45 mm inside the edge, under the evidence noise about 0.8 mm outside).
+    # With edge probes: on the edge.
     bench = SimBench("concentric", seed=5)
     bench.home()
     angle = np.deg2rad(angle_deg)
     assert abs(_tpu_crossing_mm(models["whole contacts"], bench, angle) - TPU_EDGE_MM) > 0.2
     crossing = _tpu_crossing_mm(models["with edges"], bench, angle)
     assert crossing == pytest.approx(TPU_EDGE_MM, abs=0.15)
+
+
+def _rows(rng, n, separating: str):
+    """Feature rows of two classes that only the ``separating`` sensor tells apart."""
+    from analysis.features import FORCE_FEATURES, mfcc_names
+
+    labels = ["a", "b"] * (n // 2)
+    rows = []
+    for label in labels:
+        shift = 5.0 if label == "b" else 0.0
+        row = {}
+        for name in FORCE_FEATURES:
+            row[name] = rng.normal(shift if separating == "force" else 0.0, 1.0)
+        for name in mfcc_names("left") + mfcc_names("right"):
+            row[name] = rng.normal(shift if separating == "audio" else 0.0, 1.0)
+        rows.append(row)
+    return rows, labels
+
+
+def test_the_sensor_set_is_the_one_that_cross_validates_best_the_simpler_on_a_tie():
+    from app.sim_model import choose_sensors
+
+    rng = np.random.default_rng(4)
+    rows, labels = _rows(rng, 60, "force")
+    model, metrics = choose_sensors(rows, labels)
+    assert model.sensors == "force" and metrics.cv_accuracy_mean > 0.9
+    rows, labels = _rows(rng, 60, "audio")
+    assert choose_sensors(rows, labels)[0].sensors in ("audio", "all")
+    assert choose_sensors(rows, labels, choices=("audio", "all"))[0].sensors == "audio"
+
+
+def test_a_flush_pla5_inlay_in_pla15_is_read_as_pla5_where_force_tells_them_apart():
+    """The flush inlay scene (docs/scenes/flush.toml): stiffness alone separates the two
+    plastics by 19 SDs, their sounds barely; the scene classifier must say PLA 5 % on
+    the inlay and PLA 15 % on the block, not drown the force in 24 MFCCs."""
+    from pathlib import Path
+
+    from hardware.sim.scene import load_scene
+
+    scene = load_scene(Path(__file__).parents[1] / "docs" / "scenes" / "flush.toml")
+    model = train_scene_model(scene, per_material=8, per_edge=24)
+    assert model.sensors == "force"
+    bench = SimBench(scene, seed=3)
+    bench.home()
+    spots = (((104.0, 97.0), "pla5"), ((98.0, 90.0), "pla5"), ((80.0, 80.0), "pla15"))
+    for (x, y), material in spots:
+        row = _probe_row(bench, x, y)
+        assert row is not None
+        p = dict(zip(model.classes, model.predict_proba([row])[0]))
+        assert max(p, key=p.__getitem__) == material, (x, y, p)
