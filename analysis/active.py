@@ -93,6 +93,7 @@ import numpy.typing as npt
 import shapely
 from shapely.geometry import Polygon, box
 
+from analysis.maps import OUTVOTE_RADIUS_MM, lone_probes, outvoted_probes
 from analysis.planning import (
     MotionModel,
     Plan,
@@ -629,6 +630,10 @@ class ActiveSearch:
         self.refined_from: int | None = None
         """Probes made when the refinement pass began (``trace``; ``None``: not yet)."""
         self._trace_spacing_mm = 0.0  # the station spacing of the last trace, mm
+        self.confirmations: list[int] = []
+        """Probes (indices) made to check a lone reading beside it (``_confirmations``)."""
+        self._checked: set[int] = set()  # lone readings checked (or that could not be)
+        self._usable_cache: tuple[int, list[int], list[int]] = (-1, [], [])
         self.surrogate = make_surrogate(self.config.surrogate, self.config.surrogate_params)
         rng = np.random.default_rng(self.config.seed)
         self._jitter = rng.uniform(0.0, 1e-9, count)  # a seeded tie-break, far below any score
@@ -673,7 +678,55 @@ class ActiveSearch:
         if self.config.acquisition == "trace":
             yield from self._trace_moves()
         while True:
+            yield from self._confirmations()
             yield self._choose()
+
+    def _usable(self) -> list[int]:
+        """Probes (indices) that enter the surrogate and the brackets: the classified ones
+        less the outvoted (``analysis.maps.outvoted_probes``, as the boundary estimate
+        leaves them out)."""
+        return self._sorted_probes()[0]
+
+    def outvoted(self) -> list[int]:
+        """Probes (indices) whose reading a probe beside them contradicted, as every
+        neighbour did: left out as misreadings."""
+        return self._sorted_probes()[1]
+
+    def _sorted_probes(self) -> tuple[list[int], list[int]]:
+        count, usable, outvoted = self._usable_cache
+        if count != len(self.values):
+            known = [i for i, v in enumerate(self.values) if v is not None]
+            sides = [self.values[i] >= self.config.level for i in known]  # type: ignore[operator]
+            dropped = {known[k] for k in outvoted_probes(self.points_xy_mm[known], sides)}
+            usable = [i for i in known if i not in dropped]
+            outvoted = sorted(dropped)
+            self._usable_cache = (len(self.values), usable, outvoted)
+        return usable, outvoted
+
+    def _confirmations(self) -> Generator[int, None, None]:
+        """A probe beside each lone reading not checked yet (``analysis.maps.lone_probes``:
+        a classified probe whose side of the level every Delaunay neighbour contradicts),
+        the free candidate nearest it within ``OUTVOTE_RADIUS_MM``. If the second probe
+        sides with the neighbours the first is outvoted (left out of the surrogate, the
+        brackets and the boundary estimate); if it sides with the first, neither is lone
+        any more and the search goes on as before (a small feature, now confirmed). A
+        misreading far from the boundary costs one probe instead of a traced island."""
+        while self.available.any():
+            usable = self._usable()
+            sides = [self.values[i] >= self.config.level for i in usable]  # type: ignore[operator]
+            lone = [usable[k] for k in lone_probes(self.points_xy_mm[usable], sides)]
+            lone = [i for i in lone if i not in self._checked]
+            if not lone:
+                return
+            probe = lone[0]
+            self._checked.add(probe)
+            free = np.flatnonzero(self.available)
+            gaps = np.hypot(*(self.candidates[free] - self.points_xy_mm[probe]).T)
+            nearest = int(np.argmin(gaps + self._jitter[free]))
+            if gaps[nearest] > OUTVOTE_RADIUS_MM:
+                continue  # nowhere free beside it: the reading stands
+            self.confirmations.append(len(self.points))
+            yield int(free[nearest])
 
     def _initial_design(self) -> list[int]:
         """``initial_probes`` candidates spread over the region, in nearest-neighbour order.
@@ -754,7 +807,7 @@ class ActiveSearch:
     def _fit(self) -> None:
         """Refit the surrogate and update the map and the uncertainty."""
         config = self.config
-        known = [i for i, v in enumerate(self.values) if v is not None]
+        known = self._usable()
         if not known and len(self.values) >= config.initial_probes:
             raise PlanError(
                 f"{KIND}: none of the first {len(self.values)} probes was classified; an "
@@ -825,7 +878,7 @@ class ActiveSearch:
         below it ((E, 2) mm each)."""
         from scipy.spatial import Delaunay, QhullError
 
-        known = [i for i, v in enumerate(self.values) if v is not None]
+        known = self._usable()
         empty = (np.zeros(0), np.zeros((0, 2)), np.zeros((0, 2)), np.zeros((0, 2)))
         if len(known) < 3:
             return empty
@@ -935,6 +988,7 @@ class ActiveSearch:
         none, one refinement pass (``_refine``), then bisect or explore."""
         refined = False
         while True:
+            yield from self._confirmations()
             if not self.available.any():
                 yield None
                 return
@@ -1262,7 +1316,7 @@ class ActiveSearch:
         ):
             if ids is None:
                 ids = np.array(
-                    [i for i, v in enumerate(self.values) if v is not None and i not in used],
+                    [i for i in self._usable() if i not in used],
                     dtype=np.int64,
                 )
             if ids.size == 0:

@@ -269,6 +269,64 @@ ProbabilityRow = Mapping[str, float] | None
 classified (no contact, no model); unclassified probes are left out of maps."""
 
 
+OUTVOTE_RADIUS_MM = 0.6
+"""How close (mm) a second probe must be to outvote a lone reading (``outvoted_probes``):
+a re-probe beside it, closer than the paper's 1 mm raster step and the active search's
+0.7 mm trace width, so neither of those alone ever outvotes a probe."""
+
+
+def delaunay_neighbours(points_xy_mm: npt.ArrayLike) -> list[set[int]]:
+    """Each probe's neighbours in the Delaunay triangulation of ``points_xy_mm`` (N, 2) mm;
+    empty sets when fewer than three probes span an area."""
+    from scipy.spatial import Delaunay, QhullError
+
+    points = np.asarray(points_xy_mm, dtype=np.float64).reshape(-1, 2)
+    neighbours: list[set[int]] = [set() for _ in range(points.shape[0])]
+    if points.shape[0] < 3 or np.linalg.matrix_rank(points - points.mean(axis=0), tol=1e-6) < 2:
+        return neighbours
+    try:
+        triangles = Delaunay(points).simplices
+    except QhullError:
+        return neighbours
+    for a, b in np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]]):
+        neighbours[int(a)].add(int(b))
+        neighbours[int(b)].add(int(a))
+    return neighbours
+
+
+def lone_probes(points_xy_mm: npt.ArrayLike, sides: Sequence[object]) -> list[int]:
+    """Probes (indices) whose side (``sides[i]``: e.g. whether P(class) >= 0.5, or the
+    most probable class) differs from that of every one of their Delaunay neighbours, at
+    least two of them: readings that nothing around them confirms."""
+    neighbours = delaunay_neighbours(points_xy_mm)
+    return [
+        i
+        for i, around in enumerate(neighbours)
+        if len(around) >= 2 and all(sides[j] != sides[i] for j in around)
+    ]
+
+
+def outvoted_probes(
+    points_xy_mm: npt.ArrayLike,
+    sides: Sequence[object],
+    *,
+    radius_mm: float = OUTVOTE_RADIUS_MM,
+) -> list[int]:
+    """Lone readings (``lone_probes``) that a probe within ``radius_mm`` contradicts: a
+    reading every neighbour disagrees with, probed again beside it with the neighbours'
+    answer, is taken for a misreading. The maps leave such probes out (they stay in the
+    session); a lone reading that nobody probed again, or that a re-probe confirmed, stays.
+    """
+    points = np.asarray(points_xy_mm, dtype=np.float64).reshape(-1, 2)
+    out = []
+    for i in lone_probes(points, sides):
+        gaps = np.hypot(*(points - points[i]).T)
+        gaps[i] = np.inf
+        if bool((gaps <= radius_mm).any()):
+            out.append(i)
+    return out
+
+
 @dataclass(frozen=True)
 class EstimatedBoundary:
     """A boundary estimated from classified probes.
@@ -278,12 +336,15 @@ class EstimatedBoundary:
     domain; for a one-class boundary it holds that class only. ``lines`` are the boundary
     polylines (K, 2) mm inside the domain, longest first. ``fields`` are the interpolated
     probability grids per class (values everywhere on the domain's bounding box).
+    ``outvoted`` are the indices (into the probes given) of the readings left out as
+    misreadings (``outvoted_probes``).
     """
 
     domain: BaseGeometry
     regions: dict[str, BaseGeometry]
     lines: list[npt.NDArray[np.float64]]
     fields: dict[str, GridMap]
+    outvoted: tuple[int, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -473,7 +534,9 @@ def estimate_boundary(
     same as P = 0.5). Probabilities are interpolated linearly over the probes' Delaunay
     triangulation (nearest probe outside their hull); see ``probability_field``. The
     boundary is sought in the ROI polygon ((K, 2) mm) or, without one, in the probes' hull.
-    A class missing from a probe's row counts as probability 0 there.
+    A class missing from a probe's row counts as probability 0 there. A lone reading
+    that a probe beside it contradicts (``outvoted_probes``: the side of ``level``, or
+    the most probable class) is left out, and listed in ``outvoted``.
     """
     points = np.asarray(points_xy_mm, dtype=np.float64).reshape(-1, 2)
     if points.shape[0] != len(probabilities):
@@ -482,15 +545,29 @@ def estimate_boundary(
     if not keep:
         raise MapError("no classified probes: nothing to find a boundary from")
     rows = [probabilities[i] or {} for i in keep]
+    classes = sorted({c for row in rows for c in row})
+    if class_name is not None:
+        sides: list[object] = [float(row.get(class_name, 0.0)) >= level for row in rows]
+    else:
+        sides = [max(classes, key=lambda c, row=row: float(row.get(c, 0.0))) for row in rows]
+    outvoted = outvoted_probes(points[keep], sides)
+    if outvoted:
+        dropped = set(outvoted)
+        outvoted = [keep[i] for i in outvoted]
+        rows = [row for k, row in enumerate(rows) if k not in dropped]
+        keep = [i for k, i in enumerate(keep) if k not in dropped]
     points = points[keep]
     domain = domain_polygon(roi_xy_mm, points if roi_xy_mm is None else None)
-    classes = sorted({c for row in rows for c in row})
     if class_name is not None:
         value = np.array([float(row.get(class_name, 0.0)) for row in rows])
         field = probability_field(points, value, domain, step_mm=step_mm)
         region = region_from_grid(field, domain, level)
         return EstimatedBoundary(
-            domain, {class_name: region}, region_border(region, domain), {class_name: field}
+            domain,
+            {class_name: region},
+            region_border(region, domain),
+            {class_name: field},
+            tuple(outvoted),
         )
     if len(classes) < 2:
         raise MapError(f"only one class ({', '.join(classes)}) among the probes: no borders")
@@ -515,7 +592,7 @@ def estimate_boundary(
             if new:
                 found = shapely.unary_union([found, *[LineString(n) for n in new]])
     lines.sort(key=lambda a: -float(np.linalg.norm(np.diff(a, axis=0), axis=1).sum()))
-    return EstimatedBoundary(domain, regions, lines, fields)
+    return EstimatedBoundary(domain, regions, lines, fields, tuple(outvoted))
 
 
 def _sample_lines(

@@ -628,3 +628,41 @@ def test_a_probe_read_wrongly_near_the_boundary_does_not_derail_the_search(seed)
         assert seen[0] >= k_wrong and search.stop_reason == "budget"
         assert region.geom_type == "Polygon"  # one disc, no island around the misreading
         assert errors.mean_mm < clean.mean_mm + 0.1 and errors.hausdorff_mm < 1.5
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_a_probe_read_wrongly_far_from_the_boundary_is_probed_again_and_outvoted(seed):
+    """One probe of the initial design read wrongly, over 5 mm from the circle in a
+    40 mm square: the search probes again beside it, the second reading sides with the
+    neighbours, and the first is left out of the surrogate and of the estimate. Without
+    that, the search traces a small island around it and the estimate keeps it."""
+    from analysis.maps import estimate_boundary, region_errors
+
+    big = [(80.0, 80.0), (120.0, 80.0), (120.0, 120.0), (80.0, 120.0)]
+    inside = lambda x, y: math.hypot(x - 100.0, y - 100.0) < 8.0  # noqa: E731
+    truth = Point(100.0, 100.0).buffer(8.0, 256)
+    plan = active(big, "inner", budget=100, initial_probes=12, seed=seed)
+    _, points, results = run_search(plan, step_oracle(inside))
+    gaps = np.abs(np.hypot(*(np.array(points[:12]) - 100.0).T) - 8.0)
+    far = np.flatnonzero(gaps > 5.0)
+    assert far.size >= 3
+    for k_wrong in far[[0, 2]]:
+        seen = [0]
+
+        def misreading(x: float, y: float, k_wrong=k_wrong, seen=seen) -> dict[str, float]:
+            p = 1.0 if inside(x, y) else 0.0
+            if seen[0] == k_wrong:
+                p = 1.0 - p
+            seen[0] += 1
+            return {"inner": p, "outer": 1.0 - p}
+
+        search, points, results = run_search(plan, misreading)
+        assert search.stop_reason == "budget" and search.outvoted() == [k_wrong]
+        gaps = [np.hypot(*np.subtract(points[c], points[k_wrong])) for c in search.confirmations]
+        beside = [c for c, gap in zip(search.confirmations, gaps) if gap <= 0.6]
+        assert len(beside) == 1 and results[beside[0]]["inner"] != results[k_wrong]["inner"]
+        estimate = estimate_boundary(points, results, class_name="inner", roi_xy_mm=big)
+        assert estimate.outvoted == (k_wrong,)
+        region = estimate.regions["inner"]
+        errors = region_errors(region, truth, Polygon(big))
+        assert region.geom_type == "Polygon" and errors.hausdorff_mm < 1.5  # no island

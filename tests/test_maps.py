@@ -61,6 +61,7 @@ from shapely.geometry import box as _box  # noqa: E402
 from analysis.maps import (  # noqa: E402
     boundary_errors,
     estimate_boundary,
+    lone_probes,
     region_errors,
 )
 
@@ -178,3 +179,29 @@ def test_a_sliver_triangulation_is_refused_as_a_map_error_not_a_crash():
         triangulate(spoke + beside)
     # one probe more and it is an area again
     triangulate([*spoke, *beside, (101.5, 102.596875)])
+
+
+def test_a_lone_misreading_probed_again_beside_it_is_outvoted_and_leaves_no_island():
+    """A raster probe far from the disc read as TPU: on its own it makes an island (a
+    raster does not probe twice); a second probe 0.5 mm beside it that reads like its
+    neighbours outvotes it; a second probe that agrees with it keeps it (a real feature)."""
+    points = _grid_probes(step=1.0, size=40.0)
+    inside = np.hypot(points[:, 0] - 20, points[:, 1] - 20) < 8.0
+    rows = [{"tpu": 0.9 if i else 0.05} for i in inside]
+    wrong = int(np.flatnonzero((points[:, 0] == 33.0) & (points[:, 1] == 30.0))[0])
+    rows[wrong] = {"tpu": 0.95}
+    truth = _Point(20, 20).buffer(8.0, 256)
+    alone = estimate_boundary(points, rows, class_name="tpu")
+    assert alone.outvoted == () and alone.regions["tpu"].geom_type == "MultiPolygon"
+    again = np.vstack([points, [[33.5, 30.0]]])
+    denied = estimate_boundary(again, [*rows, {"tpu": 0.1}], class_name="tpu")
+    assert denied.outvoted == (wrong,) and denied.regions["tpu"].geom_type == "Polygon"
+    errors = region_errors(denied.regions["tpu"], truth, denied.domain)
+    assert errors.hausdorff_mm < 1.0
+    confirmed = estimate_boundary(again, [*rows, {"tpu": 0.8}], class_name="tpu")
+    assert confirmed.outvoted == () and confirmed.regions["tpu"].geom_type == "MultiPolygon"
+    # the same with several classes (the most probable one) and no class named
+    many = [{"tpu": r["tpu"], "pla": 1.0 - r["tpu"]} for r in [*rows, {"tpu": 0.1}]]
+    assert estimate_boundary(again, many).outvoted == (wrong,)
+    # the disc's own edge probes have neighbours on their side: nothing there is lone
+    assert lone_probes(points, [bool(i) for i in inside]) == []

@@ -22,6 +22,7 @@ from analysis.maps import (
     interpolate_on,
     interpolated_map,
     level_lines,
+    outvoted_probes,
     radial_grid_map,
     spokes_from_plan,
     triangulate,
@@ -307,6 +308,11 @@ def _probability_map(
         return None
     xy = np.array([(m.x_mm, m.y_mm) for m in marks])
     p = np.array([m.probabilities[class_name] for m in marks])  # type: ignore[index]
+    outvoted = outvoted_probes(xy, [bool(v >= 0.5) for v in p])
+    if outvoted:  # misreadings a probe beside them contradicted, as the boundary does
+        marks = [m for k, m in enumerate(marks) if k not in set(outvoted)]
+        keep = np.setdiff1d(np.arange(p.size), outvoted)
+        xy, p = xy[keep], p[keep]
     z = np.array([m.z_mm for m in marks])
     grid, method = None, "linear"
     if plan is not None and plan.kind == "spokes":
