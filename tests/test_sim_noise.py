@@ -271,6 +271,41 @@ def test_the_depth_drifts_slowly():
     assert np.ptp(minute) < 0.2 * np.ptp(hours)  # a calibration's minutes see little of it
 
 
+def test_the_whole_depth_image_jumps_between_three_modes_and_holds_each_for_seconds():
+    """The disparity step (noise.toml [JUMP]): depth off its centre mode by ± z² · jump /
+    (focal · baseline) (± 1 mm at 340 mm) for the profile's share of the time, the whole
+    image at once, each mode held for a hold time: 10 frames at one calibration point see
+    one mode, points seconds apart independent ones."""
+    scene = load_scene("calibration")
+    evidence = EVIDENCE.camera
+    noise = dataclasses.replace(
+        IDEAL.camera,
+        disparity_jump_px=evidence.disparity_jump_px,
+        disparity_jump_share=evidence.disparity_jump_share,
+        disparity_jump_hold_s=evidence.disparity_jump_hold_s,
+    )
+    camera = SimCamera(scene, noise=noise, seed=4)
+    hold = noise.disparity_jump_hold_s
+    steps = np.array([camera._jumps.at(t) for t in np.arange(0.0, 3000 * hold, hold / 3)])
+    levels = np.unique(steps)
+    assert len(levels) == 3 and levels[1] == 0.0 and levels[0] == -levels[2]
+    assert np.mean(steps != 0) == pytest.approx(noise.disparity_jump_share, abs=0.03)
+    assert np.mean(np.diff(steps) != 0) <= 1 / 3 + 1e-9  # changes only where a hold ends
+    assert np.mean(steps[:-3] == steps[3:]) < 0.7  # one hold apart: a fresh draw
+    # rendered: the table moves by the step, everywhere alike
+    rows, cols = _flat_window(camera)
+    times = np.arange(0.0, 40 * hold, hold)
+    up = next(t for t in times if camera._jumps.at(t) > 0)
+    centre = next(t for t in times if camera._jumps.at(t) == 0)
+    high = _depth(camera, int(up * camera.fps), rows, cols)
+    low = _depth(camera, int(centre * camera.fps), rows, cols)
+    z = float(np.nanmedian(low))
+    per_depth2 = noise.disparity_jump_px / (DEPTH_FOCAL_PX * BASELINE_MM)
+    assert 0.8 < 340.0**2 * per_depth2 < 1.2  # the paper's "± 1 mm over time" at 340 mm
+    expected = z**2 * per_depth2
+    assert float(np.nanmean(high - low)) == pytest.approx(expected, abs=0.15)
+
+
 def test_the_laser_spot_centroid_moves_with_the_surface_patch_not_the_frame():
     scene = load_scene("calibration")
     noise = dataclasses.replace(IDEAL.camera, spot_centroid_mm=EVIDENCE.camera.spot_centroid_mm)

@@ -183,6 +183,7 @@ class SimCamera:
             else self.noise.depth_noise_mm
         )
         self._wobble = _Wobble(self.noise, seed)
+        self._jumps = _DisparityJumps(self.noise, seed)
         unit = np.random.default_rng([seed, 1 << 45])
         self._disparity_mm = float(
             unit.normal(0.0, self.noise.disparity_offset_px) / (DEPTH_FOCAL_PX * BASELINE_MM)
@@ -255,7 +256,8 @@ class SimCamera:
         rng = np.random.default_rng((self.seed, frame_number))
         sigma = np.float32(self._depth_noise_mm / 400.0**2) * depth * depth
         scale = 1.0 + self._wobble.at(frame_number / self.fps)
-        per_depth = np.float32(self._disparity_mm) + self._flatness
+        jump = self._jumps.at(frame_number / self.fps)
+        per_depth = np.float32(self._disparity_mm + jump) + self._flatness
         biased = depth * (np.float32(scale) + per_depth * depth)
         noisy = biased + sigma * self._unit_noise(rng, h, w)
         noisy = np.round(noisy / p.depth_unit_mm) * np.float32(p.depth_unit_mm)
@@ -509,6 +511,31 @@ def _factory_intrinsics(true: CameraIntrinsics, noise: CameraNoise, seed: int) -
         ppx=true.ppx + float(dx),
         ppy=true.ppy + float(dy),
     )
+
+
+class _DisparityJumps:
+    """The whole image's disparity stepping between three modes (``noise.toml`` [JUMP]):
+    time is cut into holds of ``disparity_jump_hold_s`` (from a seeded phase), and in
+    each the disparity is ``+jump`` or ``-jump`` with probability ``share / 2`` each,
+    else on its centre mode. Returns depth error per depth² (1/mm), like the static
+    disparity offset. A pure function of (seed, time)."""
+
+    def __init__(self, noise: CameraNoise, seed: int) -> None:
+        self.step = noise.disparity_jump_px / (DEPTH_FOCAL_PX * BASELINE_MM)
+        self.share = noise.disparity_jump_share
+        self.hold_s = noise.disparity_jump_hold_s
+        self.seed = seed
+        self.phase_s = float(np.random.default_rng([seed, 1 << 46]).uniform(0.0, self.hold_s))
+
+    def at(self, t_s: float) -> float:
+        """The disparity step's depth error per depth² at time ``t_s`` (s), 1/mm."""
+        if self.step <= 0 or self.share <= 0:
+            return 0.0
+        hold = max(0, math.floor((t_s + self.phase_s) / self.hold_s))
+        u = float(np.random.default_rng([self.seed, 1 << 47, hold]).random())
+        if u < self.share / 2:
+            return -self.step
+        return self.step if u < self.share else 0.0
 
 
 class _Wobble:

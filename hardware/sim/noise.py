@@ -113,6 +113,14 @@ class CameraNoise:
     """A slow drift of the whole depth image (a scale error), RMS at 400 mm."""
     depth_wobble_time_s: float
     """The wobble's correlation time, s."""
+    disparity_jump_px: float
+    """The whole image's disparity jumps by this much (px), up or down, and stays there
+    for a while: depth reads ``z ± z² · jump / (focal · baseline)``."""
+    disparity_jump_share: float
+    """The fraction of the time the disparity is off its centre mode (half up, half
+    down)."""
+    disparity_jump_hold_s: float
+    """How long a mode holds, s."""
     spot_centroid_mm: float
     """Where a real surface puts the laser spot's centroid, RMS offset on the surface, mm
     (fixed for a spot position: speckle and scattering)."""
@@ -194,6 +202,9 @@ def _camera(section: Fields) -> CameraNoise:
         depth_pattern_px=section.int("depth_pattern_px", minimum=2, maximum=160),
         depth_wobble_mm=section.float("depth_wobble_mm", minimum=0.0, maximum=20.0),
         depth_wobble_time_s=section.float("depth_wobble_time_s", positive=True, maximum=3600.0),
+        disparity_jump_px=section.float("disparity_jump_px", minimum=0.0, maximum=5.0),
+        disparity_jump_share=section.float("disparity_jump_share", minimum=0.0, maximum=1.0),
+        disparity_jump_hold_s=section.float("disparity_jump_hold_s", positive=True, maximum=3600.0),
         spot_centroid_mm=section.float("spot_centroid_mm", minimum=0.0, maximum=10.0),
         focal_error=section.float("focal_error", minimum=0.0, maximum=0.1),
         principal_point_error_px=section.float(
