@@ -18,14 +18,19 @@ Two kinds of training probe:
   edge. Only the probe's force and sound are features, never its position, so this
   teaches what a partial contact looks like, not where any boundary is.
 
-The sensor set is chosen as a lab would on its own data: the one of ``SENSOR_CHOICES``
-with the best 3-fold cross-validated accuracy on the training probes, the simpler on a
-tie. Under the evidence noise profile the two microphones' 24 MFCCs mostly add
-dimensions to a training set of a few dozen probes: an SVM over all 27 features called
-the centre of a flush PLA 5 % inlay in PLA 15 % (docs/scenes/flush.toml) PLA 15 % with
-P = 0.91, 19 stiffness SDs away, and misread fat far from porcine's border. Measured
-(force / audio / all): flush 0.91 / 0.78 / 0.88 and porcine 0.97 / 0.64 / 0.90 choose
-force; concentric 0.82 / 0.83 / 0.84 keeps all.
+The probes are spread over ``SESSIONS`` training benches, round robin: units with
+their own static noise (each microphone lead's hum level, the camera), as a lab's
+sessions differ after the piezos are remounted. The sensor set is chosen as a lab
+would on its own data: the simplest of ``SENSOR_CHOICES`` whose accuracy, leaving one
+session out at a time, is within one standard error of the best set's. Under the
+evidence noise profile the two microphones' 24 MFCCs carry a signature of the session
+(the leads' hum balance sits in the lowest coefficients): on one training bench an SVM
+over all 27 features cross-validated at 0.94 on docs/scenes/fatlens.toml, then read
+half of the fat lens as muscle on another bench, and called the centre of a flush PLA
+5 % inlay in PLA 15 % (docs/scenes/flush.toml) PLA 15 % with P = 0.91, 19 stiffness SDs
+away. Leaving a session out (force / audio / all): concentric 0.83 / 0.85 / 0.89 keeps
+all; porcine 0.95 / 0.64 / 0.89, fatlens 0.90 / 0.59 / 0.90 ± 0.08 and flush
+0.92 / 0.81 / 0.89 choose force.
 """
 
 from __future__ import annotations
@@ -49,6 +54,8 @@ PER_MATERIAL = 12
 """Whole contacts per material that ``train_scene_model`` probes by default."""
 PER_EDGE = 36
 """Edge probes per sample outline that ``train_scene_model`` probes by default."""
+SESSIONS = 3
+"""Training benches (sessions) ``train_scene_model`` spreads its probes over."""
 SENSOR_CHOICES = ("force", "audio", "all")
 """The sensor sets ``train_scene_model`` chooses from, simplest first."""
 
@@ -137,6 +144,7 @@ def train_scene_model(
     progress: Callable[[int, int], None] | None = None,
     noise: NoiseProfile | None = None,
     sensors: str | None = None,
+    sessions: int = SESSIONS,
 ) -> Model:
     """An SVM (or MLP) over the sensor set that cross-validates best (``choose_sensors``),
     trained on ``per_material`` simulated whole
@@ -148,11 +156,19 @@ def train_scene_model(
     first probe, then after each one, the refused and contactless ones included; the
     model is fitted after the last call. ``noise``: the training bench's noise profile
     (``hardware.sim.noise``; default: the default profile). ``sensors``: a sensor set
-    of ``analysis.models.SENSOR_SETS`` instead of the cross-validated choice."""
-    bench = SimBench(scene, seed=seed + 7, noise=noise)
-    bench.home()
+    of ``analysis.models.SENSOR_SETS`` instead of the cross-validated choice.
+    ``sessions``: how many training benches (units with their own static noise: the
+    microphone leads' hum, the camera) the probes are spread over, round robin; the
+    sensor set is chosen by leaving one session out at a time."""
+    if sessions < 1:
+        raise ValueError(f"sessions must be at least 1, got {sessions}")
+    benches = [SimBench(scene, seed=seed + 7 + k, noise=noise) for k in range(sessions)]
+    for one in benches:
+        one.home()
+    bench = benches[0]
     rows: list[dict[str, float]] = []
     labels: list[str] = []
+    groups: list[int] = []
     materials = sorted({s.material for s in bench.scene.samples})
     if len(materials) < 2:
         raise ValueError(f"scene {bench.scene.name} has one material: nothing to tell apart")
@@ -167,6 +183,8 @@ def train_scene_model(
     if progress is not None:
         progress(0, len(wanted))
     for done, (x, y, material) in enumerate(wanted, start=1):
+        session = (done - 1) % sessions
+        bench = benches[session]
         try:
             row = _probe_row(bench, x, y)
         except AlarmError:  # e.g. a soft edge over a rigid dish: the force limit tripped
@@ -177,12 +195,15 @@ def train_scene_model(
         if row is not None:
             rows.append(row)
             labels.append(material)
+            groups.append(session)
         if progress is not None:
             progress(done, len(wanted))
     if refused:
         log.info("%d training probes tripped an alarm and were left out", refused)
     choices = SENSOR_CHOICES if sensors is None else (sensors,)
-    model, metrics = choose_sensors(rows, labels, kind=kind, seed=seed, choices=choices)
+    model, metrics = choose_sensors(
+        rows, labels, kind=kind, seed=seed, choices=choices, groups=groups
+    )
     log.info(
         "trained a %s on %d simulated probes of %s (of %d asked, %d across edges), "
         "sensors %s: held-out accuracy %.2f",
@@ -204,23 +225,42 @@ def choose_sensors(
     kind: str = "svm",
     seed: int = 0,
     choices: tuple[str, ...] = SENSOR_CHOICES,
-    folds: int = 3,
+    groups: list[int] | None = None,
 ) -> tuple[Model, Metrics]:
     """The model of the simplest sensor set (``choices``, simplest first) whose
-    ``folds``-fold cross-validated accuracy is within one standard error of the best
-    set's (the one-standard-error rule of Hastie, Tibshirani and Friedman, *Elements of
-    Statistical Learning*, 7.10: on a few dozen probes, the extra dimensions of a richer
-    set must earn their keep by more than the noise of the estimate)."""
-    trained = []
+    cross-validated accuracy is within one standard error of the best set's (the
+    one-standard-error rule of Hastie, Tibshirani and Friedman, *Elements of
+    Statistical Learning*, 7.10: on a few dozen probes the extra dimensions of a richer
+    set must earn their keep by more than the noise of the estimate).
+
+    With ``groups`` (each row's session) of two or more sessions the accuracy is that
+    of leaving one session out at a time: a set whose features move from one bench to
+    the next (the microphones' hum balance, say) scores what it would on a bench it has
+    not seen. Without, 3-fold stratified cross-validation. The returned model is
+    ``analysis.models.train``'s, fitted on every row."""
+    from sklearn.model_selection import LeaveOneGroupOut, cross_val_score
+
+    from analysis.models import make_pipeline
+
+    sessions = sorted(set(groups)) if groups is not None else []
+    scored = []
     for sensors in choices:
-        model, metrics = train(rows, labels, kind=kind, sensors=sensors, seed=seed, cv_folds=folds)
-        log.debug(
-            "sensors %s: cross-validated %.3f +- %.3f",
-            sensors,
-            metrics.cv_accuracy_mean,
-            metrics.cv_accuracy_sd,
-        )
-        trained.append((model, metrics))
-    best = max(trained, key=lambda t: t[1].cv_accuracy_mean)[1]
-    bar = best.cv_accuracy_mean - best.cv_accuracy_sd / math.sqrt(folds) - 1e-9
-    return next(t for t in trained if t[1].cv_accuracy_mean >= bar)
+        model, metrics = train(rows, labels, kind=kind, sensors=sensors, seed=seed, cv_folds=3)
+        if len(sessions) >= 2:
+            assert groups is not None
+            scores = cross_val_score(
+                make_pipeline(kind, seed),
+                model.matrix(rows),
+                np.asarray(labels),
+                groups=np.asarray(groups),
+                cv=LeaveOneGroupOut(),
+            )
+            mean, error = float(scores.mean()), float(scores.std()) / math.sqrt(len(scores))
+        else:
+            mean, error = metrics.cv_accuracy_mean, metrics.cv_accuracy_sd / math.sqrt(3)
+        log.debug("sensors %s: cross-validated %.3f +- %.3f (SE)", sensors, mean, error)
+        scored.append((mean, error, model, metrics))
+    best = max(scored, key=lambda t: t[0])
+    bar = best[0] - best[1] - 1e-9
+    chosen = next(t for t in scored if t[0] >= bar)
+    return chosen[2], chosen[3]

@@ -104,7 +104,7 @@ def test_a_flush_pla5_inlay_in_pla15_is_read_as_pla5_where_force_tells_them_apar
     from hardware.sim.scene import load_scene
 
     scene = load_scene(Path(__file__).parents[1] / "docs" / "scenes" / "flush.toml")
-    model = train_scene_model(scene, per_material=8, per_edge=24)
+    model = train_scene_model(scene)
     assert model.sensors == "force"
     bench = SimBench(scene, seed=3)
     bench.home()
@@ -114,3 +114,27 @@ def test_a_flush_pla5_inlay_in_pla15_is_read_as_pla5_where_force_tells_them_apar
         assert row is not None
         p = dict(zip(model.classes, model.predict_proba([row])[0]))
         assert max(p, key=p.__getitem__) == material, (x, y, p)
+
+
+def test_a_sensor_set_that_moves_from_one_session_to_the_next_loses_to_a_steadier_one():
+    """Audio that separates the classes within each session but shifts between them (a
+    remounted lead's hum): pooled 3-fold cross-validation prefers it, leaving one
+    session out shows it does not carry over, and force is chosen."""
+    from analysis.features import FORCE_FEATURES, mfcc_names
+    from app.sim_model import choose_sensors
+
+    rng = np.random.default_rng(5)
+    rows, labels, groups = [], [], []
+    for session in range(3):
+        for k in range(30):
+            label = "ab"[k % 2]
+            row = {n: rng.normal(1.0 if label == "b" else 0.0, 1.0) for n in FORCE_FEATURES}
+            for n in mfcc_names("left") + mfcc_names("right"):
+                row[n] = rng.normal((3.0 if label == "b" else 0.0) + 6.0 * session, 0.3)
+            rows.append(row)
+            labels.append(label)
+            groups.append(session)
+    pooled, _ = choose_sensors(rows, labels)
+    assert pooled.sensors in ("audio", "all")
+    by_session, _ = choose_sensors(rows, labels, groups=groups)
+    assert by_session.sensors == "force"
