@@ -275,6 +275,31 @@ def test_the_probability_map_of_a_spokes_scan_finds_the_true_boundary():
     assert state.probability_map("nonexistent") is None
 
 
+def test_the_console_map_leaves_out_a_misreading_a_probe_beside_it_contradicted():
+    """A 1 mm grid of probes with a disc of TPU; one probe far from it read as TPU draws
+    its own 0.5 line until a second probe 0.5 mm beside it reads like its neighbours."""
+    from app.console.scan_state import ProbeMark, _probability_map
+
+    def mark(k: int, x: float, y: float, p: float) -> ProbeMark:
+        probabilities = {"tpu": p, "pla": 1.0 - p}
+        return ProbeMark(1, k, x, y, 10.0, "threshold", {}, None, probabilities=probabilities)
+
+    grid = [(float(x), float(y)) for x in range(90, 111) for y in range(90, 111)]
+    marks = [
+        mark(k, x, y, 0.9 if np.hypot(x - 100, y - 100) < 5 else 0.05)
+        for k, (x, y) in enumerate(grid)
+    ]
+    wrong = grid.index((107.0, 107.0))
+    marks[wrong] = mark(wrong, 107.0, 107.0, 0.95)
+    alone = _probability_map("tpu", marks, None, 0.25)
+    assert alone is not None and len(alone.boundary_mm) == 2  # the disc and an island
+    beside = [*marks, mark(len(marks), 107.5, 107.0, 0.1)]
+    denied = _probability_map("tpu", beside, None, 0.25)
+    assert denied is not None and len(denied.boundary_mm) == 1
+    (line,) = denied.boundary_mm
+    assert np.abs(np.hypot(line[:, 0] - 100, line[:, 1] - 100) - 5.0).max() < 1.0
+
+
 def test_maps_need_an_area_and_level_lines_of_a_flat_map_are_empty():
     with pytest.raises(MapError, match="at least 3"):
         interpolated_map([[0, 0], [1, 1]], [0, 1])
