@@ -60,6 +60,14 @@ level-set heuristics of Bryan et al., NeurIPS 2005):
 
    With acquisition ``straddle`` the target maximises the straddle score
    ``kappa*sigma - |mu - level|`` less the travel cost (probability units).
+   Whatever the acquisition, once the initial design is done and between traces, a
+   *lone reading* (a classified probe whose every Delaunay neighbour reads the other
+   side of the level) is probed again at the free candidate beside it (within
+   ``analysis.maps.OUTVOTE_RADIUS_MM``). If the second probe sides with the
+   neighbours, the first is outvoted: left out of the surrogate and the brackets, as
+   ``analysis.maps.estimate_boundary`` leaves it out of the boundary; if it sides with
+   the first, the reading stands (a small feature, confirmed). A misreading far from
+   the boundary costs one probe instead of a traced island.
 5. Stopping: the budget, or the boundary uncertainty falling to ``tolerance_mm``. That
    uncertainty is the expected area on the wrong side of the estimated boundary,
    ``sum over candidates of Phi(-|mu - level| / sigma) * grid_mm²``, divided by the
