@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import logging
 import math
+import warnings
 from collections.abc import Callable
 
 import numpy as np
@@ -242,25 +243,40 @@ def choose_sensors(
 
     from analysis.models import make_pipeline
 
-    sessions = sorted(set(groups)) if groups is not None else []
-    scored = []
+    by_session = groups is not None and len(set(groups)) >= 2
+    trained = []
     for sensors in choices:
         model, metrics = train(rows, labels, kind=kind, sensors=sensors, seed=seed, cv_folds=3)
-        if len(sessions) >= 2:
-            assert groups is not None
-            scores = cross_val_score(
-                make_pipeline(kind, seed),
-                model.matrix(rows),
-                np.asarray(labels),
-                groups=np.asarray(groups),
-                cv=LeaveOneGroupOut(),
-            )
-            mean, error = float(scores.mean()), float(scores.std()) / math.sqrt(len(scores))
-        else:
-            mean, error = metrics.cv_accuracy_mean, metrics.cv_accuracy_sd / math.sqrt(3)
-        log.debug("sensors %s: cross-validated %.3f +- %.3f (SE)", sensors, mean, error)
-        scored.append((mean, error, model, metrics))
-    best = max(scored, key=lambda t: t[0])
-    bar = best[0] - best[1] - 1e-9
-    chosen = next(t for t in scored if t[0] >= bar)
-    return chosen[2], chosen[3]
+        pooled = (metrics.cv_accuracy_mean, metrics.cv_accuracy_sd / math.sqrt(3))
+        held_out = None
+        if by_session:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # a session too small to fit: NaN, below
+                scores = cross_val_score(
+                    make_pipeline(kind, seed),
+                    model.matrix(rows),
+                    np.asarray(labels),
+                    groups=np.asarray(groups),
+                    cv=LeaveOneGroupOut(),
+                )
+            if np.isfinite(scores).all():
+                held_out = (float(scores.mean()), float(scores.std()) / math.sqrt(len(scores)))
+        trained.append((model, metrics, pooled, held_out))
+    # one yardstick for every set: held-out sessions when each could be scored so
+    use_sessions = by_session and all(t[3] is not None for t in trained)
+    scored = [(_finite(t[3] if use_sessions else t[2]), t[0], t[1]) for t in trained]
+    for (mean, error), model, _ in scored:
+        log.debug("sensors %s: cross-validated %.3f +- %.3f (SE)", model.sensors, mean, error)
+    best_mean, best_error = max(s[0] for s in scored)
+    bar = best_mean - best_error - 1e-9
+    for (mean, _), model, metrics in scored:
+        if mean >= bar:
+            return model, metrics
+    raise AssertionError("unreachable: the best set is within its own error")
+
+
+def _finite(score: tuple[float, float] | None) -> tuple[float, float]:
+    """A (mean, standard error) accuracy with an unscorable one (NaN) counted as -1."""
+    if score is None or not all(math.isfinite(v) for v in score):
+        return (-1.0, 0.0)
+    return score
