@@ -62,12 +62,12 @@ level-set heuristics of Bryan et al., NeurIPS 2005):
    ``kappa*sigma - |mu - level|`` less the travel cost (probability units).
    Whatever the acquisition, once the initial design is done and between traces, a
    *lone reading* (a classified probe whose every Delaunay neighbour reads the other
-   side of the level) is probed again at the free candidate beside it (within
-   ``analysis.maps.OUTVOTE_RADIUS_MM``). If the second probe sides with the
-   neighbours, the first is outvoted: left out of the surrogate and the brackets, as
-   ``analysis.maps.estimate_boundary`` leaves it out of the boundary; if it sides with
-   the first, the reading stands (a small feature, confirmed). A misreading far from
-   the boundary costs one probe instead of a traced island.
+   side of the level) is probed again beside it (within
+   ``analysis.maps.OUTVOTE_RADIUS_MM``), and if that probe sides with the neighbours,
+   once more on its other side. Two such re-probes outvote it: it is left out of the
+   surrogate and the brackets, as ``analysis.maps.estimate_boundary`` leaves it out of
+   the boundary; a re-probe that sides with it confirms it (a small feature). A
+   misreading far from the boundary costs two probes instead of a traced island.
 5. Stopping: the budget, or the boundary uncertainty falling to ``tolerance_mm``. That
    uncertainty is the expected area on the wrong side of the estimated boundary,
    ``sum over candidates of Phi(-|mu - level| / sigma) * grid_mm²``, divided by the
@@ -712,13 +712,16 @@ class ActiveSearch:
         return usable, outvoted
 
     def _confirmations(self) -> Generator[int, None, None]:
-        """A probe beside each lone reading not checked yet (``analysis.maps.lone_probes``:
-        a classified probe whose side of the level every Delaunay neighbour contradicts),
-        the free candidate nearest it within ``OUTVOTE_RADIUS_MM``. If the second probe
-        sides with the neighbours the first is outvoted (left out of the surrogate, the
-        brackets and the boundary estimate); if it sides with the first, neither is lone
-        any more and the search goes on as before (a small feature, now confirmed). A
-        misreading far from the boundary costs one probe instead of a traced island."""
+        """Probes beside each lone reading not checked yet (``analysis.maps.lone_probes``:
+        a classified probe whose side of the level every Delaunay neighbour contradicts):
+        the free candidate nearest it within ``OUTVOTE_RADIUS_MM``, and if that one
+        contradicts it too, the free candidate within the radius on its other side. Two
+        contradicting re-probes outvote it (``analysis.maps.outvoted_probes``: left out of
+        the surrogate, the brackets and the boundary estimate); a re-probe that agrees
+        ends the check, the reading stands (a small feature, now confirmed). Two probes
+        on either side keep a true reading close to a boundary (one of them falls on its
+        side); a misreading far from the boundary costs two probes instead of a traced
+        island."""
         while self.available.any():
             usable = self._usable()
             sides = [self.values[i] >= self.config.level for i in usable]  # type: ignore[operator]
@@ -728,13 +731,35 @@ class ActiveSearch:
                 return
             probe = lone[0]
             self._checked.add(probe)
-            free = np.flatnonzero(self.available)
-            gaps = np.hypot(*(self.candidates[free] - self.points_xy_mm[probe]).T)
-            nearest = int(np.argmin(gaps + self._jitter[free]))
-            if gaps[nearest] > OUTVOTE_RADIUS_MM:
+            here = self.points_xy_mm[probe]
+            first = self._beside(here, None)
+            if first is None:
                 continue  # nowhere free beside it: the reading stands
             self.confirmations.append(len(self.points))
-            yield int(free[nearest])
+            yield first
+            again = self.values[-1]
+            inside = self.values[probe] >= self.config.level  # type: ignore[operator]
+            if again is None or (again >= self.config.level) == inside:
+                continue  # unclassified, or it agrees: the reading stands
+            second = self._beside(here, self.points_xy_mm[-1] - here)
+            if second is None or not self.available.any():
+                continue
+            self.confirmations.append(len(self.points))
+            yield second
+
+    def _beside(self, point: np.ndarray, away: np.ndarray | None) -> int | None:
+        """The free candidate within ``OUTVOTE_RADIUS_MM`` of ``point`` (mm): the nearest,
+        or with ``away`` (a direction, mm) the one farthest along its opposite; ``None``
+        if none is free there."""
+        free = np.flatnonzero(self.available)
+        offsets = self.candidates[free] - point
+        gaps = np.hypot(*offsets.T)
+        near = gaps <= OUTVOTE_RADIUS_MM
+        if not near.any():
+            return None
+        free, offsets, gaps = free[near], offsets[near], gaps[near]
+        score = gaps if away is None else offsets @ away  # most negative: the other side
+        return int(free[int(np.argmin(score + self._jitter[free]))])
 
     def _initial_design(self) -> list[int]:
         """``initial_probes`` candidates spread over the region, in nearest-neighbour order.

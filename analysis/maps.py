@@ -273,6 +273,9 @@ OUTVOTE_RADIUS_MM = 0.6
 """How close (mm) a second probe must be to outvote a lone reading (``outvoted_probes``):
 a re-probe beside it, closer than the paper's 1 mm raster step and the active search's
 0.7 mm trace width, so neither of those alone ever outvotes a probe."""
+OUTVOTES = 2
+"""Re-probes within ``OUTVOTE_RADIUS_MM`` that must contradict a lone reading to outvote
+it (one on either side: a true reading near a boundary keeps one on its side)."""
 
 
 def delaunay_neighbours(points_xy_mm: npt.ArrayLike) -> list[set[int]]:
@@ -311,18 +314,19 @@ def outvoted_probes(
     sides: Sequence[object],
     *,
     radius_mm: float = OUTVOTE_RADIUS_MM,
+    votes: int = OUTVOTES,
 ) -> list[int]:
-    """Lone readings (``lone_probes``) that a probe within ``radius_mm`` contradicts: a
-    reading every neighbour disagrees with, probed again beside it with the neighbours'
-    answer, is taken for a misreading. The maps leave such probes out (they stay in the
-    session); a lone reading that nobody probed again, or that a re-probe confirmed, stays.
-    """
+    """Lone readings (``lone_probes``) that ``votes`` probes within ``radius_mm``
+    contradict: a reading every neighbour disagrees with, probed again beside it (on
+    both sides) with the neighbours' answer, is taken for a misreading. The maps leave
+    such probes out (they stay in the session); a lone reading that nobody probed again,
+    or that a re-probe confirmed, stays."""
     points = np.asarray(points_xy_mm, dtype=np.float64).reshape(-1, 2)
     out = []
     for i in lone_probes(points, sides):
         gaps = np.hypot(*(points - points[i]).T)
         gaps[i] = np.inf
-        if bool((gaps <= radius_mm).any()):
+        if int((gaps <= radius_mm).sum()) >= votes:
             out.append(i)
     return out
 

@@ -633,9 +633,9 @@ def test_a_probe_read_wrongly_near_the_boundary_does_not_derail_the_search(seed)
 @pytest.mark.parametrize("seed", [1, 2])
 def test_a_probe_read_wrongly_far_from_the_boundary_is_probed_again_and_outvoted(seed):
     """One probe of the initial design read wrongly, over 5 mm from the circle in a
-    40 mm square: the search probes again beside it, the second reading sides with the
-    neighbours, and the first is left out of the surrogate and of the estimate. Without
-    that, the search traces a small island around it and the estimate keeps it."""
+    40 mm square: the search probes again on either side of it, both re-probes side
+    with the neighbours, and the first is left out of the surrogate and of the estimate.
+    Without that, the search traces a small island around it and the estimate keeps it."""
     from analysis.maps import estimate_boundary, region_errors
 
     big = [(80.0, 80.0), (120.0, 80.0), (120.0, 120.0), (80.0, 120.0)]
@@ -660,7 +660,8 @@ def test_a_probe_read_wrongly_far_from_the_boundary_is_probed_again_and_outvoted
         assert search.stop_reason == "budget" and search.outvoted() == [k_wrong]
         gaps = [np.hypot(*np.subtract(points[c], points[k_wrong])) for c in search.confirmations]
         beside = [c for c, gap in zip(search.confirmations, gaps) if gap <= 0.6]
-        assert len(beside) == 1 and results[beside[0]]["inner"] != results[k_wrong]["inner"]
+        assert len(beside) == 2
+        assert all(results[b]["inner"] != results[k_wrong]["inner"] for b in beside)
         estimate = estimate_boundary(points, results, class_name="inner", roi_xy_mm=big)
         assert estimate.outvoted == (k_wrong,)
         region = estimate.regions["inner"]

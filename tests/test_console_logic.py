@@ -277,7 +277,7 @@ def test_the_probability_map_of_a_spokes_scan_finds_the_true_boundary():
 
 def test_the_console_map_leaves_out_a_misreading_a_probe_beside_it_contradicted():
     """A 1 mm grid of probes with a disc of TPU; one probe far from it read as TPU draws
-    its own 0.5 line until a second probe 0.5 mm beside it reads like its neighbours."""
+    its own 0.5 line until two probes 0.5 mm either side of it read like its neighbours."""
     from app.console.scan_state import ProbeMark, _probability_map
 
     def mark(k: int, x: float, y: float, p: float) -> ProbeMark:
@@ -293,7 +293,7 @@ def test_the_console_map_leaves_out_a_misreading_a_probe_beside_it_contradicted(
     marks[wrong] = mark(wrong, 107.0, 107.0, 0.95)
     alone = _probability_map("tpu", marks, None, 0.25)
     assert alone is not None and len(alone.boundary_mm) == 2  # the disc and an island
-    beside = [*marks, mark(len(marks), 107.5, 107.0, 0.1)]
+    beside = [*marks, mark(len(marks), 107.5, 107.0, 0.1), mark(len(marks) + 1, 106.5, 107.0, 0.1)]
     denied = _probability_map("tpu", beside, None, 0.25)
     assert denied is not None and len(denied.boundary_mm) == 1
     (line,) = denied.boundary_mm

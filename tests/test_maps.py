@@ -183,8 +183,9 @@ def test_a_sliver_triangulation_is_refused_as_a_map_error_not_a_crash():
 
 def test_a_lone_misreading_probed_again_beside_it_is_outvoted_and_leaves_no_island():
     """A raster probe far from the disc read as TPU: on its own it makes an island (a
-    raster does not probe twice); a second probe 0.5 mm beside it that reads like its
-    neighbours outvotes it; a second probe that agrees with it keeps it (a real feature)."""
+    raster does not probe twice); so it does with one re-probe beside it that reads
+    like its neighbours; two such re-probes, one on either side, outvote it; a re-probe
+    that agrees with it keeps it (a real feature)."""
     points = _grid_probes(step=1.0, size=40.0)
     inside = np.hypot(points[:, 0] - 20, points[:, 1] - 20) < 8.0
     rows = [{"tpu": 0.9 if i else 0.05} for i in inside]
@@ -193,15 +194,19 @@ def test_a_lone_misreading_probed_again_beside_it_is_outvoted_and_leaves_no_isla
     truth = _Point(20, 20).buffer(8.0, 256)
     alone = estimate_boundary(points, rows, class_name="tpu")
     assert alone.outvoted == () and alone.regions["tpu"].geom_type == "MultiPolygon"
-    again = np.vstack([points, [[33.5, 30.0]]])
-    denied = estimate_boundary(again, [*rows, {"tpu": 0.1}], class_name="tpu")
+    once = estimate_boundary(
+        np.vstack([points, [[33.5, 30.0]]]), [*rows, {"tpu": 0.1}], class_name="tpu"
+    )
+    assert once.outvoted == () and once.regions["tpu"].geom_type == "MultiPolygon"
+    again = np.vstack([points, [[33.5, 30.0], [32.5, 30.0]]])
+    denied = estimate_boundary(again, [*rows, {"tpu": 0.1}, {"tpu": 0.2}], class_name="tpu")
     assert denied.outvoted == (wrong,) and denied.regions["tpu"].geom_type == "Polygon"
     errors = region_errors(denied.regions["tpu"], truth, denied.domain)
     assert errors.hausdorff_mm < 1.0
-    confirmed = estimate_boundary(again, [*rows, {"tpu": 0.8}], class_name="tpu")
+    confirmed = estimate_boundary(again, [*rows, {"tpu": 0.8}, {"tpu": 0.1}], class_name="tpu")
     assert confirmed.outvoted == () and confirmed.regions["tpu"].geom_type == "MultiPolygon"
     # the same with several classes (the most probable one) and no class named
-    many = [{"tpu": r["tpu"], "pla": 1.0 - r["tpu"]} for r in [*rows, {"tpu": 0.1}]]
+    many = [{"tpu": r["tpu"], "pla": 1.0 - r["tpu"]} for r in [*rows, {"tpu": 0.1}, {"tpu": 0.2}]]
     assert estimate_boundary(again, many).outvoted == (wrong,)
     # the disc's own edge probes have neighbours on their side: nothing there is lone
     assert lone_probes(points, [bool(i) for i in inside]) == []

@@ -183,7 +183,9 @@ def test_export_round_trips(finished_session, tmp_path):
     (ply,) = sorted((tmp_path / "ply").glob("*.ply"))
     points = np.asarray(o3d.io.read_point_cloud(str(ply)).points)
     assert len(points) > 10_000
-    assert -3.0 < np.median(points[:, 2]) < 15.0  # the table and the samples (and the tool)
+    # the table and the samples (and the tool), through the nominal pose: the camera's
+    # static errors and a disparity step put the uncalibrated table up to ~4 mm off
+    assert -6.0 < np.median(points[:, 2]) < 15.0
 
 
 @pytest.mark.parametrize(
