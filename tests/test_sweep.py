@@ -164,7 +164,7 @@ name = "disc"
 material = "tpu"
 shape = "cylinder"
 center_xy_mm = [60.0, 60.0]
-radius_mm = 3.0
+radius_mm = 4.5
 height_mm = 3.0
 on = "plate"
 
@@ -225,8 +225,8 @@ def test_a_sweep_writes_one_row_per_task_and_budget_and_says_what_it_found(one_w
             active = [
                 r for r in rows if (r["scene"], r["seed"], r["plan"]) == (scene, seed, "active")
             ]
-            # 2 mm over 8 mm, and over the disc's 6 mm grown by 4 mm each way
-            assert len(raster) == 1 and raster[0]["probes"] == {"concentric": 25, "disc": 49}[scene]
+            # 2 mm over 8 mm, and over the disc's 9 mm grown by 4 mm each way
+            assert len(raster) == 1 and raster[0]["probes"] == {"concentric": 25, "disc": 81}[scene]
             assert [r["budget"] for r in active] == [8, 12]
             assert [r["probes"] for r in active] == [8, 12]
             for row in raster + active:
