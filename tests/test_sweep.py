@@ -17,6 +17,7 @@ import subprocess
 import sys
 import tempfile
 import textwrap
+import threading
 import time
 from pathlib import Path
 
@@ -275,11 +276,25 @@ def test_a_stopped_sweep_resumes_to_the_same_table(one_worker, tiny_spec, tmp_pa
         watched = Watched(tiny_spec, out, "--workers", "2", "--ray-temp-dir", str(temp))
         table = out / "rows.parquet"
         deadline = time.monotonic() + 240
-        while not (table.exists() and read_rows(table)):
-            assert watched.running(), watched.process.communicate()[1][-3000:]
-            assert time.monotonic() < deadline, "no task finished"
-            time.sleep(0.2)
-        watched.process.send_signal(signal.SIGINT)  # Ctrl-C
+        # the process tree is sampled on a thread of its own (a dozen processes' sockets
+        # are slow to read on a loaded machine), so Ctrl-C follows the first rows at once
+        sampling = threading.Event()
+
+        def sample() -> None:
+            while not sampling.wait(0.5):
+                watched.sample()
+
+        sampler = threading.Thread(target=sample, daemon=True)
+        sampler.start()
+        try:
+            while not (table.exists() and read_rows(table)):
+                assert watched.process.poll() is None, watched.process.communicate()[1][-3000:]
+                assert time.monotonic() < deadline, "no task finished"
+                time.sleep(0.1)
+            watched.process.send_signal(signal.SIGINT)  # Ctrl-C
+        finally:
+            sampling.set()
+            sampler.join()
         code, _, stderr = watched.finish(timeout=120)
         assert code == 130, stderr[-3000:]
         assert "stopped; every finished task's rows are in" in stderr
