@@ -264,19 +264,23 @@ class SweepResult:
 
 
 def _interrupt_on_sigterm() -> Callable[[], None]:
-    """Turn SIGTERM into KeyboardInterrupt (rows so far are kept either way); returns
-    the function that restores the old handler."""
+    """Turn SIGTERM and SIGINT into KeyboardInterrupt (rows so far are kept either way);
+    returns the function that restores the old handlers. SIGINT too, because a process
+    started in the background by a shell without job control (``cmd &`` in a script,
+    a CI runner) inherits SIGINT ignored, and its Ctrl-C would otherwise do nothing."""
     if threading.current_thread() is not threading.main_thread():
         return lambda: None
-    previous = signal.getsignal(signal.SIGTERM)
+    previous = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)}
 
     def handler(signum, frame):
         raise KeyboardInterrupt
 
-    signal.signal(signal.SIGTERM, handler)
+    for sig in previous:
+        signal.signal(sig, handler)
 
     def restore() -> None:
-        signal.signal(signal.SIGTERM, previous)
+        for sig, old in previous.items():
+            signal.signal(sig, old)
 
     return restore
 
