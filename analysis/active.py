@@ -696,7 +696,7 @@ class ActiveSearch:
         return self._sorted_probes()[0]
 
     def outvoted(self) -> list[int]:
-        """Probes (indices) whose reading a probe beside them contradicted, as every
+        """Probes (indices) whose reading two re-probes beside them contradicted, as every
         neighbour did: left out as misreadings."""
         return self._sorted_probes()[1]
 
