@@ -28,13 +28,14 @@ from typing import Any
 
 import numpy as np
 
-from analysis.features import audio_window, probe_features
 from analysis.maps import boundary_error_mm, radial_map, spoke_crossings, spokes_from_plan
 from analysis.models import SENSOR_SETS, feature_names, train
 from analysis.planning import polyline, raster, spokes
+from app.material_rasters import FixtureProbe, fixture_rasters, record_probe
 from app.report_findings import Finding, findings_markdown, paper_findings, separations
 from app.sensitivity import CONTACT_SPEEDS_MM_S, NOISE_OFFSETS_DB, sensitivity, sensitivity_figure
 from hardware.sim.bench import SimBench
+from hardware.sim.materials import bundled_materials
 from hardware.sim.noise import NoiseProfile, noise_profile
 
 PAPER_STIFFNESS = {
@@ -48,14 +49,8 @@ MATERIALS = tuple(PAPER_STIFFNESS)
 
 
 def _probe(bench: SimBench, x: float, y: float, travel_z: float) -> dict[str, float]:
-    bench.move_to(x, y, travel_z)
-    trace = bench.probe()
-    bench.retract(travel_z)
-    if trace.contact_index is None:
-        return {}
-    t0, t1 = audio_window(trace)
-    clip = bench.audio.clip(min(t0, float(trace.time_s[0])), max(t1, float(trace.time_s[-1])))
-    return probe_features(trace, clip)
+    probe = record_probe(bench, x, y, travel_z)
+    return probe.features if probe is not None else {}
 
 
 def _plt():
@@ -84,14 +79,12 @@ def run_report(
     bench.home()
     rows: list[dict[str, float]] = []
     labels: list[str] = []
-    for name in MATERIALS:
-        plan = raster(bench.scene.sample(name).center_xy_mm, n, n, step)
-        top = float(bench.truth.surface(plan.targets[:1]).height_mm[0])
-        for x, y in plan.targets:
-            features = _probe(bench, float(x), float(y), top + 3.0)
-            if features:
-                rows.append(features)
-                labels.append(name)
+    figure_probe: FixtureProbe | None = None
+    for probe in fixture_rasters(bench, MATERIALS, n, step):
+        rows.append(probe.features)
+        labels.append(probe.material)
+        if probe.material == "tpu" and figure_probe is None:
+            figure_probe = probe
     table = {}
     for name in MATERIALS:
         k = np.array([r["stiffness_n_per_mm"] for r, lab in zip(rows, labels) if lab == name])
@@ -121,14 +114,19 @@ def run_report(
     metrics["findings"] = [
         f.to_json()
         for f in paper_findings(
-            accuracy, confusions, metrics["stiffness"], separations(rows, labels)
+            accuracy,
+            confusions,
+            metrics["stiffness"],
+            separations(rows, labels),
+            {name: bundled_materials()[name].modes_hz[0] for name in MATERIALS},
         )
     ]
     _pca_figure(rows, labels, out / "fig_pca.png")
     _confusion_figure(
         {s: c for (k, s), c in confusions.items() if k == "mlp"}, out / "fig_confusion_mlp.png"
     )
-    _probe_figure(bench, out / "fig_probe_tpu.png")
+    if figure_probe is not None:
+        _probe_figure(figure_probe, out / "fig_probe_tpu.png")
 
     # 2. concentric boundary search -----------------------------------------------------
     stack = SimBench("concentric", seed=seed, noise=noise)
@@ -228,21 +226,13 @@ def run_report(
     return metrics
 
 
-def _probe_figure(bench: SimBench, path: Path) -> None:
+def _probe_figure(probe: FixtureProbe, path: Path) -> None:
     """The paper's Figure 3 for one simulated TPU probe: force against displacement and
     both microphones' spectrograms."""
     from app.plots import plot_probe
     from app.probing import ProbeResult
 
-    x, y = bench.scene.sample("tpu").center_xy_mm
-    top = float(bench.truth.surface(np.array([[x, y]])).height_mm[0])
-    bench.move_to(x + 0.5, y + 0.5, top + 3.0)
-    trace = bench.probe()
-    bench.retract(top + 3.0)
-    t0, t1 = audio_window(trace) if trace.contact_index is not None else (0.0, 0.0)
-    clip = bench.audio.clip(min(t0, float(trace.time_s[0])), max(t1, float(trace.time_s[-1])))
-    features = probe_features(trace, clip) if trace.contact_index is not None else {}
-    plot_probe(ProbeResult(trace, clip, features, "tpu"), path)
+    plot_probe(ProbeResult(probe.trace, probe.clip, probe.features, probe.material), path)
 
 
 def _pca_figure(rows, labels, path: Path) -> None:
@@ -411,7 +401,8 @@ def _markdown(m: dict[str, Any]) -> str:
         "measured in each probe's feature window: the contact sounds' power (the simulator "
         "keeps them apart) over the power of everything else heard there (the stepper, "
         "hum, floor and table), averaged over the probes. It is moved by moving every "
-        "audio noise source of the profile alike.",
+        "audio noise source of the profile alike. Each cell is the mean ± SD over the "
+        "cross-validation's folds.",
         "",
     ]
     sensitivity = m["sensitivity"]
@@ -436,6 +427,10 @@ def _accuracy_table(
         "|---|---|" + "---|" * len(SENSOR_SETS),
     ]
     for row in rows:
-        cells = " | ".join(f"{row[s] * 100:.0f} %" for s in SENSOR_SETS)
+        sd = row.get("sd", {})
+        cells = " | ".join(
+            f"{row[s] * 100:.0f} ± {sd[s] * 100:.0f} %" if s in sd else f"{row[s] * 100:.0f} %"
+            for s in SENSOR_SETS
+        )
         lines.append(f"| {label(row)} | {row['snr_db']:.1f} | {cells} |")
     return lines

@@ -3,11 +3,12 @@ microphones' signal-to-noise ratio and on the contact speed, so a lab can see wh
 fusion starts to pay and what a louder or faster contact would buy.
 
 Each setting is a fresh simulated bench (``materials``), a small raster on each of the
-paper's four materials, and an SVM per sensor set, cross-validated. The SNR is changed
-by moving every audio noise source of the profile (floor, hum, vibration, stepper) by
-the same number of dB, and measured, not assumed: in each probe's feature window, the
-power of the contact sounds alone (the simulator keeps them apart) over the power of
-everything else the microphones heard there (the stepper, the hum, the floor, the table).
+paper's four materials, each alone in one fixture (``app.material_rasters``), and an SVM
+per sensor set, cross-validated. The SNR is changed by moving every audio noise source
+of the profile (floor, hum, vibration, stepper) by the same number of dB, and measured,
+not assumed: in each probe's feature window, the power of the contact sounds alone (the
+simulator keeps them apart) over the power of everything else the microphones heard
+there (the stepper, the hum, the floor, the table).
 """
 
 from __future__ import annotations
@@ -19,10 +20,9 @@ from typing import Any
 
 import numpy as np
 
-from analysis.features import audio_window, probe_features
 from analysis.models import SENSOR_SETS, train
-from analysis.planning import raster
-from hardware.interfaces import ProbeSettings
+from app.material_rasters import fixture_rasters
+from hardware.interfaces import AudioClip, ProbeSettings
 from hardware.sim.bench import SimBench
 from hardware.sim.noise import AudioNoise, NoiseProfile
 
@@ -52,30 +52,31 @@ def shifted(audio: AudioNoise, offset_db: float) -> AudioNoise:
 def _dataset(
     noise: NoiseProfile, settings: ProbeSettings, n: int, seed: int
 ) -> tuple[list[dict[str, float]], list[str], float]:
-    """Features and labels of an n x n raster (2 mm) on each material, and the measured
-    microphone SNR (dB, both channels' power together)."""
+    """Features and labels of an n x n raster (2 mm) on each material, each in the same
+    fixture (``app.material_rasters``), and the measured microphone SNR (dB, both
+    channels' power together)."""
     bench = SimBench("materials", seed=seed, noise=noise)
     bench.home()
     rows, labels, signal, background = [], [], [], []
     microphones = bench.audio
-    for name in MATERIALS:
-        plan = raster(bench.scene.sample(name).center_xy_mm, n, n, 2.0)
-        top = float(bench.truth.surface(plan.targets[:1]).height_mm[0])
-        for x, y in plan.targets:
-            bench.move_to(float(x), float(y), top + 3.0)
-            trace = bench.probe(settings)
-            bench.retract(top + 3.0)
-            if trace.contact_index is None:
-                continue
-            t0, t1 = audio_window(trace)
-            clip = bench.audio.clip(min(t0, float(trace.time_s[0])), max(t1, trace.time_s[-1]))
-            rows.append(probe_features(trace, clip))
-            labels.append(name)
-            heard = microphones.clip(t0, t1).samples.astype(np.float64)
-            contact = microphones.contact_sounds(t0, t1).astype(np.float64)
-            signal.append(float(np.mean(contact**2)))
-            background.append(float(np.mean((heard - contact) ** 2)))
+    for probe in fixture_rasters(bench, MATERIALS, n, 2.0, settings):
+        rows.append(probe.features)
+        labels.append(probe.material)
+        t0, t1 = probe.window_s
+        heard = _cut(probe.clip, t0, t1).astype(np.float64)
+        contact = microphones.contact_sounds(t0, t1).astype(np.float64)
+        signal.append(float(np.mean(contact**2)))
+        background.append(float(np.mean((heard - contact) ** 2)))
     return rows, labels, snr_db(float(np.mean(signal)), float(np.mean(background)))
+
+
+def _cut(clip: AudioClip, t0_s: float, t1_s: float) -> np.ndarray:
+    """The samples (N, 2) of ``clip`` between host times ``t0_s`` and ``t1_s``, cut as
+    ``SimMicrophones.clip(t0_s, t1_s)`` would cut them, without synthesising them again."""
+    start = int(round(clip.start_s * clip.rate_hz))
+    first = int(round(t0_s * clip.rate_hz)) - start
+    last = int(round(t1_s * clip.rate_hz)) - start
+    return clip.samples[first:last]
 
 
 def snr_db(signal_power: float, noise_power: float) -> float:
@@ -87,11 +88,14 @@ def snr_db(signal_power: float, noise_power: float) -> float:
     return 10.0 * math.log10(signal_power / noise_power)
 
 
-def _accuracies(rows, labels, seed: int, folds: int) -> dict[str, float]:
-    out = {}
+def _accuracies(rows, labels, seed: int, folds: int) -> dict[str, Any]:
+    """Cross-validated SVM accuracy per sensor set (0–1), and under ``"sd"`` each one's
+    SD over the folds."""
+    out: dict[str, Any] = {"sd": {}}
     for sensors in SENSOR_SETS:
         _, metrics = train(rows, labels, kind="svm", sensors=sensors, seed=seed, cv_folds=folds)
         out[sensors] = metrics.cv_accuracy_mean
+        out["sd"][sensors] = metrics.cv_accuracy_sd
     return out
 
 
@@ -107,7 +111,9 @@ def sensitivity(
 ) -> dict[str, Any]:
     """SVM accuracy (cross-validated) per sensor set against the microphones' measured
     SNR (the profile's audio noise moved by each of ``offsets_db``) and against the
-    contact speed (each of ``speeds_mm_s``, mm/s, at the profile's noise)."""
+    contact speed (each of ``speeds_mm_s``, mm/s, at the profile's noise). Each row holds
+    the setting, the measured ``snr_db``, the accuracy (0–1) per sensor set and, under
+    ``"sd"``, its SD over the folds."""
     by_snr = []
     for offset in offsets_db:
         moved = dataclasses.replace(noise, audio=shifted(noise.audio, offset))
@@ -143,10 +149,17 @@ def sensitivity_figure(result: dict[str, Any], path) -> None:
 
     fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4.2), constrained_layout=True)
     for sensors in SENSOR_SETS:
-        snr = [r["snr_db"] for r in result["by_snr"]]
-        a.plot(snr, [r[sensors] * 100 for r in result["by_snr"]], "o-", label=sensors)
-        speed = [r["speed_mm_s"] for r in result["by_speed"]]
-        b.plot(speed, [r[sensors] * 100 for r in result["by_speed"]], "o-", label=sensors)
+        for ax, rows, key in (
+            (a, result["by_snr"], "snr_db"),
+            (b, result["by_speed"], "speed_mm_s"),
+        ):
+            x = np.array([r[key] for r in rows])
+            mean = np.array([r[sensors] for r in rows]) * 100
+            sd = np.array([r.get("sd", {}).get(sensors, 0.0) for r in rows]) * 100
+            (line,) = ax.plot(x, mean, "o-", label=sensors)
+            ax.fill_between(
+                x, mean - sd, np.minimum(mean + sd, 100), color=line.get_color(), alpha=0.12
+            )
     a.set_xlabel("microphone SNR at contact (dB, measured)")
     b.set_xlabel("contact speed (mm/s)")
     b.set_xscale("log", base=2)
@@ -156,6 +169,6 @@ def sensitivity_figure(result: dict[str, Any], path) -> None:
         ax.grid(alpha=0.3)
     a.set_title("Where fusion starts to pay: accuracy against SNR")
     b.set_title("What a faster contact buys")
-    a.legend(fontsize=8, loc="lower right")
+    a.legend(fontsize=8, loc="lower right", title="bands: ± SD over folds", title_fontsize=7)
     fig.savefig(path, dpi=90)
     plt.close(fig)

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from analysis.features import audio_features, audio_window, mfcc_names
+from app.material_rasters import fixture_rasters, fixture_xy_mm
 from hardware.interfaces import ProbeSettings
 from hardware.sim.bench import SimBench
 from hardware.sim.contact_audio import propagation_gain
@@ -154,3 +155,52 @@ def test_audio_older_than_the_ring_buffer_is_refused(materials_bench):
     bench.move_to(140.0, 150.0, 40.0)
     with pytest.raises(ValueError, match="ring buffer"):
         bench.audio.clip(0.0, 1.0)
+
+
+def _left_minus_right_db(bench: SimBench, trace) -> float:
+    energy = _contact_energy(bench, trace)
+    return float(10.0 * np.log10(energy[0] / energy[1]))
+
+
+def test_side_by_side_each_material_has_its_own_level_signature(quiet_materials):
+    bench = quiet_materials
+    gaps = {}
+    for name in ("pla15", "pla5"):
+        x, y = bench.scene.sample(name).center_xy_mm
+        gaps[name] = _left_minus_right_db(bench, probe_at(bench, x, y))
+    # PLA 15 % lies near the left microphone and PLA 5 % near the right: the layout alone
+    # tells them apart by ear, which is why the report probes them in one fixture
+    assert gaps["pla15"] - gaps["pla5"] > 8.0
+
+
+def test_in_one_fixture_every_material_is_heard_from_the_same_place(quiet_materials):
+    bench = quiet_materials
+    microphones, hum = bench.audio, bench.audio._hum_gains.copy()
+    gaps = {}
+    for probe in fixture_rasters(bench, ("pla15", "pla5", "tpu"), 1, 1.0):
+        gaps[probe.material] = _left_minus_right_db(bench, probe.trace)
+        assert bench.truth.material_at(np.array([fixture_xy_mm(bench)]))[0] == probe.material
+    assert set(gaps) == {"pla15", "pla5", "tpu"}
+    # the same distances to both microphones; what differs is the material's spectrum,
+    # which distance filters a little differently
+    assert max(gaps.values()) - min(gaps.values()) < 1.0
+    # one session throughout: the same microphones, with the same leads' hum
+    assert bench.audio is microphones
+    np.testing.assert_array_equal(bench.audio._hum_gains, hum)
+
+
+def test_a_sample_swap_is_refused_with_the_tool_down_or_an_unknown_material(quiet_materials):
+    bench = quiet_materials
+    pla5 = bench.scene.sample("pla5")
+    x, y = bench.scene.sample("pla15").center_xy_mm
+    bench.move_to(x, y, bench.scene.sample("pla15").top_z_mm + 3.0)
+    with pytest.raises(ValueError, match="too low to swap in"):
+        bench.swap_sample(bench.scene.sample("porcine").moved_to((x, y)))
+    with pytest.raises(ValueError, match="which the scene does not know"):
+        bench.swap_sample(dataclasses.replace(pla5, material="granite"))
+    assert [s.name for s in bench.scene.samples] == ["pla15", "pla5", "tpu", "porcine"]
+    assert bench.truth.material_at(np.array([[x, y]]))[0] == "pla15"
+    bench.swap_sample(pla5.moved_to((x, y)))  # 13 mm clears PLA 5 %'s 10 mm top
+    assert [s.name for s in bench.scene.samples] == ["pla5"]
+    assert bench.truth.material_at(np.array([[x, y]]))[0] == "pla5"
+    assert bench.truth.material_at(np.array(pla5.center_xy_mm)[None])[0] == "table"

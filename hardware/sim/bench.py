@@ -13,7 +13,7 @@ from __future__ import annotations
 import copy
 import math
 import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import numpy.typing as npt
@@ -35,7 +35,7 @@ from hardware.sim.force_sensor import ForceChainParams, ForceSensorChain
 from hardware.sim.materials import Material
 from hardware.sim.microphones import SimMicrophones
 from hardware.sim.noise import NoiseProfile, noise_profile
-from hardware.sim.scene import Scene, load_scene
+from hardware.sim.scene import Sample, Scene, load_scene
 from hardware.sim.stage import StageParams, check_in_travel, move_time, quantize
 from hardware.sim.world import TABLE, World
 
@@ -147,6 +147,32 @@ class SimBench:
             )
         if needs_homing and not self._homed:
             raise NotHomedError("the stage is not homed: run home() first")
+
+    def swap_sample(self, sample: Sample) -> None:
+        """Take every sample off the table and put ``sample`` there instead, as an
+        operator swaps samples in one fixture between rasters. The session goes on: the
+        same microphones (their leads' hum, the noise streams), the same force chain and
+        the same clock. ``sample``'s material must be one the scene knows.
+
+        Refused (``ValueError``, nothing changes) while the tool is lower than 1 mm above
+        the new sample's top: lift it first."""
+        with self._lock:
+            if sample.material not in self.scene.materials:
+                raise ValueError(
+                    f"sample {sample.name!r} is made of {sample.material!r}, which the scene "
+                    f"does not know (it knows {', '.join(sorted(self.scene.materials))})"
+                )
+            clearance = sample.top_z_mm + 1.0
+            if sample.relief is not None:
+                clearance += 4.0 * sample.relief.amplitude_mm
+            if self._position[2] < clearance:
+                raise ValueError(
+                    f"the tool is at z = {self._position[2]:.1f} mm, too low to swap in a "
+                    f"sample whose top is at {sample.top_z_mm:.1f} mm: lift it above "
+                    f"{clearance:.1f} mm first"
+                )
+            self.scene = replace(self.scene, samples=(sample,), boundary_of=sample.material)
+            self.truth = World(self.scene)
 
     # -- motion ------------------------------------------------------------------------
 

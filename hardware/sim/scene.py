@@ -9,7 +9,7 @@ Errors name the field: ``samples[1].radius_mm: must be > 0 (got -3)``.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -57,6 +57,19 @@ class Sample:
     def top_z_mm(self) -> float:
         """Nominal (relief-free) top height, mm."""
         return self.base_z_mm + self.height_mm
+
+    def moved_to(self, center_xy_mm: tuple[float, float]) -> Sample:
+        """The same sample with its footprint shifted so its centre is ``center_xy_mm``
+        (stage frame, mm); it stands on the table (``on`` is cleared)."""
+        dx = center_xy_mm[0] - self.center_xy_mm[0]
+        dy = center_xy_mm[1] - self.center_xy_mm[1]
+        return replace(
+            self,
+            footprint_xy_mm=tuple((x + dx, y + dy) for x, y in self.footprint_xy_mm),
+            center_xy_mm=(float(center_xy_mm[0]), float(center_xy_mm[1])),
+            base_z_mm=0.0,
+            on=None,
+        )
 
 
 @dataclass(frozen=True)
