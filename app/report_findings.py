@@ -106,11 +106,14 @@ def paper_findings(
     confusions: Confusions,
     stiffness: Mapping[str, Mapping[str, float]],
     separation: Separations | None = None,
+    first_modes_hz: Mapping[str, float] | None = None,
 ) -> list[Finding]:
     """The findings for a report's ``classification`` (``"kind/sensors"`` -> accuracy and
     cross-validation), its held-out ``confusions``, its ``stiffness`` table (material
-    -> mean and sd, N/mm) and the microphones' feature ``separation`` (``separations``)."""
+    -> mean and sd, N/mm), the microphones' feature ``separation`` (``separations``) and
+    each simulated material's lowest mode (Hz), which says why two sound apart."""
     separation = separation or {}
+    first_modes_hz = first_modes_hz or {}
 
     def cv(kind: str, sensors: str) -> float:
         return float(accuracy[f"{kind}/{sensors}"]["cv_mean"])
@@ -239,10 +242,24 @@ def paper_findings(
             "The left microphone's MLP confuses TPU and PLA 5 %",
             f"{left} TPU/PLA 5 % confusions held out (MLP, mic_left)",
             left > 0,
-            _separated(separation, "mic_left", "tpu", "pla5") or "no feature figures",
+            _tpu_and_pla5_apart(separation, first_modes_hz) if left == 0 else "they overlap",
         )
     )
     return findings
+
+
+def _tpu_and_pla5_apart(separation: Separations, first_modes_hz: Mapping[str, float]) -> str:
+    reason = _separated(separation, "mic_left", "tpu", "pla5") or "no feature figures"
+    if "tpu" in first_modes_hz and "pla5" in first_modes_hz:
+        tpu, pla5 = first_modes_hz["tpu"], first_modes_hz["pla5"]
+        reason += (
+            f"; the simulated TPU rings {pla5 / tpu:.1f} times lower than PLA 5 % (first modes "
+            f"{tpu:.0f} and {pla5:.0f} Hz, `[E]` in materials.toml), and the stepper's noise is "
+            "the same from probe to probe, so the spectrum's shape still tells them apart; "
+            "the paper's confusion needs them to ring alike or its left microphone to hear "
+            "less of the contact, neither modelled"
+        )
+    return reason
 
 
 def _separation(

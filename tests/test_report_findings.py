@@ -125,3 +125,23 @@ def test_the_reason_a_microphone_tells_the_plastics_apart_is_measured_from_its_f
     assert f"mic_right's best coefficient (mic_right_mfcc_04) puts their means {gap:.1f}" in (
         plastics.reason
     )
+
+
+def test_why_the_left_microphone_tells_tpu_from_pla5_names_their_modes():
+    materials = bundled_materials()
+    modes = {name: materials[name].modes_hz[0] for name in CLASSES}
+    confusions = {(k, s): (CLASSES, _confusion({})) for k in ("svm", "mlp") for s in SETS}
+    cv = dict.fromkeys(SETS, 1.0)
+    left = _by_claim(paper_findings(_accuracy(cv), confusions, _table(), None, modes))[
+        "The left microphone's MLP confuses TPU and PLA 5 %"
+    ]
+    assert not left.reproduced
+    ratio = modes["pla5"] / modes["tpu"]
+    assert 3.0 < ratio < 3.6  # 650 against 2135 Hz
+    assert f"rings {ratio:.1f} times lower" in left.reason and "650 and 2135 Hz" in left.reason
+    # a confusion is reported as one, without the modes' story
+    confusions[("mlp", "mic_left")] = (CLASSES, _confusion({("tpu", "pla5"): 2}))
+    left = _by_claim(paper_findings(_accuracy(cv), confusions, _table(), None, modes))[
+        "The left microphone's MLP confuses TPU and PLA 5 %"
+    ]
+    assert left.reproduced and "rings" not in left.reason
