@@ -41,9 +41,11 @@ VERTEX_RGB = (0, 200, 255)
 PREVIEW_RGB = (230, 0, 230)
 """Planned targets (magenta), as the scan draws them once it runs."""
 VERTEX_SIZE_MM = 2.0
-OVERLAY_LIFT_MM = 1.2
-"""Drawing and preview sit this far above the cloud's top under them, mm (its depth
-noise is about 1 mm), so the cloud never hides them."""
+OVERLAY_LIFT_MM = 2.5
+"""Drawing and preview sit this far above the cloud's top under them, mm, so the cloud
+never hides them: the top is taken from one frame, and a later frame can sit 2 mm higher
+(the D400's disparity steps, ± 1 mm at 340 mm, SIMULATION.md) with 0.5 mm of noise on
+that."""
 OUTLINE_STEP_MM = 1.0
 """The outline follows the surface in steps this long, mm."""
 

@@ -310,7 +310,8 @@ def _probability_map(
     p = np.array([m.probabilities[class_name] for m in marks])  # type: ignore[index]
     outvoted = outvoted_probes(xy, [bool(v >= 0.5) for v in p])
     if outvoted:  # misreadings a probe beside them contradicted, as the boundary does
-        marks = [m for k, m in enumerate(marks) if k not in set(outvoted)]
+        dropped = set(outvoted)
+        marks = [m for k, m in enumerate(marks) if k not in dropped]
         keep = np.setdiff1d(np.arange(p.size), outvoted)
         xy, p = xy[keep], p[keep]
     z = np.array([m.z_mm for m in marks])
