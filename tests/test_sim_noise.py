@@ -101,6 +101,7 @@ def test_the_tables_vibration_is_low_and_reaches_both_microphones():
 
 def test_noise_is_the_same_whatever_the_clips_boundaries():
     microphones = SimMicrophones(seed=5, noise=EVIDENCE.audio)
+    microphones.add_motion(3.2, 4.5, 800.0)  # the stepper's band noise too
     whole = microphones.clip(3.0, 4.0).samples
     parts = np.concatenate(
         [microphones.clip(3.0, 3.37).samples, microphones.clip(3.37, 4.0).samples]

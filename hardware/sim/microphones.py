@@ -15,7 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-from scipy.signal import fftconvolve, firwin
+from scipy import fft as sp_fft
+from scipy.signal import firwin
 
 from hardware.interfaces import AudioClip
 from hardware.sim.noise import AudioNoise, amplitude, noise_profile
@@ -26,6 +27,9 @@ index, so any interval always gives the same samples."""
 BAND_TAPS = 4095
 """Length of the FIR filters that shape the band-limited noises (12 Hz transitions at
 48 kHz); shorter than a block, so one block before is all a block's filter needs."""
+FFT_LENGTH = sp_fft.next_fast_len(2 * BLOCK + BAND_TAPS - 1, True)
+"""Length of the FFTs that filter a block with its predecessor (a full linear
+convolution, as ``scipy.signal.fftconvolve`` would take it)."""
 
 
 @dataclass(frozen=True)
@@ -65,9 +69,9 @@ class SimMicrophones:
         setup = np.random.default_rng([seed, 1 << 41])
         self._hum_phases = setup.uniform(0, 2 * math.pi, len(self.noise.hum_harmonics))
         self._hum_gains = 10.0 ** (setup.normal(0.0, self.noise.hum_lead_sd_db, 2) / 20.0)
-        self._filters = {
-            "vibration": _band_filter(self.noise.vibration_band_hz, rate_hz),
-            "motor": _band_filter(self.noise.motor_noise_band_hz, rate_hz),
+        self._filter_spectra = {
+            "vibration": _band_spectrum(self.noise.vibration_band_hz, rate_hz),
+            "motor": _band_spectrum(self.noise.motor_noise_band_hz, rate_hz),
         }
         self.buffer_s = buffer_s
         self._events: list[_Event] = []
@@ -204,15 +208,20 @@ class SimMicrophones:
 
     def _band_noise(self, which: str, first: int, n: int, stream: int) -> npt.NDArray[np.float64]:
         """Unit-RMS noise (n, 2) in the band of filter ``which``: white noise of stream
-        ``stream`` through the band's FIR filter, the previous block its filter's history."""
-        taps = self._filters[which]
-
-        def block(b: int) -> npt.NDArray[np.float64]:
-            white = np.concatenate([self._white(b - 1, stream), self._white(b, stream)])
-            shaped = fftconvolve(white, taps[:, None], mode="full", axes=0)
-            return shaped[BLOCK : 2 * BLOCK]
-
-        return self._blocks(first, n, block)
+        ``stream`` through the band's FIR filter, the previous block its filter's history.
+        Each block's white noise is drawn once, and each block is filtered alone, so any
+        interval gives the same samples."""
+        spectrum = self._filter_spectra[which][:, None]
+        first_block, last_block = first // BLOCK, (first + n - 1) // BLOCK
+        white = [self._white(b, stream) for b in range(first_block - 1, last_block + 1)]
+        shaped = np.empty(((last_block - first_block + 1) * BLOCK, 2))
+        for k in range(last_block - first_block + 1):
+            pair = np.concatenate([white[k], white[k + 1]])
+            filtered = np.asarray(sp_fft.rfft(pair, FFT_LENGTH, axis=0)) * spectrum
+            full = np.asarray(sp_fft.irfft(filtered, FFT_LENGTH, axis=0))
+            shaped[k * BLOCK : (k + 1) * BLOCK] = full[BLOCK : 2 * BLOCK]
+        offset = first - first_block * BLOCK
+        return shaped[offset : offset + n]
 
     def _add_hum(self, out: npt.NDArray[np.float32], times: npt.NDArray[np.float64]) -> None:
         level = amplitude(self.noise.hum_db)
@@ -231,3 +240,8 @@ def _band_filter(band_hz: tuple[float, float], rate_hz: float) -> npt.NDArray[np
     """FIR taps (BAND_TAPS,) passing ``band_hz``, scaled so white noise leaves at unit RMS."""
     taps = np.asarray(firwin(BAND_TAPS, list(band_hz), pass_zero=False, fs=rate_hz), float)
     return taps / math.sqrt(float(np.sum(taps**2)))
+
+
+def _band_spectrum(band_hz: tuple[float, float], rate_hz: float) -> npt.NDArray[np.complex128]:
+    """The real FFT (FFT_LENGTH // 2 + 1,) of ``_band_filter(band_hz, rate_hz)``."""
+    return np.asarray(sp_fft.rfft(_band_filter(band_hz, rate_hz), FFT_LENGTH))
