@@ -35,7 +35,6 @@ from app.material_rasters import FixtureProbe, fixture_rasters, record_probe
 from app.report_findings import Finding, findings_markdown, paper_findings, separations
 from app.sensitivity import CONTACT_SPEEDS_MM_S, NOISE_OFFSETS_DB, sensitivity, sensitivity_figure
 from hardware.sim.bench import SimBench
-from hardware.sim.materials import bundled_materials
 from hardware.sim.noise import NoiseProfile, noise_profile
 
 PAPER_STIFFNESS = {
@@ -118,7 +117,7 @@ def run_report(
             confusions,
             metrics["stiffness"],
             separations(rows, labels),
-            {name: bundled_materials()[name].modes_hz[0] for name in MATERIALS},
+            {name: bench.scene.materials[name].modes_hz[0] for name in MATERIALS},
         )
     ]
     _pca_figure(rows, labels, out / "fig_pca.png")
