@@ -43,6 +43,9 @@ the result of the probe it just made. To resume a saved job, rebuild the plan wi
 ``Plan.from_dict`` and replay the recorded results the same way (``next``, then one
 ``send`` per finished probe): the generator then yields the first target not yet
 probed.
+
+One module because the plan kinds, their registry and the step protocol are the one
+contract a plan plug-in is written against (docs/EXTENDING.md).
 """
 
 from __future__ import annotations

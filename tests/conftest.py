@@ -142,7 +142,7 @@ def concentric_model_path() -> Path:
     that every worker loads; the tests that use it are about what it drives, not about
     training (``test_sim_model.py`` tests that)."""
     from analysis.models import save
-    from app.sim_model import train_scene_model
+    from app.classifiers.scene_model import train_scene_model
 
     path = run_dir() / "concentric-svm.skops"
     with FileLock(str(run_dir() / "concentric-svm.lock")):

@@ -438,10 +438,10 @@ def test_a_saved_plan_of_a_kind_nobody_registered_is_refused_not_run_empty():
 def test_an_active_scan_runs_through_the_worker_into_a_session_and_resumes(
     tmp_path, concentric_model
 ):
-    from app.bus import EventBus, ProbeClassified, Progress
-    from app.jobs import Job, JobSpec, JobState, SessionWriter, Worker
-    from app.scan import recorded_results
-    from app.session import Session, SessionReader
+    from app.recording.bus import EventBus, ProbeClassified, Progress
+    from app.recording.jobs import Job, JobSpec, JobState, SessionWriter, Worker
+    from app.recording.scan import recorded_results
+    from app.recording.session import Session, SessionReader
     from hardware.sim.bench import SimBench
 
     roi = [(108.0, 94.0), (120.0, 94.0), (120.0, 106.0), (108.0, 106.0)]  # across the TPU edge
@@ -510,9 +510,9 @@ def test_probes_that_tell_nothing_do_not_draw_the_search_back():
 
 def test_the_result_carries_the_classification_and_a_failing_model_still_stores_first(tmp_path):
     from analysis.planning import register_plan_class
-    from app.bus import EventBus
-    from app.jobs import Job, JobSpec, JobState, SessionWriter, Worker
-    from app.session import Session, SessionReader
+    from app.recording.bus import EventBus
+    from app.recording.jobs import Job, JobSpec, JobState, SessionWriter, Worker
+    from app.recording.session import Session, SessionReader
     from hardware.sim.bench import SimBench
 
     seen: list = []

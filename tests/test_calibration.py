@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from analysis.geometry import transform_points
-from app.calibration import (
+from app.bench.calibration import (
     CalibrationError,
     CalibrationPlan,
     load_calibration,

@@ -11,10 +11,10 @@ from typing import Any
 import numpy as np
 import pytest
 
-from app.bus import CloudFrame, EventBus
 from app.console.cloud_stream import AUTO_LIGHT_SKIPS
 from app.console.cloud_tiles import CloudTiles
 from app.console.server import show_live, start_console
+from app.recording.bus import CloudFrame, EventBus
 from hardware.sim.camera import SimCamera
 from hardware.sim.noise import noise_profile
 from hardware.sim.scene import load_scene

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from app.config import Config, ConfigError, SerialBenchConfig, SimBenchConfig, load_config
+from app.bench.config import Config, ConfigError, SerialBenchConfig, SimBenchConfig, load_config
 
 
 def write(tmp_path, text: str):
@@ -87,7 +87,7 @@ def test_the_default_baud_is_the_firmwares():
 
 
 def test_the_park_position_and_the_tool_are_bench_settings(tmp_path):
-    from app.tool_mask import ToolVolume
+    from app.bench.tool_mask import ToolVolume
 
     assert SimBenchConfig().park_xy_mm == "auto" and SerialBenchConfig().park_xy_mm == "auto"
     assert SerialBenchConfig().tool == ToolVolume()

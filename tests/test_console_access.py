@@ -18,7 +18,10 @@ import websockets.exceptions
 from viser_wire import ViserWireClient
 
 from analysis.planning import raster
-from app.access import (
+from app.bench.build import build_bench
+from app.bench.config import SimBenchConfig
+from app.console.access.admission import REMEMBERED_KEY
+from app.console.access.keys import (
     AccessError,
     Keys,
     KeyWatcher,
@@ -28,11 +31,8 @@ from app.access import (
     read_keys,
     rotate_keys,
 )
-from app.benches import build_bench
-from app.config import SimBenchConfig
-from app.console.admission import REMEMBERED_KEY
+from app.console.access.roles import MAX_ATTEMPTS
 from app.console.app import ConsoleApp, open_console
-from app.console.roles import MAX_ATTEMPTS
 from hardware.interfaces import ProbeSettings
 from hardware.sim.scene import load_scene
 
@@ -194,7 +194,7 @@ def test_the_operator_token_at_the_door_admits_and_makes_the_operator(rig: Rig) 
 def test_a_socket_from_a_foreign_origin_gets_nothing_even_with_the_key(
     rig: Rig, origin: str, caplog: pytest.LogCaptureFixture
 ) -> None:
-    caplog.set_level(logging.WARNING, logger="app.console.guard")
+    caplog.set_level(logging.WARNING, logger="app.console.access.guard")
     key = rig.app.doors.keys.observer_key
     assert key is not None
     before = rig.app.console.guard.refused_origins
@@ -418,8 +418,8 @@ def test_origins_are_normalised_as_browsers_send_them() -> None:
 def test_access_show_and_rotate_and_proxy_refuse_what_cannot_work(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from app.cli import _access_keys
     from app.cli import main as delineate
+    from app.console.commands import access_keys as _access_keys
 
     path = tmp_path / "access.toml"
     delineate(["access", "show", "--access-file", str(path)])

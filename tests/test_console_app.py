@@ -9,11 +9,11 @@ import time
 import numpy as np
 import pytest
 
-from app.benches import build_bench
-from app.config import SimBenchConfig
+from app.bench.build import build_bench
+from app.bench.config import SimBenchConfig
 from app.console.app import open_console, what_to_do
 from app.console.control import ControlError
-from app.session import SessionReader
+from app.recording.session import SessionReader
 from hardware.sim.scene import load_scene
 
 

@@ -19,8 +19,8 @@ import numpy as np
 import pytest
 import viser.transforms as vtf
 
-from app.benches import build_bench
-from app.config import SimBenchConfig
+from app.bench.build import build_bench
+from app.bench.config import SimBenchConfig
 from app.console.app import ConsoleApp, open_console
 from hardware.sim.noise import noise_profile
 from hardware.sim.scene import load_scene

@@ -13,7 +13,6 @@ import numpy as np
 import pytest
 
 from app.console.picking import surface_heights
-from app.console.scan_state import JobView, ProbeMark
 from app.console.views import (
     BOUNDARY_RGB,
     PLANNED_RGB,
@@ -22,7 +21,8 @@ from app.console.views import (
     listening_gain_db,
     status_words,
 )
-from app.probability_colours import probability_rgb
+from app.recording.probability_colours import probability_rgb
+from app.recording.scan_state import JobView, ProbeMark
 from hardware.interfaces import AudioClip
 from tests.test_console_security import _notification_after
 from tests.viser_wire import ViserWireClient
@@ -81,8 +81,8 @@ def test_the_mfccs_are_one_table_apart_and_the_player_is_loud_enough():
 
 @pytest.fixture
 def console(tmp_path: Path, concentric_model):
-    from app.benches import build_bench
-    from app.config import SimBenchConfig
+    from app.bench.build import build_bench
+    from app.bench.config import SimBenchConfig
     from app.console.app import open_console
     from hardware.sim.scene import load_scene
 

@@ -1,4 +1,4 @@
-"""The guard between viser's websocket and its handlers (``app/console/guard.py``), on a
+"""The guard between viser's websocket and its handlers (``app/console/access/guard.py``), on a
 bare console (no bench) and raw websocket clients (``tests/viser_wire.py``).
 
 The first test fails if a viser upgrade stops reading sockets through the consumer the
@@ -24,7 +24,12 @@ import viser
 import viser.infra._infra as viser_infra
 from viser_wire import ViserWireClient
 
-from app.console.guard import MAX_FRAME_BYTES, UPLOAD_PART_BYTES, WARN_INTERVAL_S, is_installed
+from app.console.access.guard import (
+    MAX_FRAME_BYTES,
+    UPLOAD_PART_BYTES,
+    WARN_INTERVAL_S,
+    is_installed,
+)
 from app.console.server import Console, start_console
 
 pytestmark = pytest.mark.filterwarnings("ignore:Queued a .* on a closed connection:UserWarning")
@@ -278,7 +283,7 @@ def test_uploads_go_only_to_an_upload_control_of_ones_own(bare: Bare, capfd: Any
 def test_bad_values_are_refused_told_and_put_back_and_nothing_writes_a_traceback(
     bare: Bare, capfd: Any, caplog: pytest.LogCaptureFixture
 ) -> None:
-    caplog.set_level(logging.WARNING, logger="app.console.guard")
+    caplog.set_level(logging.WARNING, logger="app.console.access.guard")
     client, client_id = _browser(bare)
     assert client_id is not None
     controls = bare.controls[client_id]
@@ -377,7 +382,7 @@ def test_bad_values_are_refused_told_and_put_back_and_nothing_writes_a_traceback
         _settle(bare, client)
         assert controls["number"].value == 12.0 and ("number", 12.0) in bare.updates
     assert "Traceback" not in capfd.readouterr().err
-    lines = [r for r in caplog.records if r.name == "app.console.guard"]
+    lines = [r for r in caplog.records if r.name == "app.console.access.guard"]
     assert len(lines) <= 2, [r.getMessage() for r in lines]  # one a minute, one on leaving
     assert WARN_INTERVAL_S >= 60.0
 
@@ -431,7 +436,7 @@ def test_undecodable_frames_close_the_socket_without_a_traceback(bare: Bare, cap
 
 
 def test_a_socket_that_came_before_the_guard_is_cut_and_its_browser_reconnects_guarded() -> None:
-    from app.console.guard import install_guard
+    from app.console.access.guard import install_guard
 
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     try:

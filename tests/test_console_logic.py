@@ -10,7 +10,6 @@ import pytest
 
 from analysis.maps import MapError, interpolated_map, level_lines, radial_grid_map, spokes_from_plan
 from analysis.planning import MotionModel, PlanError, Workspace, spokes
-from app.bus import JobStateChanged, ProbeClassified, ProbeCompleted, ProbeStarted, Progress
 from app.console.control import (
     ControlError,
     PlanParameters,
@@ -20,9 +19,16 @@ from app.console.control import (
 )
 from app.console.drawing import Drawing, DrawingError
 from app.console.picking import PickError, pick, pick_cloud, screen_ray
-from app.console.scan_state import ScanState
 from app.console.views import colour_bar_html, map_mesh, spectrogram_image
-from app.probability_colours import probability_rgb
+from app.recording.bus import (
+    JobStateChanged,
+    ProbeClassified,
+    ProbeCompleted,
+    ProbeStarted,
+    Progress,
+)
+from app.recording.probability_colours import probability_rgb
+from app.recording.scan_state import ScanState
 from hardware.interfaces import AudioClip, ProbeSettings, ProbeTrace, StopReason
 
 # -- picking ------------------------------------------------------------------------------
@@ -278,7 +284,7 @@ def test_the_probability_map_of_a_spokes_scan_finds_the_true_boundary():
 def test_the_console_map_leaves_out_a_misreading_a_probe_beside_it_contradicted():
     """A 1 mm grid of probes with a disc of TPU; one probe far from it read as TPU draws
     its own 0.5 line until two probes 0.5 mm either side of it read like its neighbours."""
-    from app.console.scan_state import ProbeMark, _probability_map
+    from app.recording.scan_state import ProbeMark, _probability_map
 
     def mark(k: int, x: float, y: float, p: float) -> ProbeMark:
         probabilities = {"tpu": p, "pla": 1.0 - p}
@@ -379,7 +385,7 @@ class _RecordingWorker:
 
 
 def _session_jobs(session) -> list[int]:
-    from app.session import SessionReader
+    from app.recording.session import SessionReader
 
     reader = SessionReader(session.directory)
     try:
@@ -390,7 +396,7 @@ def _session_jobs(session) -> list[int]:
 
 def test_every_plan_kind_is_capped_by_probe_count_and_estimated_time(tmp_path):
     from app.console.control import Controller
-    from app.session import Session
+    from app.recording.session import Session
 
     session = Session.create(tmp_path / "session", {"bench": "sim"})
     worker = _RecordingWorker()

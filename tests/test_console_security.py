@@ -638,7 +638,7 @@ def _read_everything(app: ConsoleApp, sent: dict[str, list[int]]) -> bool:
 
 
 def _session_jobs(app: ConsoleApp) -> list[tuple[int, str, str]]:
-    from app.session import SessionReader
+    from app.recording.session import SessionReader
 
     reader = SessionReader(app.session.directory)
     try:
@@ -711,10 +711,10 @@ def _leftovers(app: ConsoleApp) -> str:
 
 @pytest.fixture(scope="module")
 def rig(tmp_path_factory: pytest.TempPathFactory, concentric_model: Any) -> Iterator[Rig]:
-    from app.benches import build_bench
-    from app.bus import CloudFrame, ToolMoved
-    from app.config import SimBenchConfig
+    from app.bench.build import build_bench
+    from app.bench.config import SimBenchConfig
     from app.console.app import open_console
+    from app.recording.bus import CloudFrame, ToolMoved
     from hardware.sim.scene import load_scene
 
     directory = tmp_path_factory.mktemp("security")
@@ -1099,8 +1099,8 @@ def test_a_token_holder_who_leaves_mid_login_leaves_no_operator_behind(
     """Clicks "Become operator" with the token and closes the tab at once, many times: the
     login and the disconnect run on viser's thread pool in either order, and neither a
     stale operator (which would lock everyone out) nor an orphaned panel may be left."""
-    from app.benches import build_bench
-    from app.config import SimBenchConfig
+    from app.bench.build import build_bench
+    from app.bench.config import SimBenchConfig
     from app.console.app import open_console
     from hardware.sim.scene import load_scene
 
@@ -1193,9 +1193,9 @@ def test_the_login_lock_holds_across_reconnects_sockets_and_addresses(tmp_path: 
     """Wrong tokens are counted by remote address (a reload or a new socket does not
     clear them), with exponential back-off after five, and for all addresses together.
     The browsers here come from several addresses of 127.0.0.0/8."""
-    from app.benches import build_bench
-    from app.config import SimBenchConfig
-    from app.console import roles as roles_module
+    from app.bench.build import build_bench
+    from app.bench.config import SimBenchConfig
+    from app.console.access import roles as roles_module
     from app.console.app import open_console
     from hardware.sim.scene import load_scene
 
@@ -1205,7 +1205,7 @@ def test_the_login_lock_holds_across_reconnects_sockets_and_addresses(tmp_path: 
     clock = _Clock()
     roles.limiter.clock = clock
     lines = _Lines()
-    roles_log = logging.getLogger("app.console.roles")
+    roles_log = logging.getLogger("app.console.access.roles")
     roles_log.addHandler(lines)
     port = app.console.server.get_port()
     clients: list[ViserWireClient] = []

@@ -17,8 +17,8 @@ from pathlib import Path
 
 import pytest
 
-from app.outputs import OutputError, check_output, write_atomically
-from app.session import SessionReader
+from app.bench.outputs import OutputError, check_output, write_atomically
+from app.recording.session import SessionReader
 
 pytestmark = pytest.mark.xdist_group("data_safety")
 
@@ -258,9 +258,9 @@ def test_a_full_disk_mid_scan_fails_the_job_keeps_the_probes_and_the_worker(tmp_
             import json, sys
             from pathlib import Path
             from analysis.planning import raster
-            from app.bus import EventBus, ProbeCompleted
-            from app.jobs import Job, JobSpec, SessionWriter, Worker
-            from app.session import Session, SessionReader
+            from app.recording.bus import EventBus, ProbeCompleted
+            from app.recording.jobs import Job, JobSpec, SessionWriter, Worker
+            from app.recording.session import Session, SessionReader
             from hardware.interfaces import ProbeSettings
             from hardware.sim.bench import SimBench
 
@@ -390,7 +390,7 @@ def test_a_scene_with_an_impossible_number_is_refused_by_name(tmp_path, old, new
 
 
 def test_a_binary_scene_or_bench_file_is_refused_naming_the_file(tmp_path):
-    from app.config import ConfigError, load_config
+    from app.bench.config import ConfigError, load_config
     from hardware.errors import SceneError
     from hardware.sim.scene import load_scene
 
@@ -403,7 +403,7 @@ def test_a_binary_scene_or_bench_file_is_refused_naming_the_file(tmp_path):
 
 
 def test_a_bench_file_with_an_impossible_port_is_refused(tmp_path):
-    from app.config import ConfigError, load_config
+    from app.bench.config import ConfigError, load_config
 
     path = tmp_path / "bench.toml"
     path.write_text("[console]\nport = 99999\n")
@@ -426,7 +426,7 @@ def test_a_bench_file_with_an_impossible_port_is_refused(tmp_path):
 def test_a_calibration_with_mistyped_intrinsics_is_refused(tmp_path, field, value, message):
     import numpy as np
 
-    from app.calibration import Calibration, CalibrationError, load_calibration
+    from app.bench.calibration import Calibration, CalibrationError, load_calibration
     from hardware.interfaces import CameraIntrinsics
 
     good = Calibration(

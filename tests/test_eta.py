@@ -11,12 +11,12 @@ import numpy as np
 import pytest
 
 from analysis.planning import MotionModel, PlanError, ProbeCycle, raster, spokes
-from app.benches import Bench, build_bench
-from app.bus import EventBus, JobStateChanged
-from app.config import SimBenchConfig
-from app.jobs import Job, JobSpec, JobState, SessionWriter, Worker
-from app.scan import motion_model_of
-from app.session import Session
+from app.bench.build import Bench, build_bench
+from app.bench.config import SimBenchConfig
+from app.recording.bus import EventBus, JobStateChanged
+from app.recording.jobs import Job, JobSpec, JobState, SessionWriter, Worker
+from app.recording.scan import motion_model_of
+from app.recording.session import Session
 from hardware.interfaces import ProbeSettings
 from hardware.sim.bench import SimBench
 from hardware.sim.clock import SimClock

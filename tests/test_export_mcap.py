@@ -19,12 +19,12 @@ from mcap_protobuf.decoder import DecoderFactory
 
 from analysis.geometry import deproject, transform_points
 from analysis.planning import spokes
-from app.benches import build_bench
-from app.config import SimBenchConfig
-from app.export_mcap import export_mcap
-from app.jobs import JobSpec
-from app.scan import start_scan
-from app.session import Session, SessionReader
+from app.bench.build import build_bench
+from app.bench.config import SimBenchConfig
+from app.recording.export.mcap import export_mcap
+from app.recording.jobs import JobSpec
+from app.recording.scan import start_scan
+from app.recording.session import Session, SessionReader
 
 pytestmark = pytest.mark.xdist_group("export_mcap")  # one recorded session for all
 
@@ -296,11 +296,12 @@ def test_an_export_never_writes_over_a_file_and_says_when_the_session_was_still_
 
 
 def test_the_shipped_foxglove_layout_is_the_one_built_and_shows_the_exported_topics():
-    from app.export_mcap import TOPICS
-    from app.foxglove_layout import session_layout
+    from app.recording.export.foxglove_layout import session_layout
+    from app.recording.export.mcap import TOPICS
 
     shipped = json.loads((ROOT / "docs" / "foxglove-layout.json").read_text())
-    assert shipped == json.loads(session_layout())  # regenerate: python -m app.foxglove_layout
+    # regenerate: python -m app.recording.export.foxglove_layout
+    assert shipped == json.loads(session_layout())
 
     def panels(node: dict) -> list[dict]:
         if node.get("type") == "panel":

@@ -1014,7 +1014,7 @@ def test_the_console_runs_a_scan_on_the_serial_bench(mega, bench, tmp_path):
     """The console over the real firmware: no samples drawn (it knows none), the stage's
     own travel, a raster job through the same worker, an E-stop that fails the next job."""
     from analysis.planning import raster
-    from app.benches import Bench
+    from app.bench.build import Bench
     from app.console.app import open_console
     from hardware.interfaces import ProbeSettings
 

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from app.console.server import start_console
-from app.session import default_sessions_dir
+from app.recording.session import default_sessions_dir
 from hardware.arduino.driver import SerialBench
 from hardware.sim.scene import load_scene
 from tests.test_firmware_sim import fast_homing, start_mega
@@ -83,7 +83,7 @@ class Compiles(event.Listener):
 
 
 event.register("numba:compile", Compiles())
-from app.kernels import compile_kernels
+from app.bench.kernels import compile_kernels
 
 compile_kernels()
 print(len(compiled))

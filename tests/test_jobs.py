@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 
 from analysis.planning import PlanError, Workspace, raster
-from app.benches import Bench
-from app.bus import EventBus, JobStateChanged, ProbeCompleted, Progress
-from app.jobs import Job, JobSpec, JobState, SessionWriter, Worker
-from app.scan import start_scan
-from app.session import Session, SessionReader
+from app.bench.build import Bench
+from app.recording.bus import EventBus, JobStateChanged, ProbeCompleted, Progress
+from app.recording.jobs import Job, JobSpec, JobState, SessionWriter, Worker
+from app.recording.scan import start_scan
+from app.recording.session import Session, SessionReader
 from hardware.sim.bench import SimBench
 from tests.conftest import probe_at
 
@@ -106,7 +106,7 @@ def test_estop_bypasses_the_queue_and_fails_the_job(tmp_path):
 
 
 def test_estop_from_another_thread_stops_the_probe_in_flight_and_the_queue_waits(tmp_path):
-    from app.bus import ForceSamples
+    from app.recording.bus import ForceSamples
     from hardware.sim.clock import SimClock
 
     bench = SimBench("materials", seed=0, clock=SimClock(realtime=True, speed=8.0))
@@ -145,8 +145,8 @@ def test_estop_from_another_thread_stops_the_probe_in_flight_and_the_queue_waits
 
 
 def test_a_full_session_directory_is_refused_before_the_bench_moves(tmp_path, monkeypatch):
-    import app.session as session_module
-    from app.session import SessionError
+    import app.recording.session as session_module
+    from app.recording.session import SessionError
 
     monkeypatch.setattr(session_module, "MIN_FREE_BYTES", 1 << 62)
     bench = SimBench("materials", seed=0)
@@ -212,7 +212,7 @@ def test_a_stalled_axis_fails_the_job_cleanly(tmp_path):
 
 
 def test_home_and_calibrate_are_jobs_with_states_progress_and_a_result(tmp_path):
-    from app.jobs import CalibrationFinished
+    from app.recording.jobs import CalibrationFinished
     from tests.conftest import ideal_camera
 
     bench = SimBench("calibration", seed=3)
@@ -277,7 +277,7 @@ def test_the_simulated_clock_can_run_faster_than_the_bench():
 
 
 def test_the_worker_forwards_live_force_during_each_descent(tmp_path):
-    from app.bus import ForceSamples
+    from app.recording.bus import ForceSamples
     from hardware.sim.clock import SimClock
 
     # real time at 3x: the 14 s probe spans about 45 of the forwarder's 0.1 s (wall)
@@ -304,9 +304,9 @@ def test_the_worker_forwards_live_force_during_each_descent(tmp_path):
 
 
 def test_resume_continues_the_interrupted_job_then_the_ones_queued_behind_it(tmp_path):
-    from app.benches import build_bench
-    from app.config import SimBenchConfig
-    from app.scan import resume_scan
+    from app.bench.build import build_bench
+    from app.bench.config import SimBenchConfig
+    from app.recording.scan import resume_scan
 
     bench, plan, session, _spec, first, _bus, _writer, _events, _worker = setup(tmp_path)
     bench.home()
@@ -431,8 +431,8 @@ def test_an_estop_while_parking_fails_the_job_and_the_tool_stays(tmp_path):
 
 
 def test_the_park_position_comes_from_the_bench_file_and_is_checked_against_the_travel():
-    from app.benches import auto_park_xy_mm, build_bench
-    from app.config import ConfigError, SimBenchConfig
+    from app.bench.build import auto_park_xy_mm, build_bench
+    from app.bench.config import ConfigError, SimBenchConfig
 
     # the corner farthest from the samples; of the corners as far, the one behind them
     # as the camera sees them (materials: samples round (100, 100), camera at y = 15)

@@ -8,10 +8,10 @@ import trimesh
 
 from analysis.geometry import deproject, transform_points
 from analysis.planning import raster
-from app.bus import EventBus
-from app.export import export_session
-from app.jobs import Job, JobSpec, JobState, SessionWriter, Worker
-from app.session import Session, SessionReader
+from app.recording.bus import EventBus
+from app.recording.export import export_session
+from app.recording.jobs import Job, JobSpec, JobState, SessionWriter, Worker
+from app.recording.session import Session, SessionReader
 from hardware.interfaces import Camera, CameraIntrinsics, RgbdFrame
 from hardware.sim.bench import SimBench
 

@@ -7,9 +7,9 @@ import time
 import numpy as np
 import pytest
 
-from app.bus import CloudFrame, DeviceLost, EventBus, ToolMoved
 from app.console.server import MM, show_live, start_console
-from app.live import LiveFeed
+from app.recording.bus import CloudFrame, DeviceLost, EventBus, ToolMoved
+from app.recording.live import LiveFeed
 from hardware.errors import DeviceDisconnectedError
 from hardware.sim.bench import SimBench
 from hardware.sim.camera import SimCamera, ToolShape

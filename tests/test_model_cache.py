@@ -1,4 +1,4 @@
-"""The disk cache of the simulated scene's classifier (``app/model_cache.py``) and
+"""The disk cache of the simulated scene's classifier (``app/classifiers/model_cache.py``) and
 ``delineate serve`` using it.
 
 One real (tiny) training per module; the tests about keys, damage and pruning count
@@ -21,9 +21,8 @@ import numpy as np
 import pytest
 
 from analysis.models import Model, load, save
-from app import model_cache, sim_model
-from app.cli import TRAINING_LABEL, training_progress
-from app.model_cache import (
+from app.classifiers import model_cache, scene_model
+from app.classifiers.model_cache import (
     MAX_ENTRIES,
     cache_path,
     cached_scene_model,
@@ -31,6 +30,7 @@ from app.model_cache import (
     prune,
     scene_model_key,
 )
+from app.classifiers.progress import TRAINING_LABEL, training_progress
 from hardware.sim.scene import SCENES_DIR
 
 # one real training for the whole module, on one worker
@@ -74,7 +74,7 @@ def trainer(monkeypatch: pytest.MonkeyPatch, first_training: dict[str, Any]) -> 
             kwargs["progress"](1, 1)
         return first_training["result"].model
 
-    monkeypatch.setattr(sim_model, "train_scene_model", stand_in)
+    monkeypatch.setattr(scene_model, "train_scene_model", stand_in)
     return calls
 
 
@@ -94,7 +94,7 @@ def test_a_second_call_reads_the_cache_and_predicts_the_same(first_training, mon
     def no_training(*args: Any, **kwargs: Any) -> Model:
         raise AssertionError("trained again although the classifier was cached")
 
-    monkeypatch.setattr(sim_model, "train_scene_model", no_training)
+    monkeypatch.setattr(scene_model, "train_scene_model", no_training)
     first = first_training["result"]
     calls: list[tuple[int, int]] = []
     again = cached_scene_model(
@@ -151,7 +151,7 @@ def test_the_key_changes_with_every_training_parameter_and_the_code(tmp_path, mo
     code = tmp_path / "simulator.py"
     code.write_text("STIFFNESS = 1.0\n")
     sources = model_cache.training_sources()
-    assert {p.name for p in sources} >= {"sim_model.py", "bench.py", "features.py", "models.py"}
+    assert {p.name for p in sources} >= {"scene_model.py", "bench.py", "features.py", "models.py"}
     assert "materials.toml" in {p.name for p in sources}
     monkeypatch.setattr(model_cache, "training_sources", lambda: [*sources, code])
     before = scene_model_key(SCENE, **TINY)
@@ -177,7 +177,7 @@ def test_a_corrupt_cache_file_is_removed_and_trained_again(tmp_path, trainer, ca
     path.write_bytes(
         {"garbage": os.urandom(4096), "truncated": whole[: len(whole) // 2], "empty": b""}[damage]
     )
-    with caplog.at_level(logging.WARNING, logger="app.model_cache"):
+    with caplog.at_level(logging.WARNING, logger="app.classifiers.model_cache"):
         result = cached_scene_model(SCENE, cache_dir=cache, **TINY)
     assert len(trainer) == 2 and not result.from_cache and result.path == path
     assert "unusable" in caplog.text
@@ -192,7 +192,7 @@ def test_a_model_of_another_kind_under_the_key_is_trained_again(
     cache = tmp_path / "cache"
     path = cache_path(SCENE, kind="mlp", cache_dir=cache, **TINY)
     save(first_training["result"].model, path)  # an svm where an mlp belongs
-    with caplog.at_level(logging.WARNING, logger="app.model_cache"):
+    with caplog.at_level(logging.WARNING, logger="app.classifiers.model_cache"):
         result = cached_scene_model(SCENE, kind="mlp", cache_dir=cache, **TINY)
     assert not result.from_cache and "holds a svm, not a mlp" in caplog.text
     assert [call["kind"] for call in trainer] == ["mlp"]
@@ -202,7 +202,7 @@ def test_an_unwritable_cache_folder_still_gives_a_model(tmp_path, trainer, caplo
     blocker = tmp_path / "not-a-folder"
     blocker.write_text("a file where the cache folder would go (even root cannot mkdir)")
     cache = blocker / "delineate" / "models"
-    with caplog.at_level(logging.WARNING, logger="app.model_cache"):
+    with caplog.at_level(logging.WARNING, logger="app.classifiers.model_cache"):
         result = cached_scene_model(SCENE, cache_dir=cache, **TINY)
         again = cached_scene_model(SCENE, cache_dir=cache, **TINY)
     assert not result.from_cache and result.path is None

@@ -22,11 +22,11 @@ from pathlib import Path
 import pytest
 from viser_wire import ViserWireClient, tls_client_context
 
-from app.access import Keys, load_or_create_keys
-from app.benches import build_bench
+from app.bench.build import build_bench
+from app.bench.config import SimBenchConfig
 from app.cli import main as delineate
-from app.config import SimBenchConfig
-from app.console.admission import REMEMBERED_KEY
+from app.console.access.admission import REMEMBERED_KEY
+from app.console.access.keys import Keys, load_or_create_keys
 from app.console.app import ConsoleApp, open_console
 from app.console.review_app import ReviewApp, open_review
 from hardware.sim.scene import load_scene

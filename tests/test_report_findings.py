@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from app.report_findings import findings_markdown, paper_findings
+from app.experiments.report_findings import findings_markdown, paper_findings
 from hardware.sim.materials import bundled_materials
 
 CLASSES = ["pla15", "pla5", "porcine", "tpu"]
@@ -95,7 +95,7 @@ def test_a_single_set_beating_fusion_is_named():
 
 def test_the_reason_a_microphone_tells_the_plastics_apart_is_measured_from_its_features():
     from analysis.features import mfcc_names
-    from app.report_findings import separations
+    from app.experiments.report_findings import separations
 
     rng = np.random.default_rng(0)
     rows, labels = [], []

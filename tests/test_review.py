@@ -14,17 +14,17 @@ import pytest
 
 from analysis.geometry import CloudProjector, stage_crop_box_mm, voxel_decimate
 from analysis.planning import spokes
-from app.benches import build_bench
-from app.bus import CloudFrame, EventBus
-from app.config import SimBenchConfig
-from app.console.replay import SessionTimeline, session_travel_mm
+from app.bench.build import build_bench
+from app.bench.config import SimBenchConfig
 from app.console.review import Timelines, keyframe_cloud, list_session_dirs
 from app.console.review_app import open_review, sessions_at
 from app.console.views import listening_gain_db
-from app.jobs import JobSpec
-from app.live import LiveFeed
-from app.scan import start_scan
-from app.session import Session, SessionError, SessionReader
+from app.recording.bus import CloudFrame, EventBus
+from app.recording.jobs import JobSpec
+from app.recording.live import LiveFeed
+from app.recording.replay import SessionTimeline, session_travel_mm
+from app.recording.scan import start_scan
+from app.recording.session import Session, SessionError, SessionReader
 from hardware.interfaces import AudioClip, CameraIntrinsics, RgbdFrame
 from tests.test_console_browser import ARGS, CHROMIUM, open_page
 from tests.test_console_logic import _trace
@@ -400,7 +400,7 @@ def test_a_console_offers_its_own_folder_and_the_default_sessions_folder(tmp_pat
     """``serve --session runs/live`` offers ``runs/`` and also the default folder, where
     ``delineate scan`` records without ``--session``; each session once."""
     from app.console.review import console_sessions
-    from app.session import default_sessions_dir
+    from app.recording.session import default_sessions_dir
 
     monkeypatch.setenv("XDG_DATA_HOME", str(tmp_path / "data"))
     meta = {"bench": "sim", "scene": "materials"}
@@ -461,7 +461,7 @@ def test_an_unclassified_session_says_so_and_a_chosen_model_colours_it(tmp_path)
     """A session recorded without a classifier says plainly how to colour it; picking a
     model and re-classifying colours its probes (and keeps them coloured while
     scrubbing). A classified session says nothing of the kind."""
-    from app.probability_colours import UNCLASSIFIED_RGB
+    from app.recording.probability_colours import UNCLASSIFIED_RGB
 
     root = tmp_path / "runs"
     meta = {"bench": "sim", "scene": "materials"}
@@ -517,8 +517,8 @@ def test_back_to_live_gives_the_view_its_own_recordings_again(tmp_path):
     import viser
 
     from app.console.review import ReviewPanel
-    from app.console.scan_state import ScanState
     from app.console.views import ClientView
+    from app.recording.scan_state import ScanState
 
     directory = _make_session(tmp_path / "old", {"bench": "sim", "scene": "materials"})
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)

@@ -6,10 +6,10 @@ import time
 
 import pytest
 
-from app.bus import EventBus
-from app.console.roles import MAX_ATTEMPTS, OperatorGate, Roles, estop_panel, new_token
+from app.console.access.roles import MAX_ATTEMPTS, OperatorGate, Roles, estop_panel, new_token
 from app.console.server import start_console
-from app.jobs import Worker
+from app.recording.bus import EventBus
+from app.recording.jobs import Worker
 from hardware.sim.bench import SimBench
 from tests.test_console_browser import ARGS, CHROMIUM, open_page
 
@@ -31,7 +31,7 @@ def test_one_operator_at_a_time_and_wrong_tokens_lock_a_browser():
 
 
 def test_the_login_limiter_keys_backs_off_trusts_and_forgets():
-    from app.console import roles as r
+    from app.console.access import roles as r
 
     now = [0.0]
     limiter = r.LoginLimiter(clock=lambda: now[0])

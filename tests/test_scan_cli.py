@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from app.session import Session, SessionReader
+from app.recording.session import Session, SessionReader
 
 # One worker: its tests share one recorded scan.
 pytestmark = pytest.mark.xdist_group("scan_cli")
@@ -210,9 +210,9 @@ def test_plan_estimates_use_the_benchs_own_stage_speeds():
     from types import SimpleNamespace
 
     from analysis.planning import raster
-    from app.benches import build_bench
-    from app.config import SimBenchConfig
-    from app.scan import motion_model_of, plan_summary
+    from app.bench.build import build_bench
+    from app.bench.config import SimBenchConfig
+    from app.recording.scan import motion_model_of, plan_summary
 
     sim = build_bench(SimBenchConfig(scene="materials"))
     model = motion_model_of(sim)

@@ -8,8 +8,8 @@ import sqlite3
 import numpy as np
 import pytest
 
-import app.session as session_module
-from app.session import Session, SessionError, SessionReader
+import app.recording.session as session_module
+from app.recording.session import Session, SessionError, SessionReader
 from tests.conftest import probe_at
 
 

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from analysis.features import audio_features, audio_window, mfcc_names
-from app.material_rasters import fixture_rasters, fixture_xy_mm
+from app.experiments.material_rasters import fixture_rasters, fixture_xy_mm
 from hardware.interfaces import ProbeSettings
 from hardware.sim.bench import SimBench
 from hardware.sim.contact_audio import propagation_gain

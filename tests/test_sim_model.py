@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from app.sim_model import _probe_row, edge_points, train_scene_model
+from app.classifiers.scene_model import _probe_row, edge_points, train_scene_model
 from hardware.sim.bench import SimBench
 
 # One worker: its tests share the trained models.
@@ -84,7 +84,7 @@ def _rows(rng, n, separating: str):
 
 
 def test_the_sensor_set_is_the_one_that_cross_validates_best_the_simpler_on_a_tie():
-    from app.sim_model import choose_sensors
+    from app.classifiers.scene_model import choose_sensors
 
     rng = np.random.default_rng(4)
     rows, labels = _rows(rng, 60, "force")
@@ -121,7 +121,7 @@ def test_a_sensor_set_that_moves_from_one_session_to_the_next_loses_to_a_steadie
     remounted lead's hum): pooled 3-fold cross-validation prefers it, leaving one
     session out shows it does not carry over, and force is chosen."""
     from analysis.features import FORCE_FEATURES, mfcc_names
-    from app.sim_model import choose_sensors
+    from app.classifiers.scene_model import choose_sensors
 
     rng = np.random.default_rng(5)
     rows, labels, groups = [], [], []

@@ -10,8 +10,8 @@ import math
 import numpy as np
 import pytest
 
-from app.benches import build_bench
-from app.config import ConfigError, SimBenchConfig, parse_config
+from app.bench.build import build_bench
+from app.bench.config import ConfigError, SimBenchConfig, parse_config
 from hardware.sim.bench import SimBench
 from hardware.sim.camera import SimCamera, SimCameraParams
 from hardware.sim.force_sensor import ForceChainParams, ForceSensorChain

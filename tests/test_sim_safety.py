@@ -79,8 +79,8 @@ def test_a_force_spike_trips_the_force_limit_and_latches(materials_bench):
 
 
 def test_relieve_lifts_the_tool_straight_out_in_alarm_and_a_home_job_uses_it(materials_bench):
-    from app.bus import EventBus
-    from app.jobs import Job, JobSpec, JobState, Worker
+    from app.recording.bus import EventBus
+    from app.recording.jobs import Job, JobSpec, JobState, Worker
 
     bench = materials_bench
     bench.faults.spike_at_probe = 0

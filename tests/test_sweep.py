@@ -24,8 +24,8 @@ from pathlib import Path
 import psutil
 import pytest
 
-from app.sweep_spec import parse_spec
-from app.sweep_table import TIMING_COLUMNS, read_rows, results_only
+from app.experiments.sweep.spec import parse_spec
+from app.experiments.sweep.table import TIMING_COLUMNS, read_rows, results_only
 from hardware.errors import SceneError
 
 pytestmark = pytest.mark.xdist_group("sweep")  # one Ray at a time: the machine has 2 cores

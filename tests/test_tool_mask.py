@@ -7,11 +7,11 @@ import pytest
 
 from analysis.geometry import CloudProjector
 from analysis.planning import raster
-from app.bus import CloudFrame, EventBus
-from app.jobs import Job, JobSpec, JobState, SessionWriter, Worker
-from app.live import LiveFeed
-from app.session import Session, SessionReader
-from app.tool_mask import ToolVolume, frame_without_tool, inside_tool, points_outside_tool
+from app.bench.tool_mask import ToolVolume, frame_without_tool, inside_tool, points_outside_tool
+from app.recording.bus import CloudFrame, EventBus
+from app.recording.jobs import Job, JobSpec, JobState, SessionWriter, Worker
+from app.recording.live import LiveFeed
+from app.recording.session import Session, SessionReader
 from hardware.sim.bench import SimBench
 from hardware.sim.camera import SimCamera, ToolShape
 

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from app.session import SessionReader
+from app.recording.session import SessionReader
 
 # One worker: its tests share the recorded sessions.
 pytestmark = pytest.mark.xdist_group("train_cli")
@@ -120,7 +120,7 @@ def test_a_missing_model_is_refused_before_a_session_is_made(tmp_path):
 def _session_with_jobs(directory: Path, bench: str, jobs: list[tuple[str, str | None, int]]):
     """A session on ``bench`` (``sim``: the materials scene) holding ``jobs``: (kind, label,
     number of probes at the TPU sample's centre, each with one made-up feature)."""
-    from app.session import Session
+    from app.recording.session import Session
     from hardware.sim.bench import SimBench
     from tests.conftest import probe_at
 
@@ -139,7 +139,7 @@ def _session_with_jobs(directory: Path, bench: str, jobs: list[tuple[str, str | 
 
 
 def test_a_jobs_own_label_wins_over_the_simulators_ground_truth(tmp_path):
-    from app.training import labelled_rows
+    from app.experiments.training import labelled_rows
 
     _session_with_jobs(tmp_path / "s", "sim", [("scan", "mystery", 2), ("scan", None, 3)])
     rows, labels = labelled_rows([tmp_path / "s"])
@@ -150,8 +150,8 @@ def test_a_jobs_own_label_wins_over_the_simulators_ground_truth(tmp_path):
 def test_a_real_bench_session_trains_from_its_labelled_jobs_only(tmp_path):
     import pytest
 
-    from app.session import SessionError
-    from app.training import labelled_rows
+    from app.experiments.training import labelled_rows
+    from app.recording.session import SessionError
 
     # a console session: the operator homed first (a job without probes), then labelled
     _session_with_jobs(tmp_path / "ok", "serial", [("home", None, 0), ("scan", "tpu", 3)])

@@ -15,22 +15,22 @@ from typing import Any
 import numpy as np
 
 from analysis.geometry import stage_crop_box_mm
-from app.access import Keys, KeyWatcher
-from app.benches import Bench
-from app.bus import CloudFrame, EventBus, JobStateChanged
-from app.config import ConsoleConfig
-from app.console.admission import AccessGate
+from app.bench.build import Bench
+from app.bench.config import ConsoleConfig
+from app.console.access.admission import AccessGate
+from app.console.access.keys import Keys, KeyWatcher
+from app.console.access.roles import OperatorGate, new_token
 from app.console.control import Controller
 from app.console.operator import LatestCloud, OperatorPanel
 from app.console.review import ReviewPanel, Timelines, console_sessions, review_models
-from app.console.roles import OperatorGate, new_token
-from app.console.scan_state import ProbeMark, ScanState
 from app.console.server import Console, move_camera, show_live, start_console
 from app.console.views import OPERATOR_HELP, ClientView, ViewRefresher
-from app.jobs import CalibrationFinished, SessionWriter, Worker
-from app.live import LiveFeed
-from app.scan import motion_model_of, workspace_of
-from app.session import Session, SessionReader
+from app.recording.bus import CloudFrame, EventBus, JobStateChanged
+from app.recording.jobs import CalibrationFinished, SessionWriter, Worker
+from app.recording.live import LiveFeed
+from app.recording.scan import motion_model_of, workspace_of
+from app.recording.scan_state import ProbeMark, ScanState
+from app.recording.session import Session, SessionReader
 from hardware.interfaces import AudioClip
 from hardware.sim.scene import Scene
 

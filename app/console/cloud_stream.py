@@ -43,8 +43,8 @@ import numpy.typing as npt
 import viser
 from viser import _messages
 
+from app.console.access.link_meter import LinkMeter
 from app.console.cloud_tiles import CloudTiles, TileContent
-from app.console.link_meter import LinkMeter
 
 log = logging.getLogger(__name__)
 MM = 0.001

@@ -16,10 +16,10 @@ import numpy as np
 
 from analysis.planning import MotionModel, Plan, PlanError, Workspace, build_plan
 from app.console.drawing import Drawing, DrawingError
-from app.console.scan_state import ACTIVE_STATES, ScanState
-from app.jobs import Job, JobSpec, Worker
-from app.scan import plan_summary
-from app.session import Session
+from app.recording.jobs import Job, JobSpec, Worker
+from app.recording.scan import plan_summary
+from app.recording.scan_state import ACTIVE_STATES, ScanState
+from app.recording.session import Session
 from hardware.interfaces import ProbeSettings
 
 PLAN_KINDS = ("spokes", "raster", "polyline", "single", "active")
@@ -30,7 +30,7 @@ DEFAULT_MAX_DURATION_S = 12 * 3600.0
 
 MotionModelSource = Callable[[ProbeSettings | None, float | None], MotionModel]
 """(probe settings or ``None`` for the defaults, surface height mm or ``None``) -> the
-bench's time model now (``app.scan.motion_model_of``)."""
+bench's time model now (``app.recording.scan.motion_model_of``)."""
 
 
 class ControlError(ValueError):
@@ -204,7 +204,7 @@ class Controller:
         self.motion_model = motion_model or MotionModel()
         self.motion_model_for = motion_model_for
         """The bench's time model for given probe settings and surface height, as it is
-        now (``app.scan.motion_model_of``); without it, ``motion_model`` always."""
+        now (``app.recording.scan.motion_model_of``); without it, ``motion_model`` always."""
         self.model_path = model_path
         self.has_camera = has_camera
 

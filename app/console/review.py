@@ -12,6 +12,9 @@ Open is pressed), so a session recorded while the page is open shows up in it.
 The keyframe cloud is cut to the same stage-frame box as the live cloud
 (``analysis.geometry.stage_crop_box_mm`` of the session's stage travel), so the tool's
 body, its bracket and what lies off the table are left out in review as they are live.
+
+One module because the Sessions panel, the timeline and the re-classification share
+one reviewer's state per browser, and each redraws what the others changed.
 """
 
 from __future__ import annotations
@@ -30,12 +33,12 @@ import numpy.typing as npt
 import viser
 
 from analysis.geometry import Cloud, CloudProjector, stage_crop_box_mm, voxel_decimate
-from app.bus import ProbeClassified
-from app.console.replay import Moment, SessionTimeline
-from app.console.scan_state import ProbeMark, ScanState
 from app.console.views import ClientView
-from app.probability_colours import probability_cmap
-from app.session import DB_NAME, SessionError, SessionReader, session_in_use
+from app.recording.bus import ProbeClassified
+from app.recording.probability_colours import probability_cmap
+from app.recording.replay import Moment, SessionTimeline
+from app.recording.scan_state import ProbeMark, ScanState
+from app.recording.session import DB_NAME, SessionError, SessionReader, session_in_use
 from hardware.interfaces import RgbdFrame
 
 log = logging.getLogger(__name__)
@@ -809,7 +812,7 @@ def console_sessions(session_dir: Path) -> list[Path]:
     first: those of its folder (``list_session_dirs``) and of the default sessions
     folder, where ``delineate scan`` and ``delineate serve`` record when not told
     otherwise (``default_sessions_dir``)."""
-    from app.session import default_sessions_dir
+    from app.recording.session import default_sessions_dir
 
     found: dict[Path, Path] = {}
     for folder in (Path(session_dir).parent, default_sessions_dir()):

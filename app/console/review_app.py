@@ -8,13 +8,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from app.access import Keys, KeyWatcher, new_secret
-from app.console.admission import AccessGate
+from app.console.access.admission import AccessGate
+from app.console.access.keys import Keys, KeyWatcher, new_secret
 from app.console.review import ReviewPanel, Timelines, list_session_dirs, review_models
-from app.console.scan_state import ScanState
 from app.console.server import Console, start_console
 from app.console.views import ClientView, ViewRefresher
-from app.session import SessionError, SessionReader
+from app.recording.scan_state import ScanState
+from app.recording.session import SessionError, SessionReader
 
 log = logging.getLogger(__name__)
 DEFAULT_TRAVEL_MM = (200.0, 200.0, 80.0)

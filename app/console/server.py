@@ -21,10 +21,10 @@ import trimesh
 import viser
 import viser.transforms as vtf
 
-from app.access import allowed_origins, origin_of
-from app.bus import CloudFrame, DeviceLost, EventBus, ToolMoved
+from app.console.access.guard import ConsoleGuard, install_guard
+from app.console.access.keys import allowed_origins, origin_of
 from app.console.cloud_stream import CloudStream
-from app.console.guard import ConsoleGuard, install_guard
+from app.recording.bus import CloudFrame, DeviceLost, EventBus, ToolMoved
 from hardware.interfaces import CameraIntrinsics
 from hardware.sim.meshes import sample_meshes, workspace_edges
 from hardware.sim.scene import Scene

@@ -25,8 +25,8 @@ import trimesh.visual
 import viser
 import viser.uplot as uplot
 
-from app.console.scan_state import JobView, ProbabilityMap, ProbeMark, ScanState
-from app.probability_colours import LUT, probability_rgb
+from app.recording.probability_colours import LUT, probability_rgb
+from app.recording.scan_state import JobView, ProbabilityMap, ProbeMark, ScanState
 from hardware.interfaces import AudioClip, ProbeTrace
 
 log = logging.getLogger(__name__)

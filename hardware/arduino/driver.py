@@ -11,6 +11,9 @@ A Mega that reboots under an open connection (its watchdog reset a hung firmware
 reset button, a power dip) announces itself with its boot banner mid-session: the
 command in flight is failed at once instead of waiting for a reply that will never
 come, and a watchdog reset surfaces as the latched alarm ``watchdog``.
+
+One module because the reader thread, the command queue, the resends and the
+heartbeat share one connection's state and its locks.
 """
 
 from __future__ import annotations

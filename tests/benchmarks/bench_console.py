@@ -198,8 +198,8 @@ class _Replay:
 
 def make_frames(camera: Any, box: Any, n: int, voxel_mm: float) -> Frames:
     """``n`` frames of ``camera`` with the tool moving, as ``LiveFeed`` events."""
-    from app.bus import CloudFrame, EventBus, ToolMoved
-    from app.live import LiveFeed
+    from app.recording.bus import CloudFrame, EventBus, ToolMoved
+    from app.recording.live import LiveFeed
 
     tips = [(60.0 + 80.0 * i / n, 80.0 + 40.0 * i / n, 40.0) for i in range(n)]
     rendered = [camera.render(i, tips[i]) for i in range(n)]
@@ -220,9 +220,9 @@ def make_frames(camera: Any, box: Any, n: int, voxel_mm: float) -> Frames:
 def start(scene: Any, camera: Any, public_url: str | None = None) -> tuple[Any, Any]:
     """A console with the live view on a fresh bus: (console, bus). ``public_url``:
     the address of a proxy in front (see ``start_console``)."""
-    from app.bus import EventBus
+    from app.console.heap import freeze_startup_objects
     from app.console.server import show_live, start_console
-    from app.heap import freeze_startup_objects
+    from app.recording.bus import EventBus
     from hardware.sim.camera import ToolShape
 
     console = start_console(scene, port=0, public_url=public_url)

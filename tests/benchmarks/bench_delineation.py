@@ -3,11 +3,11 @@
     .venv/bin/python tests/benchmarks/bench_delineation.py [--scene FILE ...] [--files-only]
         [--quick [--smoke]] [--out DIR] [--jobs N]
 
-A sweep (``delineate sweep``, ``app.sweep``) of the spec ``sweeps/delineation.toml``
+A sweep (``delineate sweep``, ``app.experiments.sweep.run``) of the spec ``sweeps/delineation.toml``
 (``delineation-quick.toml`` with ``--quick``, ``delineation-smoke.toml`` with
 ``--quick --smoke``), plus any scene files given with ``--scene``: for each scene, three
 ways of finding one class's boundary inside a region of interest (ROI), scored against
-the simulator's ground truth (``app.delineation``, which says exactly how):
+the simulator's ground truth (``app.experiments.delineation``, which says exactly how):
 
 * ``raster``: every point of a 1 mm grid inside the ROI (the paper's resolution). Its
   mean boundary error is the mark the others must reach.
@@ -43,9 +43,9 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-from app.delineation import reach  # noqa: E402
-from app.sweep import run_sweep  # noqa: E402
-from app.sweep_spec import parse_spec  # noqa: E402
+from app.experiments.delineation import reach  # noqa: E402
+from app.experiments.sweep.run import run_sweep  # noqa: E402
+from app.experiments.sweep.spec import parse_spec  # noqa: E402
 from hardware.sim.fields import load_toml  # noqa: E402
 
 SPECS = Path(__file__).resolve().parent / "sweeps"

@@ -1,7 +1,7 @@
 """The scan's time estimate against the scans it predicts, on the simulated bench.
 
 For each case, the estimate is what the console's preview and ``delineate scan`` print
-(``app.scan.motion_model_of`` of the bench with the job's probe settings, then
+(``app.recording.scan.motion_model_of`` of the bench with the job's probe settings, then
 ``Plan.estimated_duration_s``), made just before the job is queued:
 
 * ``bench_pred_s`` / ``bench_actual_s``: the bench's own time (``MotionModel.
@@ -37,12 +37,12 @@ from pathlib import Path
 from typing import Any
 
 from analysis.planning import MotionModel, Plan, raster, spokes
-from app.benches import build_bench
-from app.bus import EventBus, JobStateChanged
-from app.config import SimBenchConfig
-from app.jobs import Job, JobSpec, SessionWriter, Worker
-from app.scan import motion_model_of, start_scan
-from app.session import Session
+from app.bench.build import build_bench
+from app.bench.config import SimBenchConfig
+from app.recording.bus import EventBus, JobStateChanged
+from app.recording.jobs import Job, JobSpec, SessionWriter, Worker
+from app.recording.scan import motion_model_of, start_scan
+from app.recording.session import Session
 from hardware.interfaces import ProbeSettings
 from hardware.sim.bench import SimBench
 

@@ -36,10 +36,10 @@ def record(directory: Path, probes: int, model: Path) -> float:
     """Record the raster session into ``directory``, classified by ``model``; its wall
     time, s."""
     from analysis.planning import raster
-    from app.benches import build_bench
-    from app.config import SimBenchConfig
-    from app.jobs import JobSpec
-    from app.scan import start_scan
+    from app.bench.build import build_bench
+    from app.bench.config import SimBenchConfig
+    from app.recording.jobs import JobSpec
+    from app.recording.scan import start_scan
 
     columns = 40
     rows = max(1, -(-probes // columns))
@@ -62,7 +62,7 @@ def record(directory: Path, probes: int, model: Path) -> float:
 def scene_model(scratch: Path) -> Path:
     """The concentric scene's classifier as ``serve`` uses it (cached, else trained)."""
     from analysis.models import save
-    from app.model_cache import cached_scene_model
+    from app.classifiers.model_cache import cached_scene_model
 
     cached = cached_scene_model("concentric")
     if cached.path is not None:
@@ -74,7 +74,7 @@ def scene_model(scratch: Path) -> Path:
 
 def bench_span_s(directory: Path) -> tuple[int, float]:
     """The session's probes and its length on the bench clock (first to last sample), s."""
-    from app.session import SessionReader
+    from app.recording.session import SessionReader
 
     reader = SessionReader(directory)
     try:

@@ -12,9 +12,9 @@ tool in view, 640x480): the median time per frame of
 The anchors are the two libraries in the same run; ``speedup_vs_best`` is the faster of
 them over ours (goal >= 3). ``sim_camera_fps`` is the simulated camera's frame rate with
 the tool moving (goal >= 15). The tool's own points: ``tool_mask_ms`` tests the cropped
-cloud against the tool's volume at the frame's tip (``app.tool_mask.inside_tool``),
+cloud against the tool's volume at the frame's tip (``app.bench.tool_mask.inside_tool``),
 ``tool_mask_full_frame_ms`` the uncropped cloud of every pixel, and ``tool_crop_feed_ms``
-is what the live feed pays per frame (``app.live.without_tool`` on the 1.5 mm decimated
+is what the live feed pays per frame (``app.recording.live.without_tool`` on the 1.5 mm decimated
 cloud at the tip before and after the frame, here 1 mm apart, colors and pixels
 compacted with the points). Goal: a small part of the 66 ms a frame has at 15 fps.
 Prints one JSON line.
@@ -35,8 +35,8 @@ import open3d as o3d
 import pyrealsense2 as rs
 
 from analysis.geometry import CloudProjector, voxel_decimate
-from app.live import without_tool
-from app.tool_mask import ToolVolume, inside_tool
+from app.bench.tool_mask import ToolVolume, inside_tool
+from app.recording.live import without_tool
 from hardware.interfaces import StagePosition
 from hardware.realsense_software import SoftwareD435i, depth_mm_to_z16
 from hardware.sim.camera import SimCamera

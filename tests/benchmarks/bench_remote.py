@@ -5,7 +5,7 @@ frames, raw websocket observers in a separate process), twice with 10 observers:
 
 * ``direct`` (the anchor): ``ws://`` straight to the console's port.
 * ``proxy``: ``wss://`` through nginx configured by ``delineate proxy`` (the files
-  ``app/proxy.py`` writes, run as they are), TLS with a certificate of a test CA,
+  ``app/console/access/proxy.py`` writes, run as they are), TLS with a certificate of a test CA,
   the observers sending the console's public origin; the console is told that origin
   (``--public-url``).
 
@@ -73,7 +73,7 @@ class Nginx:
 
     @contextlib.contextmanager
     def route(self, console_port: int) -> Iterator[list[str]]:
-        from app.proxy import ProxySettings, write_proxy_files
+        from app.console.access.proxy import ProxySettings, write_proxy_files
 
         settings = ProxySettings(
             public_url=self.public_url,

@@ -27,8 +27,8 @@ from pathlib import Path
 import numpy as np
 
 from analysis.planning import raster
-from app.console.replay import SessionTimeline
-from app.session import Session
+from app.recording.replay import SessionTimeline
+from app.recording.session import Session
 from hardware.interfaces import AudioClip, ProbeSettings, ProbeTrace, StopReason
 
 

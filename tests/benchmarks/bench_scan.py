@@ -23,11 +23,11 @@ from pathlib import Path
 from analysis.features import audio_window, probe_features
 from analysis.models import load, save
 from analysis.planning import raster
-from app.benches import Bench
-from app.jobs import JobSpec
-from app.scan import start_scan
-from app.session import Session
-from app.sim_model import train_scene_model
+from app.bench.build import Bench
+from app.classifiers.scene_model import train_scene_model
+from app.recording.jobs import JobSpec
+from app.recording.scan import start_scan
+from app.recording.session import Session
 from hardware.sim.bench import SimBench
 
 

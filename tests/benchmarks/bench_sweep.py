@@ -44,8 +44,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-from app.delineation import run_task  # noqa: E402
-from app.sweep_table import read_rows, results_only  # noqa: E402
+from app.experiments.delineation import run_task  # noqa: E402
+from app.experiments.sweep.table import read_rows, results_only  # noqa: E402
 
 DELINEATE = [sys.executable, "-m", "app.cli"]
 GOAL_SPEEDUP = 1.8
@@ -78,8 +78,8 @@ def spec_text(seeds: int, quick: bool) -> str:
 
 def warm_model_cache(spec: Path) -> None:
     """Train the spec's classifier into this user's model cache (not timed)."""
-    from app.sweep import train_classifier
-    from app.sweep_spec import load_spec
+    from app.experiments.sweep.run import train_classifier
+    from app.experiments.sweep.spec import load_spec
 
     train_classifier(load_spec(spec).tasks()[0])
 
@@ -105,8 +105,8 @@ _PLAIN_MODEL: list = []
 def plain_processes(spec: Path) -> dict:
     """The first two tasks one after the other, then in two processes at once (s), and
     a pure-Python loop likewise: how much faster two cores do this machine's work."""
-    from app.sweep import train_classifier
-    from app.sweep_spec import load_spec
+    from app.experiments.sweep.run import train_classifier
+    from app.experiments.sweep.spec import load_spec
 
     _PLAIN[:] = load_spec(spec).tasks()[:2]
     _PLAIN_MODEL[:] = [train_classifier(_PLAIN[0])]
