@@ -192,6 +192,15 @@ def test_cli_calibrate_prints_the_figures_and_writes_the_file(tmp_path):
     assert figures["n_points"] == 27
     assert figures["loo_error_mm"] < 1.0  # the default (evidence) camera
     assert figures["translation_error_mm"] > 0 and figures["rotation_error_deg"] > 0
+    # end to end: a click on the cloud lands the tip within the goal (95 % of clicks on
+    # the samples within 1.5 mm), and the figures are kept with the calibration
+    assert 0 < figures["targeting_sample_p50_mm"] < figures["targeting_sample_p95_mm"] < 1.5
+    assert figures["targeting_sample_clicks"] > 1000
+    assert figures["targeting_travel_p95_mm"] >= figures["targeting_sample_p95_mm"] * 0.8
+    saved = load_calibration(out)
+    assert saved.statistics["targeting_sample_p95_mm"] == pytest.approx(
+        figures["targeting_sample_p95_mm"], abs=1e-4
+    )
     assert load_calibration(out).camera_serial == "SIM-D435I-0001"
     other = tmp_path / "other.json"
     data = json.loads(out.read_text())
@@ -201,3 +210,47 @@ def test_cli_calibrate_prints_the_figures_and_writes_the_file(tmp_path):
         [str(exe), "probe", "--calibration", str(other)], capture_output=True, text=True
     )
     assert refused.returncode == 2 and "made for camera 123456789012" in refused.stderr
+
+
+def test_targeting_is_zero_with_the_truth_and_follows_a_shifted_pose():
+    from app.bench.targeting import click_frames, targeting_errors
+    from tests.conftest import ideal_camera
+
+    bench = SimBench("calibration", seed=1)
+    camera = ideal_camera(bench, seed=1)
+    scene = bench.scene
+    frames = click_frames(camera.fps, 1.0, frames=3)
+    exact = targeting_errors(camera, camera.stage_from_camera, scene, frames)
+    assert exact.sample_clicks > 1000 and exact.travel_clicks > exact.sample_clicks
+    assert exact.sample_p95_mm < 0.15  # only the depth's 1 mm quantisation and noise
+    shifted = np.array(camera.stage_from_camera, dtype=np.float64)
+    shifted[:3, 3] += (1.5, -2.0, 0.0)  # a pose 2.5 mm off in XY
+    off = targeting_errors(camera, shifted, scene, frames)
+    assert off.sample_p50_mm == pytest.approx(2.5, abs=0.15)
+    assert off.travel_max_mm == pytest.approx(2.5, abs=0.3)
+
+
+def test_a_points_frames_are_spread_over_the_depth_modes():
+    from app.bench.calibration import _FrameSource
+
+    bench = SimBench("calibration", seed=0)
+    camera = SimCamera(bench.scene, tool=bench.position, clock=bench.clock, seed=0)
+    times = [f.time_s for f in _FrameSource(camera).frames(5, 1.0)]
+    gaps = np.diff(times)  # the next frame after each second's wait
+    assert len(gaps) == 4 and np.all((gaps >= 1.0) & (gaps <= 1.0 + 1.0 / camera.fps + 1e-9))
+    consecutive = [f.time_s for f in _FrameSource(camera).frames(3, 0.0)]
+    assert np.diff(consecutive) == pytest.approx([1.0 / camera.fps] * 2)
+
+
+def test_a_frame_spacing_out_of_range_is_refused_before_the_bench_moves(tmp_path):
+    exe = Path(sys.executable).with_name("delineate")
+    out = tmp_path / "calibration.json"
+    result = subprocess.run(
+        [str(exe), "calibrate", "--out", str(out), "--frame-spacing-s", "-1"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert result.returncode == 2
+    assert "--frame-spacing-s must be 0 to 30 s, got -1.0" in result.stderr
+    assert not out.exists()

@@ -238,6 +238,9 @@ def test_home_and_calibrate_are_jobs_with_states_progress_and_a_result(tmp_path)
         seen = stage @ np.linalg.inv(truth).T  # where the camera sees these stage points
         assert np.abs((seen @ pose.T - stage)[:, :3]).max() < 1.5  # mm, over the workspace
         assert "mm mean error" in calibrate.message
+        # the simulator knows what each pixel shows: the console is told where clicks land
+        assert "a click on the samples lands within" in calibrate.message
+        assert finished[0].calibration.statistics["targeting_sample_p95_mm"] < 1.5
         steps = [e for e in events if isinstance(e, Progress) and e.job_id == 2]
         assert steps[-1].done == steps[-1].total == 27
         assert bench.position().z_mm == pytest.approx(bench.safe_z_mm, abs=0.5)

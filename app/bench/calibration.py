@@ -20,6 +20,7 @@ import json
 import logging
 import math
 import threading
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -63,6 +64,10 @@ class CalibrationPlan:
     capture_height_mm: float = 45.0
     """Tool height above the touched surface while the frames are taken, mm."""
     frames_per_point: int = 10
+    frame_spacing_s: float = 1.0
+    """Time between the frames of one point, s (0: consecutive frames). A D435's whole
+    depth image steps between modes that each hold for seconds (docs/SIMULATION.md):
+    frames spread over several holds average them instead of all sharing one."""
     touch: ProbeSettings = field(
         default_factory=lambda: ProbeSettings(
             force_threshold_n=0.3, contact_threshold_n=0.05, depth_limit_mm=2.0, dwell_s=0.0
@@ -274,6 +279,26 @@ class _FrameSource:
             return read_next(timeout_s=2.0)
         return self.camera.read_latest(max_age_s=1.0)
 
+    def wait(self, seconds: float) -> None:
+        """Let ``seconds`` pass before the next frame: on the simulated camera's clock
+        (which sleeps only in real time), else on the wall clock."""
+        if seconds <= 0:
+            return
+        clock = getattr(self.camera, "clock", None)
+        if clock is not None and hasattr(clock, "advance"):
+            clock.advance(seconds)
+        else:
+            time.sleep(seconds)
+
+    def frames(self, count: int, spacing_s: float) -> list[RgbdFrame]:
+        """``count`` frames, ``spacing_s`` apart (the first at once)."""
+        taken = []
+        for index in range(count):
+            if index:
+                self.wait(spacing_s)
+            taken.append(self.next_frame())
+        return taken
+
 
 def observe_spot(frames: Sequence[RgbdFrame]) -> tuple[np.ndarray, tuple[float, float], float]:
     """Median camera-frame spot position (mm) over the frames where it was found, its
@@ -338,7 +363,7 @@ def run_calibration(
                 z_surface = float(trace.tool_z_mm[trace.contact_index])
                 height = min(z_surface + plan.capture_height_mm, motion.safe_z_mm)
                 motion.move_to(x, y, height)
-                frames = [source.next_frame() for _ in range(plan.frames_per_point)]
+                frames = source.frames(plan.frames_per_point, plan.frame_spacing_s)
                 serial = frames[-1].serial
                 try:
                     point, pixel, spread = observe_spot(frames)

@@ -112,6 +112,7 @@ def calibrate(
     spacing_mm: float = 10.0,
     center_mm: tuple[float, float] | None = None,
     frames: int = 10,
+    frame_spacing_s: float = 1.0,
     capture_height_mm: float = 45.0,
     bench_file: Path | None = None,
     json_output: Annotated[bool, tyro.conf.arg(name="json")] = False,
@@ -132,6 +133,8 @@ def calibrate(
         spacing_mm: Grid spacing, mm.
         center_mm: Grid centre (x, y), mm (default: the middle of the travel).
         frames: Frames averaged per point.
+        frame_spacing_s: Time between a point's frames, s, so that they meet several of
+            the depth image's modes (each holds for seconds); 0 takes consecutive frames.
         capture_height_mm: Tool height above the touched surface while looking, mm.
         bench_file: TOML bench file.
         json_output: Print the statistics as one JSON object.
@@ -140,7 +143,10 @@ def calibrate(
     """
     from app.bench.calibration import CalibrationPlan, pose_errors, run_calibration
     from app.bench.outputs import check_output, is_calibration_file
+    from app.bench.targeting import simulated_targeting
 
+    if not 0 <= frame_spacing_s <= 30:
+        raise ValueError(f"--frame-spacing-s must be 0 to 30 s, got {frame_spacing_s}")
     out = check_output(out, what="calibration", is_own=is_calibration_file, force=force)
     bench_config = bench_config_of(bench, port, scene, seed, bench_file)
     from app.bench.build import build_bench
@@ -149,7 +155,11 @@ def calibrate(
     try:
         if device.camera is None:
             raise BenchError("this bench has no camera to calibrate (is the RealSense plugged in?)")
-        kwargs = {"frames_per_point": frames, "capture_height_mm": capture_height_mm}
+        kwargs = {
+            "frames_per_point": frames,
+            "capture_height_mm": capture_height_mm,
+            "frame_spacing_s": frame_spacing_s,
+        }
         if grid is not None:
             travel = getattr(device.motion, "params", None)
             middle = center_mm or (
@@ -174,6 +184,10 @@ def calibrate(
         calibration, report = run_calibration(device.motion, device.camera, plan, progress=show)
         if not json_output:
             print()
+        if device.kind == "sim":
+            calibration.statistics.update(
+                simulated_targeting(device.camera, device.motion, calibration.stage_from_camera)
+            )
         path = calibration.save(out)
         figures: dict[str, object] = {k: round(v, 4) for k, v in calibration.statistics.items()}
         figures["n_points"] = report.n_points
@@ -194,11 +208,26 @@ def calibrate(
         f"{figures['std_error_mm']:.3f} mm over {report.n_points} points "
         f"(leave-one-out {figures['loo_error_mm']:.3f} mm; the paper: 1.04 ± 0.45 mm)"
     )
+    if "targeting_sample_p95_mm" in figures:
+        print(
+            "  targeting, a click on the cloud to where the tip lands (the simulator's truth): "
+            f"on the samples {figures['targeting_sample_p50_mm']:.2f} mm median, "
+            f"{figures['targeting_sample_p95_mm']:.2f} mm at the 95th percentile, "
+            f"{figures['targeting_sample_max_mm']:.2f} mm at most; over the travel in view "
+            f"{figures['targeting_travel_p95_mm']:.2f} mm p95, "
+            f"{figures['targeting_travel_max_mm']:.2f} mm at most"
+        )
+    elif device.kind != "sim":
+        print(
+            "  targeting: probe marks of known position to measure where a click sends the "
+            "tip (docs/HARDWARE.md, Calibration)"
+        )
     if "rotation_error_deg" in figures:
         print(
-            f"  against the simulator's true pose: rotation {figures['rotation_error_deg']:.3f}°, "
-            f"translation {figures['translation_error_mm']:.3f} mm, largest error at the "
-            f"calibration points {figures['workspace_error_mm']:.3f} mm"
+            "  the fitted pose against the simulator's true one (the fit also takes up the "
+            "camera's own depth and intrinsics errors, so it is off by more than a click): "
+            f"rotation {figures['rotation_error_deg']:.3f}°, "
+            f"translation {figures['translation_error_mm']:.3f} mm"
         )
 
 

@@ -405,6 +405,7 @@ class Worker:
             CalibrationProgress,
             run_calibration,
         )
+        from app.bench.targeting import simulated_targeting
 
         if self.camera is None:
             raise BenchError("calibration needs a camera, and this bench has none")
@@ -426,12 +427,19 @@ class Worker:
             if job._cancel.is_set():
                 raise JobCancelled() from None
             raise
-        self.bus.publish(CalibrationFinished(self.clock(), job.id, calibration, report))
         stats = calibration.statistics
-        return (
+        stats.update(simulated_targeting(self.camera, self.motion, calibration.stage_from_camera))
+        self.bus.publish(CalibrationFinished(self.clock(), job.id, calibration, report))
+        message = (
             f"calibrated: {stats.get('mean_error_mm', float('nan')):.2f} mm mean error "
             f"over {int(stats.get('n_points', 0))} points"
         )
+        if "targeting_sample_p95_mm" in stats:
+            message += (
+                f"; a click on the samples lands within {stats['targeting_sample_p95_mm']:.2f} mm"
+                " (95 %, the simulator's truth)"
+            )
+        return message
 
     def _probe_target(
         self, job: Job, index: int, target: tuple[float, float], highest_contact: float | None

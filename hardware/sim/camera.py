@@ -226,6 +226,15 @@ class SimCamera:
     def close(self) -> None:
         """Nothing to release (for symmetry with the real driver)."""
 
+    def true_stage_points(self) -> npt.NDArray[np.float64]:
+        """What each pixel really sees, without the tool: (H*W, 3) stage-frame points, mm,
+        row-major like a frame's pixels; NaN where the pixel sees nothing. The truth a
+        calibration is judged against (rendered with the true pose and intrinsics)."""
+        static = self._static_render()
+        points = self._eye[None, :] + static.t_hit[:, None].astype(np.float64) * self._directions
+        points[~np.isfinite(static.t_hit)] = np.nan
+        return points
+
     # -- rendering ---------------------------------------------------------------------------
 
     def _frame(self, frame_number: int) -> RgbdFrame:
