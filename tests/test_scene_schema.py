@@ -212,3 +212,42 @@ def test_the_boundary_material_defaults_to_the_last_samples_and_must_be_in_the_s
     wrong.write_text(text.replace('boundary_of = "tpu"', 'boundary_of = "porcine"'))
     with pytest.raises(SceneError, match="boundary_of: must be one of pla15, pla5, tpu"):
         load_scene(wrong)
+
+
+GEL = {
+    "kind": '"tissue"',
+    "color_rgb": "[1, 2, 3]",
+    "stiffness_n_per_mm": "0.9",
+    "stiffness_sd_n_per_mm": "0.05",
+    "contact_exponent": "1.5",
+    "modes_hz": "[300.0]",
+    "mode_loss_factors": "[0.8]",
+    "mode_gains": "[1.0]",
+}
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "message"),
+    [
+        ("contact_exponent", "3.0", "contact_exponent: must be in 1 to 2 (got 3)"),
+        ("stiffness_n_per_mm", "5000", "stiffness_n_per_mm: must be > 0 and <= 1000 (got 5000)"),
+        ("relaxation_fraction", "0.95", "relaxation_fraction: must be in 0 to 0.9 (got 0.95)"),
+        ("relaxation_time_s", "0", "relaxation_time_s: must be in 0.01 to 10000 (got 0)"),
+        ("heterogeneity_wavelength_mm", "0.1", "must be in 0.5 to 100 (got 0.1)"),
+        ("crackle", "50", "crackle: must be in 0 to 10 (got 50)"),
+        ("modes_hz", "[5.0]", "modes_hz: each mode must be in 20 Hz to 20 kHz"),
+        ("mode_gains", "[-1.0]", "mode_gains: each gain must be in 0 to 10"),
+    ],
+)
+def test_a_material_value_outside_its_range_names_the_file_the_key_and_the_range(
+    tmp_path, key, value, message
+):
+    fields = {**GEL, key: value}
+    text = (SCENES_DIR / "concentric.toml").read_text() + "\n[materials.gel]\n"
+    text += "".join(f"{k} = {v}\n" for k, v in fields.items())
+    path = tmp_path / "gel.toml"
+    path.write_text(text)
+    with pytest.raises(SceneError) as info:
+        load_scene(path)
+    assert str(info.value).startswith(f"gel.toml: materials.gel.{key}: ")
+    assert message in str(info.value)

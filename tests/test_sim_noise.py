@@ -336,6 +336,15 @@ def test_a_bench_file_chooses_the_profile_and_replaces_values_by_name():
     for table, words in (
         ({"noise": {"profile": "loud"}}, "no profile 'loud'"),
         ({"noise": {"audio": {"hum_db": 6}}}, "bench.noise.audio.hum_db: must be <= 0"),
+        (
+            {"noise": {"camera": {"disparity_jump_hold_s": -3}}},
+            r"bench\.toml: bench\.noise\.camera\.disparity_jump_hold_s: must be > 0 and <= 3600 "
+            r"\(got -3\)",
+        ),
+        (
+            {"noise": {"camera": {"disparity_jump_share": 1.5}}},
+            r"disparity_jump_share: must be in 0 to 1 \(got 1\.5\)",
+        ),
         ({"noise": {"audio": {"hum": -40}}}, "bench.noise.audio.hum: unknown field"),
         ({"noise": {"sound": {}}}, "bench.noise.sound: unknown table"),
         ({"kind": "serial", "noise": {"profile": "ideal"}}, "only a simulated bench"),

@@ -112,12 +112,12 @@ class Fields:
         number = float(value)
         if not math.isfinite(number):
             raise self.error(key, f"must be a finite number (got {number})")
-        if positive and not number > 0:
-            raise self.error(key, f"must be > 0 (got {number:g})")
-        if minimum is not None and number < minimum:
-            raise self.error(key, f"must be >= {minimum:g} (got {number:g})")
-        if maximum is not None and number > maximum:
-            raise self.error(key, f"must be <= {maximum:g} (got {number:g})")
+        below = (positive and not number > 0) or (minimum is not None and number < minimum)
+        above = maximum is not None and number > maximum
+        if below or above:
+            raise self.error(
+                key, f"must be {_range_text(minimum, maximum, positive)} (got {number:g})"
+            )
         return number
 
     def int(
@@ -229,3 +229,16 @@ class Fields:
 
 
 _REQUIRED: Any = object()
+
+
+def _range_text(minimum: float | None, maximum: float | None, positive: bool) -> str:
+    """The accepted range in words: ``in 1 to 2``, ``> 0 and <= 5``, ``>= 0``, ``<= 0``."""
+    if positive and (minimum is None or minimum <= 0):
+        low = "> 0"
+    elif minimum is not None:
+        low = f">= {minimum:g}"
+    else:
+        return f"<= {maximum:g}"
+    if maximum is None:
+        return low
+    return f"in {minimum:g} to {maximum:g}" if low.startswith(">=") else f"{low} and <= {maximum:g}"

@@ -55,31 +55,37 @@ def parse_material(name: str, fields: Fields) -> Material:
     if not all(0 <= c <= 255 for c in color):
         raise fields.error("color_rgb", "each channel must be in 0..255")
     modes = fields.floats("modes_hz", min_length=1, positive=True)
-    losses = fields.floats("mode_loss_factors", length=len(modes), positive=True)
-    gains = fields.floats("mode_gains", length=len(modes))
+    losses = fields.floats("mode_loss_factors", length=len(modes), positive=True, maximum=10.0)
+    gains = fields.floats("mode_gains", length=len(modes), maximum=10.0)
+    if any(gain < 0 for gain in gains):
+        raise fields.error("mode_gains", "each gain must be in 0 to 10")
     printed = kind == "printed"
     material = Material(
         name=name,
         label=fields.str("label", default=name),
         kind=kind,
         color_rgb=(int(color[0]), int(color[1]), int(color[2])),
-        stiffness_n_per_mm=fields.float("stiffness_n_per_mm", positive=True),
+        stiffness_n_per_mm=fields.float("stiffness_n_per_mm", positive=True, maximum=1000.0),
         stiffness_sd_n_per_mm=fields.float("stiffness_sd_n_per_mm", minimum=0.0),
         contact_exponent=fields.float("contact_exponent", minimum=1.0, maximum=2.0),
         relaxation_fraction=fields.float("relaxation_fraction", 0.0, minimum=0.0, maximum=0.9),
-        relaxation_time_s=fields.float("relaxation_time_s", 1.0, positive=True),
+        relaxation_time_s=fields.float("relaxation_time_s", 1.0, minimum=0.01, maximum=1e4),
         infill_fraction=fields.float(
             "infill_fraction", None if printed else 1.0, minimum=0.01, maximum=1.0
         ),
-        line_width_mm=fields.float("line_width_mm", None if printed else 0.45, positive=True),
-        heterogeneity_wavelength_mm=fields.float("heterogeneity_wavelength_mm", 5.0, positive=True),
+        line_width_mm=fields.float(
+            "line_width_mm", None if printed else 0.45, minimum=0.1, maximum=2.0
+        ),
+        heterogeneity_wavelength_mm=fields.float(
+            "heterogeneity_wavelength_mm", 5.0, minimum=0.5, maximum=100.0
+        ),
         modes_hz=modes,
         mode_loss_factors=losses,
         mode_gains=gains,
-        crackle=fields.float("crackle", 0.0, minimum=0.0),
+        crackle=fields.float("crackle", 0.0, minimum=0.0, maximum=10.0),
     )
-    if max(modes) >= 20000.0:
-        raise fields.error("modes_hz", "modes must lie below 20 kHz")
+    if min(modes) < 20.0 or max(modes) >= 20000.0:
+        raise fields.error("modes_hz", "each mode must be in 20 Hz to 20 kHz (the audio band)")
     if material.stiffness_sd_n_per_mm >= material.stiffness_n_per_mm:
         raise fields.error("stiffness_sd_n_per_mm", "must be smaller than stiffness_n_per_mm")
     fields.reject_unknown()
