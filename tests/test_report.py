@@ -53,10 +53,22 @@ def test_quick_report_writes_every_artifact(quick_report):
     # the paper's findings, each named with whether it is reproduced and why
     assert metrics["noise"] == "evidence"
     claims = [f["claim"] for f in metrics["findings"]]
-    assert len(claims) == 7 and len(set(claims)) == 7
+    assert len(claims) == 12 and len(set(claims)) == 12
     for finding in metrics["findings"]:
-        assert isinstance(finding["reproduced"], bool) and finding["reason"], finding
+        assert finding["verdict"] in ("reproduced", "not reproduced", "not testable"), finding
+        assert finding["reproduced"] == (finding["verdict"] == "reproduced") and finding["reason"]
         assert f"| {finding['claim']} |" in report
+    verdicts = {f["claim"].split(" (")[0]: f["verdict"] for f in metrics["findings"]}
+    assert verdicts["The materials' stiffness"] == "not testable"  # Table I is an input
+    # a quick report says its verdicts are a smoke run's, not the report's
+    assert "**A smoke run**" in report and "Mode: quick (a smoke run)" in report
+    # the boundary's direction and the camera's depth wander are measured, not assumed
+    assert (
+        metrics["boundary_search"]["signed_offset_mm"]
+        == pytest.approx(metrics["boundary_search"]["signed_offset_mm"])
+        and abs(metrics["boundary_search"]["signed_offset_mm"]) < 3.0
+    )
+    assert 0.3 < metrics["depth_wander_mm"] < 3.0
     # beyond the paper: accuracy against the measured SNR and the contact speed
     sensitivity = metrics["sensitivity"]
     snr = [row["snr_db"] for row in sensitivity["by_snr"]]

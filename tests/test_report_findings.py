@@ -76,10 +76,22 @@ def test_the_papers_pattern_is_reproduced_finding_by_finding():
         ("svm", "all"): (CLASSES, _confusion({})),
         ("mlp", "all"): (CLASSES, _confusion({})),
     }
-    findings = paper_findings(_accuracy(cv), confusions, _table())
-    assert all(f.reproduced for f in findings), [f for f in findings if not f.reproduced]
+    accuracy = _accuracy(cv)
+    accuracy["svm/all"]["cv_mean"] = 0.9  # the paper: SVM 92 % with every sensor
+    findings = paper_findings(accuracy, confusions, _table(), None, None, 0.6, 1.0)
+    assert all(f.reproduced for f in findings[:9]), [f for f in findings if not f.reproduced]
+    by_claim = _by_claim(findings)
+    assert by_claim["The MLP beats the SVM with every sensor"].reproduced
+    assert by_claim["Fusion lifts the MLP above force alone"].reproduced  # 88 % to 96 %
+    assert by_claim["The boundary search's TPU region spreads outward of the true edge"].reproduced
+    # Table I and the ± 1 mm depth are inputs of the simulator: never "reproduced"
+    assert by_claim["The materials' stiffness"].verdict == "not testable"
+    assert by_claim["The camera's depth wanders by about ± 1 mm over time"].verdict == (
+        "not testable"
+    )
     table = findings_markdown(findings)
-    assert table[0].startswith("| the paper's finding |") and len(table) == 2 + 7
+    assert table[0] == "| the paper's finding | simulated | verdict | why |"
+    assert len(table) == 2 + 12
 
 
 def test_a_single_set_beating_fusion_is_named():
@@ -145,3 +157,38 @@ def test_why_the_left_microphone_tells_tpu_from_pla5_names_their_modes():
         "The left microphone's MLP confuses TPU and PLA 5 %"
     ]
     assert left.reproduced and "rings" not in left.reason
+
+
+def test_fusion_cannot_be_tested_while_force_alone_is_perfect():
+    confusions = {(k, s): (CLASSES, _confusion({})) for k in ("svm", "mlp") for s in SETS}
+    findings = _by_claim(paper_findings(_accuracy(dict.fromkeys(SETS, 1.0)), confusions, _table()))
+    lifts = findings["Fusion lifts the MLP above force alone"]
+    assert lifts.verdict == "not testable" and "force alone is already at 100.0 %" in lifts.reason
+    ties = findings["The MLP beats the SVM with every sensor"]
+    assert ties.verdict == "not reproduced" and "tie within the folds' spread" in ties.reason
+    # without the boundary's offset or the camera's figure there is nothing to judge
+    assert findings[
+        "The boundary search's TPU region spreads outward of the true edge"
+    ].verdict == ("not testable")
+
+
+def test_a_region_inside_the_edge_and_a_fusion_that_does_not_lift_are_not_reproduced():
+    cv = {"force": 0.9, "mic_left": 0.7, "mic_right": 0.7, "audio": 0.8, "all": 0.91}
+    confusions = {(k, s): (CLASSES, _confusion({})) for k in ("svm", "mlp") for s in SETS}
+    findings = _by_claim(paper_findings(_accuracy(cv), confusions, _table(), None, None, -1.65))
+    lifts = findings["Fusion lifts the MLP above force alone"]
+    assert lifts.verdict == "not reproduced" and "a gain of 1.0 %" in lifts.simulated
+    inside = findings["The boundary search's TPU region spreads outward of the true edge"]
+    assert inside.verdict == "not reproduced" and "1.65 mm inside" in inside.simulated
+
+
+def test_a_finding_has_one_of_three_verdicts_and_survives_json():
+    import pytest
+
+    from app.experiments.report_findings import Finding
+
+    with pytest.raises(ValueError, match="verdict must be one of"):
+        Finding("claim", "simulated", "maybe", "reason")
+    finding = Finding("claim", "simulated", "not testable", "an input")
+    assert Finding.from_json(finding.to_json()) == finding
+    assert finding.to_json()["reproduced"] is False

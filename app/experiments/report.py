@@ -52,6 +52,29 @@ PAPER_ACCURACY = {("mlp", "all"): 1.0, ("svm", "all"): 0.92, ("mlp", "force"): 0
 MATERIALS = tuple(PAPER_STIFFNESS)
 
 
+def depth_wander_mm(bench: SimBench, sample: Any, seed: int, seconds: float = 60.0) -> float:
+    """How far the camera's depth of a fixed patch wanders over time: half the 95 %
+    range (2.5th to 97.5th percentile) of the patch's median depth in one frame a second
+    for ``seconds``, mm, on the camera of ``bench``'s scene with its noise and ``seed``.
+    The patch: the pixels that see ``sample``'s top within 3 mm of its centre."""
+    from hardware.sim.camera import SimCamera
+
+    camera = SimCamera(bench.scene, seed=seed, noise=bench.noise.camera)
+    truth = camera.true_stage_points()
+    cx, cy = sample.center_xy_mm
+    patch = np.hypot(truth[:, 0] - cx, truth[:, 1] - cy) < 3.0
+    medians = []
+    for second in range(int(seconds)):
+        depth = camera.render(int(second * camera.fps), None).depth_mm.ravel()[patch]
+        seen = depth[depth > 0]
+        if seen.size:
+            medians.append(float(np.median(seen)))
+    if len(medians) < 2:
+        return float("nan")
+    low, high = np.percentile(medians, [2.5, 97.5])
+    return float(high - low) / 2
+
+
 def _probe(bench: SimBench, x: float, y: float, travel_z: float) -> dict[str, float]:
     probe = record_probe(bench, x, y, travel_z)
     return probe.features if probe is not None else {}
@@ -115,16 +138,8 @@ def run_report(
             confusions[(kind, sensors)] = (m.classes, np.array(m.confusion))
             models[(kind, sensors)] = model
     metrics["classification"] = accuracy
-    metrics["findings"] = [
-        f.to_json()
-        for f in paper_findings(
-            accuracy,
-            confusions,
-            metrics["stiffness"],
-            separations(rows, labels),
-            {name: bench.scene.materials[name].modes_hz[0] for name in MATERIALS},
-        )
-    ]
+    modes = {name: bench.scene.materials[name].modes_hz[0] for name in MATERIALS}
+    separation = separations(rows, labels)
     _pca_figure(rows, labels, out / "fig_pca.png")
     _confusion_figure(
         {s: c for (k, s), c in confusions.items() if k == "mlp"}, out / "fig_confusion_mlp.png"
@@ -177,8 +192,12 @@ def run_report(
     }
     if points:
         mean, worst = boundary_error_mm(np.array(points), circle)
-        boundary.update(mean_error_mm=mean, max_error_mm=worst)
+        outward = [math.hypot(x - cx, y - cy) - true_radius for x, y in points]
+        boundary.update(
+            mean_error_mm=mean, max_error_mm=worst, signed_offset_mm=float(np.mean(outward))
+        )
     metrics["boundary_search"] = boundary
+    metrics["depth_wander_mm"] = depth_wander_mm(stack, top, seed)
     _radial_figure(
         center, spoke_list, plan.targets, p_tpu, circle, points, out / "fig_boundary.png"
     )
@@ -224,6 +243,18 @@ def run_report(
     )
     sensitivity_figure(metrics["sensitivity"], out / "fig_sensitivity.png")
 
+    metrics["findings"] = [
+        f.to_json()
+        for f in paper_findings(
+            accuracy,
+            confusions,
+            metrics["stiffness"],
+            separation,
+            modes,
+            boundary.get("signed_offset_mm"),
+            metrics["depth_wander_mm"],
+        )
+    ]
     metrics["runtime_s"] = round(time.monotonic() - started, 1)
     (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
     (out / "report.md").write_text(_markdown(metrics))
@@ -310,7 +341,9 @@ def _tissue_figure(line, p_muscle, bench: SimBench, path: Path) -> None:
     targets = line.targets
     values = np.array(p_muscle)
     ok = np.isfinite(values)
-    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4.2), constrained_layout=True)
+    fig, (a, b) = plt.subplots(
+        1, 2, figsize=(11, 4.6), constrained_layout=True, width_ratios=(4.5, 1.0)
+    )
     arc = np.array(line.params["arc_length_of_target_mm"])
     side = np.array(line.params["side_of_target"])
     for s, label in ((1, "left"), (-1, "right")):
@@ -330,7 +363,13 @@ def _tissue_figure(line, p_muscle, bench: SimBench, path: Path) -> None:
     fig.colorbar(mesh, ax=b, label="P(muscle)")
     b.scatter(targets[:, 0], targets[:, 1], c="w", s=8)
     b.set_aspect("equal")
-    b.set_title("P(muscle) across the muscle/fat boundary")
+    x_low, x_high = float(targets[:, 0].min()), float(targets[:, 0].max())
+    b.set_xticks([x_low, (x_low + x_high) / 2, x_high])
+    b.xaxis.set_major_formatter("{x:.0f}")
+    b.set_xlabel("stage X (mm)")
+    b.set_ylabel("stage Y (mm)")
+    a.set_title("P(muscle) along the polyline, each side of it", fontsize=10)
+    b.set_title("P(muscle), interpolated", fontsize=10)
     fig.savefig(path, dpi=90)
     plt.close(fig)
 
@@ -339,7 +378,7 @@ def _markdown(m: dict[str, Any]) -> str:
     lines = [
         "# delineate report: the paper's experiments on the simulated bench",
         "",
-        f"Mode: {'quick' if m['quick'] else 'full'}, seed {m['seed']}, noise profile "
+        f"Mode: {'quick (a smoke run)' if m['quick'] else 'full'}, seed {m['seed']}, noise profile "
         f"{m['noise']}, {m['runtime_s']} s.",
         "",
         "## 1. Material classification",
@@ -365,7 +404,13 @@ def _markdown(m: dict[str, Any]) -> str:
         )
     b = m["boundary_search"]
     lines += ["", "### The paper's findings", ""]
-    lines += findings_markdown([Finding(**f) for f in m["findings"]])
+    if m["quick"]:
+        lines += [
+            "**A smoke run** (`--quick`: 5 × 5 rasters at 2 mm, 3 folds): its verdicts are not "
+            "the report's and may differ from seed to seed; the full run's are.",
+            "",
+        ]
+    lines += findings_markdown([Finding.from_json(f) for f in m["findings"]])
     lines += [
         "",
         "![A simulated TPU probe: force against displacement and both microphones]"

@@ -11,6 +11,14 @@ The findings (the paper, section on material classification):
 5. The plastics overlap under the microphones.
 6. A single microphone is clearly below the fused set.
 7. The left microphone's MLP confuses TPU and PLA 5 %.
+8. The MLP beats the SVM with every sensor (MLP 100 %, SVM 92 %).
+9. Fusion lifts the MLP above force alone (88.33 % to 100 %): the paper's headline.
+10. The materials' stiffness (Table I): an input of the simulator, so not testable.
+11. The boundary search's region spreads outward of the true edge (its figure).
+12. The depth wanders by about ± 1 mm over time: an input too.
+
+Each has a verdict: reproduced, not reproduced, or not testable (the simulator was set
+from the figure, or a precondition does not hold), with the reason.
 """
 
 from __future__ import annotations
@@ -32,18 +40,40 @@ Confusions = Mapping[tuple[str, str], tuple[Sequence[str], np.ndarray]]
 predicted)."""
 
 
+VERDICTS = ("reproduced", "not reproduced", "not testable")
+
+
 @dataclass(frozen=True)
 class Finding:
     """One of the paper's findings beside what the simulation shows."""
 
     claim: str
     simulated: str
-    reproduced: bool
+    verdict: str
+    """``reproduced``, ``not reproduced`` or ``not testable`` (``VERDICTS``)."""
     reason: str
-    """Why it is (not) reproduced, from the figures."""
+    """Why, from the figures."""
+
+    def __post_init__(self) -> None:
+        if self.verdict not in VERDICTS:
+            raise ValueError(f"verdict must be one of {', '.join(VERDICTS)}, got {self.verdict!r}")
+
+    @property
+    def reproduced(self) -> bool:
+        """Whether the simulation reproduces it."""
+        return self.verdict == "reproduced"
 
     def to_json(self) -> dict[str, Any]:
-        return asdict(self)
+        return {**asdict(self), "reproduced": self.reproduced}
+
+    @classmethod
+    def from_json(cls, data: Mapping[str, Any]) -> Finding:
+        """A finding from ``to_json``'s dict."""
+        return cls(data["claim"], data["simulated"], data["verdict"], data["reason"])
+
+
+def _verdict(reproduced: bool) -> str:
+    return "reproduced" if reproduced else "not reproduced"
 
 
 def _confused(confusions: Confusions, kind: str, sensors: str, a: str, b: str) -> int:
@@ -107,11 +137,16 @@ def paper_findings(
     stiffness: Mapping[str, Mapping[str, float]],
     separation: Separations | None = None,
     first_modes_hz: Mapping[str, float] | None = None,
+    boundary_offset_mm: float | None = None,
+    depth_wander_mm: float | None = None,
 ) -> list[Finding]:
     """The findings for a report's ``classification`` (``"kind/sensors"`` -> accuracy and
     cross-validation), its held-out ``confusions``, its ``stiffness`` table (material
-    -> mean and sd, N/mm), the microphones' feature ``separation`` (``separations``) and
-    each simulated material's lowest mode (Hz), which says why two sound apart."""
+    -> mean and sd, N/mm, with ``paper_mean`` where known), the microphones' feature
+    ``separation`` (``separations``), each simulated material's lowest mode (Hz), which
+    says why two sound apart, the boundary search's mean signed offset from the true
+    edge (mm, + outward) and the camera's depth wander (half its 95 % range over time,
+    mm). Findings whose figures are not given are not testable."""
     separation = separation or {}
     first_modes_hz = first_modes_hz or {}
 
@@ -136,7 +171,7 @@ def paper_findings(
         Finding(
             "Fusion is at least as accurate as any single sensor set",
             "; ".join(parts) + " (cross-validated)",
-            not beaten,
+            _verdict(not beaten),
             "fusion is within its cross-validation SD of the best single set or above it"
             if not beaten
             else f"a single set beats fusion by more than fusion's SD: {', '.join(beaten)}; the "
@@ -150,7 +185,7 @@ def paper_findings(
         Finding(
             "All-sensor fusion reaches 90 % for both models (paper: SVM 92 %, MLP 100 %)",
             f"SVM {_pct(fused['svm'])}, MLP {_pct(fused['mlp'])}",
-            min(fused.values()) >= 0.9,
+            _verdict(min(fused.values()) >= 0.9),
             "both at or above 90 %"
             if min(fused.values()) >= 0.9
             else f"{', '.join(k.upper() for k, v in fused.items() if v < 0.9)} below 90 %",
@@ -171,7 +206,7 @@ def paper_findings(
             "Force alone separates TPU and porcine from the plastics",
             f"{crossed} of {total} held-out force-only predictions (SVM and MLP) cross "
             "between {TPU, porcine} and the plastics",
-            crossed == 0,
+            _verdict(crossed == 0),
             f"the nearest soft and plastic stiffness means are {gap:.0f} pooled SDs apart"
             if crossed == 0
             else f"the stiffness means are {gap:.0f} SDs apart, yet {crossed} held-out probes "
@@ -187,7 +222,7 @@ def paper_findings(
         Finding(
             "Force alone confuses PLA 5 % and PLA 15 % (paper: MLP force-only 88.33 %)",
             f"MLP force-only {_pct(cv('mlp', 'force'))}; {pla} PLA 5 %/15 % confusions held out",
-            pla > 0,
+            _verdict(pla > 0),
             f"PLA 5 % and 15 % overlap in force features ({apart:.1f} pooled SDs apart)"
             if pla > 0
             else f"Table I's small SDs make them separable by stiffness alone: {mean5:.2f} and "
@@ -209,7 +244,7 @@ def paper_findings(
             "The plastics overlap under the microphones",
             ", ".join(f"{s}: {n} PLA 5 %/15 % confusions" for s, n in overlaps.items())
             + " (held out, SVM and MLP)",
-            all(n > 0 for n in overlaps.values()),
+            _verdict(all(n > 0 for n in overlaps.values())),
             "; ".join(filter(None, (_separated(separation, m, "pla5", "pla15") for m in overlaps)))
             or "each microphone confuses them",
         )
@@ -226,7 +261,7 @@ def paper_findings(
         Finding(
             "A single microphone is clearly below the fused set",
             ", ".join(f"{k.upper()} {m} {_pct(cv(k, m))}" for k, m in below),
-            clear,
+            _verdict(clear),
             f"every single microphone is at least {CLEARLY_BELOW * 100:.0f} points below fusion"
             if clear
             else "some single microphone is within "
@@ -241,11 +276,114 @@ def paper_findings(
         Finding(
             "The left microphone's MLP confuses TPU and PLA 5 %",
             f"{left} TPU/PLA 5 % confusions held out (MLP, mic_left)",
-            left > 0,
+            _verdict(left > 0),
             _tpu_and_pla5_apart(separation, first_modes_hz) if left == 0 else "they overlap",
         )
     )
+    findings.append(_mlp_beats_svm(cv, cv_sd))
+    findings.append(_fusion_lifts_force(cv, cv_sd, stiffness))
+    findings.append(_table_i_is_an_input(stiffness))
+    findings.append(_boundary_direction(boundary_offset_mm))
+    findings.append(_depth_wander(depth_wander_mm))
     return findings
+
+
+def _mlp_beats_svm(cv: Any, cv_sd: Any) -> Finding:
+    mlp, svm = cv("mlp", "all"), cv("svm", "all")
+    spread = max(cv_sd("mlp", "all"), cv_sd("svm", "all"))
+    ahead = mlp - svm > spread
+    if ahead:
+        reason = f"the MLP is {_pct(mlp - svm)} ahead, more than the folds' spread ({_pct(spread)})"
+    elif abs(mlp - svm) <= spread:
+        reason = f"they tie within the folds' spread ({_pct(spread)})"
+    else:
+        reason = f"the SVM is ahead by {_pct(svm - mlp)}"
+    return Finding(
+        "The MLP beats the SVM with every sensor (paper: MLP 100 %, SVM 92 %)",
+        f"MLP {_pct(mlp)}, SVM {_pct(svm)} (all sensors, cross-validated)",
+        _verdict(ahead),
+        reason,
+    )
+
+
+def _fusion_lifts_force(
+    cv: Any, cv_sd: Any, stiffness: Mapping[str, Mapping[str, float]]
+) -> Finding:
+    force, fused = cv("mlp", "force"), cv("mlp", "all")
+    spread = float(np.hypot(cv_sd("mlp", "force"), cv_sd("mlp", "all")))
+    gain = fused - force
+    simulated = (
+        f"MLP force-only {_pct(force)}, all sensors {_pct(fused)}: a gain of {_pct(gain)} "
+        f"± {_pct(spread)} (the folds' spread)"
+    )
+    claim = "Fusion lifts the MLP above force alone (paper: 88.33 % to 100 %)"
+    if force >= 0.995:
+        apart = _separation(stiffness, ("pla5",), ("pla15",))
+        return Finding(
+            claim,
+            simulated,
+            "not testable",
+            f"force alone is already at {_pct(force)}, so fusion can only tie or lose: the "
+            f"nearest two materials' stiffness means are {apart:.0f} pooled SDs apart "
+            "(Table I's spreads), and nothing else the simulator models blurs them",
+        )
+    lifted = gain > spread
+    return Finding(
+        claim,
+        simulated,
+        _verdict(lifted),
+        "fusion is above force alone by more than the spread"
+        if lifted
+        else "fusion is not above force alone by more than the spread",
+    )
+
+
+def _table_i_is_an_input(stiffness: Mapping[str, Mapping[str, float]]) -> Finding:
+    close = [
+        name
+        for name, row in stiffness.items()
+        if row.get("paper_mean") and abs(row["mean"] / row["paper_mean"] - 1) < 0.1
+    ]
+    return Finding(
+        "The materials' stiffness (Table I: 30.39, 23.77, 7.90, 0.33 N/mm)",
+        f"{len(close)} of {len(stiffness)} simulated means within 10 % of Table I",
+        "not testable",
+        "Table I is an input: each material's law coefficient is calibrated until the "
+        "simulated bench measures Table I's mean (hardware/sim/contact.py), so agreement "
+        "checks that calibration, not the paper",
+    )
+
+
+def _boundary_direction(offset_mm: float | None) -> Finding:
+    claim = "The boundary search's TPU region spreads outward of the true edge (its figure)"
+    if offset_mm is None or not np.isfinite(offset_mm):
+        return Finding(claim, "no crossings found", "not testable", "no spoke crossed P = 0.5")
+    outward = offset_mm > 0
+    where = "outside" if outward else "inside"
+    return Finding(
+        claim,
+        f"the P(TPU) = 0.5 crossings lie {abs(offset_mm):.2f} mm {where} the true edge on "
+        "average (signed, + outward)",
+        _verdict(outward),
+        "the classified region reaches past the edge, as in the paper's figure"
+        if outward
+        else "the simulated region falls inside the true edge, the opposite of the paper's "
+        "outward spread",
+    )
+
+
+def _depth_wander(wander_mm: float | None) -> Finding:
+    claim = "The camera's depth wanders by about ± 1 mm over time (the paper)"
+    if wander_mm is None or not np.isfinite(wander_mm):
+        return Finding(claim, "not measured", "not testable", "the camera was not run")
+    return Finding(
+        claim,
+        f"a fixed patch's median depth wanders by ± {wander_mm:.2f} mm (half its 95 % range "
+        "over a minute)",
+        "not testable",
+        "an input: the simulated disparity step is set from the paper's ± 1 mm "
+        "(hardware/sim/noise.toml, [PAPER]); the figure checks that setting",
+    )
 
 
 def _tpu_and_pla5_apart(separation: Separations, first_modes_hz: Mapping[str, float]) -> str:
@@ -280,11 +418,9 @@ def _separation(
 def findings_markdown(findings: Sequence[Finding]) -> list[str]:
     """The findings as a markdown table."""
     lines = [
-        "| the paper's finding | simulated | reproduced | why |",
+        "| the paper's finding | simulated | verdict | why |",
         "|---|---|---|---|",
     ]
     for f in findings:
-        lines.append(
-            f"| {f.claim} | {f.simulated} | {'yes' if f.reproduced else 'no'} | {f.reason} |"
-        )
+        lines.append(f"| {f.claim} | {f.simulated} | {f.verdict} | {f.reason} |")
     return lines

@@ -167,8 +167,19 @@ def sensitivity_figure(result: dict[str, Any], path) -> None:
         ax.set_ylabel("SVM accuracy, cross-validated (%)")
         ax.set_ylim(0, 102)
         ax.grid(alpha=0.3)
-    a.set_title("Where fusion starts to pay: accuracy against SNR")
-    b.set_title("What a faster contact buys")
+    a.set_title("Accuracy per sensor set against the microphones' SNR", fontsize=10)
+    b.set_title("Accuracy per sensor set against the contact speed", fontsize=10)
+    force = [r["force"] for r in (*result["by_snr"], *result["by_speed"]) if "force" in r]
+    if force and min(force) >= 0.995:
+        for ax in (a, b):
+            ax.text(
+                0.02,
+                0.04,
+                "force alone is at 100 % at every setting:\nfusion cannot pay off here",
+                transform=ax.transAxes,
+                fontsize=8,
+                va="bottom",
+            )
     a.legend(fontsize=8, loc="lower right", title="bands: ± SD over folds", title_fontsize=7)
     fig.savefig(path, dpi=90)
     plt.close(fig)
