@@ -132,7 +132,10 @@ def test_export_fills_a_new_folder_and_replaces_only_its_own_with_force(session,
     mine = tmp_path / "mine"
     mine.mkdir()
     (mine / "thesis.tex").write_text("x")
-    refused(run("export", str(session), "--to", "csv", "--out", str(mine)), "not an export")
+    refused(
+        run("export", str(session), "--to", "csv", "--out", str(mine)),
+        "holds what export did not write (thesis.tex)",
+    )
     assert (mine / "thesis.tex").read_text() == "x"
 
 
@@ -444,3 +447,30 @@ def test_a_calibration_with_mistyped_intrinsics_is_refused(tmp_path, field, valu
     path.write_text(json.dumps(data))
     with pytest.raises(CalibrationError, match=message):
         load_calibration(path)
+
+
+def test_report_force_never_takes_what_the_report_did_not_write(tmp_path):
+    out = tmp_path / "report"
+    out.mkdir()
+    for name in ("report.md", "metrics.json", "fig_pca.png"):
+        (out / name).write_text("an earlier report's")
+    (out / "notes.txt").write_text("the operator's notes")
+    session = out / "session1"
+    session.mkdir()
+    (session / "session.sqlite").write_bytes(b"16 probes")
+    before = sorted(p.relative_to(out) for p in out.rglob("*"))
+    done = run("report", "--quick", "--out", str(out), "--force")
+    refused(done, "holds what report did not write (notes.txt, session1/)", "move those away")
+    assert sorted(p.relative_to(out) for p in out.rglob("*")) == before
+    assert (session / "session.sqlite").read_bytes() == b"16 probes"
+
+
+def test_export_names_what_it_did_not_write_in_its_folder(tmp_path, recorded):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "features.csv").write_text("an earlier export's")
+    (out / "thesis.docx").write_text("not the export's")
+    done = run("export", str(recorded), "--to", "csv", "--out", str(out), "--force")
+    refused(done, "holds what export did not write (thesis.docx)")
+    assert (out / "thesis.docx").read_text() == "not the export's"
+    assert (out / "features.csv").read_text() == "an earlier export's"

@@ -42,11 +42,13 @@ def check_output(
     is_own: Callable[[Path], bool],
     force: bool,
     directory: bool = False,
+    foreign: Callable[[Path], list[str]] | None = None,
 ) -> Path:
     """Refuse (``OutputError``, nothing written) ``path`` as the output of a command that
     writes ``what``, if it lies in a session, or exists and is not ``what`` (``is_own``),
     or is ``what`` and ``force`` is off. ``directory``: the output is a folder, and an
-    empty existing one is fine. Returns the path, resolved."""
+    empty existing one is fine; ``foreign(folder)`` names what in it the command did not
+    write, for the refusal. Returns the path, resolved."""
     resolved = path.expanduser().resolve()
     session = session_holding(resolved if resolved.exists() else resolved.parent)
     if session is not None:
@@ -65,6 +67,15 @@ def check_output(
         raise OutputError(f"{path} is a folder; --out names the {what} file to write")
     a_what = f"{'an' if what[0] in 'aeiou' else 'a'} {what}"
     if not is_own(resolved):
+        strangers = foreign(resolved) if foreign is not None and resolved.is_dir() else []
+        if strangers:
+            shown = ", ".join(strangers[:5]) + (
+                f" and {len(strangers) - 5} more" if len(strangers) > 5 else ""
+            )
+            raise OutputError(
+                f"{path} holds what {what} did not write ({shown}): it is left alone; "
+                "move those away or choose another --out"
+            )
         raise OutputError(
             f"{path} exists and is not {a_what} delineate wrote: it is left alone; "
             "choose another --out"
@@ -157,19 +168,46 @@ def is_calibration_file(path: Path) -> bool:
 EXPORT_PATTERNS = ("features.csv", "features.parquet", "*.wav", "*.ply", "*.mcap")
 
 
+def export_strangers(path: Path) -> list[str]:
+    """What in the folder ``path`` ``export`` did not write (a folder's name ends in /)."""
+    return sorted(
+        entry.name + ("/" if entry.is_dir() else "")
+        for entry in path.iterdir()
+        if not (
+            (entry.is_file() and any(entry.match(pattern) for pattern in EXPORT_PATTERNS))
+            or (entry.is_dir() and entry.name.startswith(".export."))
+        )
+    )
+
+
 def is_export_folder(path: Path) -> bool:
     """Whether ``path`` holds nothing but what ``export`` writes (a scratch folder of
     an export that was cut short included)."""
-    return all(
-        (entry.is_file() and any(entry.match(pattern) for pattern in EXPORT_PATTERNS))
-        or (entry.is_dir() and entry.name.startswith(".export."))
+    return not export_strangers(path)
+
+
+REPORT_PATTERNS = ("report.md", "metrics.json", "fig_*.png")
+"""Every file ``report`` writes; a folder holding anything else is not its to replace."""
+
+
+def report_strangers(path: Path) -> list[str]:
+    """What in the folder ``path`` ``report`` did not write (a folder's name ends in /)."""
+    return sorted(
+        entry.name + ("/" if entry.is_dir() else "")
         for entry in path.iterdir()
+        if not (entry.is_file() and any(entry.match(p) for p in REPORT_PATTERNS))
     )
 
 
 def is_report_folder(path: Path) -> bool:
-    """Whether ``path`` is a folder ``report`` wrote (its report.md and metrics.json)."""
-    return (path / "report.md").is_file() and (path / "metrics.json").is_file()
+    """Whether ``path`` is a folder ``report`` wrote: its report.md and metrics.json, and
+    nothing but the report's own files (``REPORT_PATTERNS``), so that ``--force``, which
+    replaces the whole folder, never takes anything else with it."""
+    return (
+        (path / "report.md").is_file()
+        and (path / "metrics.json").is_file()
+        and not report_strangers(path)
+    )
 
 
 SWEEP_SPEC_COPY = "sweep.toml"

@@ -75,11 +75,23 @@ def report(
         json_output: Print metrics.json to stdout as well.
         force: Replace a folder an earlier report wrote (nothing else is ever replaced).
     """
-    from app.bench.outputs import check_output, is_report_folder, write_directory_atomically
+    from app.bench.outputs import (
+        check_output,
+        is_report_folder,
+        report_strangers,
+        write_directory_atomically,
+    )
     from app.experiments.report import run_report
     from hardware.sim.noise import noise_profile
 
-    target = check_output(out, what="report", is_own=is_report_folder, force=force, directory=True)
+    target = check_output(
+        out,
+        what="report",
+        is_own=is_report_folder,
+        force=force,
+        directory=True,
+        foreign=report_strangers,
+    )
     with write_directory_atomically(target) as folder:
         metrics = run_report(folder, quick=quick, seed=seed, noise=noise_profile(noise))
     if json_output:

@@ -345,10 +345,17 @@ def export(
         force: Replace files of the same names an earlier export wrote (nothing else is
             ever replaced).
     """
-    from app.bench.outputs import check_output, is_export_folder
+    from app.bench.outputs import check_output, export_strangers, is_export_folder
 
     # an earlier export's folder takes more formats; a file it holds is replaced with --force
-    target = check_output(out, what="export", is_own=is_export_folder, force=True, directory=True)
+    target = check_output(
+        out,
+        what="export",
+        is_own=is_export_folder,
+        force=True,
+        directory=True,
+        foreign=export_strangers,
+    )
     created = not target.exists()
     target.mkdir(parents=True, exist_ok=True)
     try:
