@@ -118,6 +118,11 @@ def main(argv: list[str] | None = None) -> None:
             raise
         print(f"delineate: error: {describe_failure(error)}", file=sys.stderr)
         raise SystemExit(2) from None
+    except KeyboardInterrupt:
+        if debug:
+            raise
+        print("delineate: stopped (Ctrl-C)", file=sys.stderr)
+        raise SystemExit(130) from None
 
 
 if __name__ == "__main__":

@@ -1297,16 +1297,17 @@ def test_the_login_lock_holds_across_reconnects_sockets_and_addresses(tmp_path: 
         bench.close()
 
 
-def _start_cli(args: list[str], tmp_path: Path) -> subprocess.Popen[str]:
-    """``delineate ARGS`` with Ctrl-C at its default (see the serial bench's serve test);
-    a process that does not stop is made to print every thread's stack (SIGABRT)."""
+def _start_cli(args: list[str], tmp_path: Path, sigint: str = "SIG_DFL") -> subprocess.Popen[str]:
+    """``delineate ARGS`` with Ctrl-C at its default (see the serial bench's serve test),
+    or ignored (``sigint="SIG_IGN"``: as a background job inherits it); a process that
+    does not stop is made to print every thread's stack (SIGABRT)."""
     import os
 
     exe = Path(sys.executable).with_name("delineate")
-    default_sigint = "import os, signal, sys; signal.signal(signal.SIGINT, signal.SIG_DFL); "
-    default_sigint += "os.execv(sys.argv[1], sys.argv[1:])"
+    start = f"import os, signal, sys; signal.signal(signal.SIGINT, signal.{sigint}); "
+    start += "os.execv(sys.argv[1], sys.argv[1:])"
     return subprocess.Popen(
-        [sys.executable, "-c", default_sigint, str(exe), *args],
+        [sys.executable, "-c", start, str(exe), *args],
         stdout=subprocess.PIPE,
         stderr=(tmp_path / f"{args[0]}-stderr.txt").open("w"),
         text=True,
@@ -1398,6 +1399,34 @@ def test_serve_and_review_stop_on_ctrl_c_right_after_hostile_browsers(
             serve.kill()
     print(f"seconds from Ctrl-C to exit: {stops}")
     assert set(stops) == {"serve", "review"}
+
+
+def test_serve_and_review_stop_on_ctrl_c_when_started_with_it_ignored(
+    tmp_path: Path, concentric_model_path: Path
+) -> None:
+    """Started in the background (nohup, a CI runner), a process inherits SIGINT ignored;
+    serve and review install their own, so Ctrl-C still stops them, quietly."""
+    session = tmp_path / "session"
+    args = ["--port", "0", "--no-observer-key"]
+    model = str(concentric_model_path)
+    serve = _start_cli(
+        ["serve", "--scene", "concentric", "--session", str(session), "--model", model, *args],
+        tmp_path,
+        sigint="SIG_IGN",
+    )
+    try:
+        _port_from_banner(serve, "console")
+        _stop_with_ctrl_c(serve, tmp_path, "serve")
+    finally:
+        if serve.poll() is None:
+            serve.kill()
+    review = _start_cli(["review", str(session), *args], tmp_path, sigint="SIG_IGN")
+    try:
+        _port_from_banner(review, "review")
+        _stop_with_ctrl_c(review, tmp_path, "review")
+    finally:
+        if review.poll() is None:
+            review.kill()
 
 
 if __name__ == "__main__":

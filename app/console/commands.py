@@ -24,6 +24,14 @@ if TYPE_CHECKING:
     from app.console.access.keys import Keys
 
 
+def stop_on_ctrl_c() -> None:
+    """Make Ctrl-C (SIGINT) raise ``KeyboardInterrupt`` whatever this process inherited:
+    started in the background (``nohup``, ``&``, a CI runner, some service managers) it
+    inherits SIGINT ignored, and a console that never stops on Ctrl-C is one that gets
+    killed instead."""
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+
+
 @contextlib.contextmanager
 def until_stopped() -> Iterator[threading.Event]:
     """A block that Ctrl-C (SIGINT, anywhere in it) or SIGTERM (what `kill` and service
@@ -84,6 +92,7 @@ def serve(
     from app.recording.scan import workspace_of
     from app.recording.session import new_session_dir
 
+    stop_on_ctrl_c()
     keys, keys_file = access_keys(access_file, no_observer_key, host, public_url)
     bench_config = bench_config_of(bench, serial_port, scene, 0, bench_file)
     if isinstance(bench_config, SimBenchConfig):
@@ -187,6 +196,7 @@ def review(
     """
     from app.console.review_app import open_review
 
+    stop_on_ctrl_c()
     keys, keys_file = access_keys(access_file, no_observer_key, host, public_url)
     app = open_review(
         path,
