@@ -4,10 +4,12 @@ The procedure (the paper's, made automatic): for every stage point of a grid ove
 calibration target, the tool touches off the surface below it (a gentle guarded probe:
 the contact height is the spot's stage z; the laser is concentric with the shaft, so the
 spot's stage x, y are the tool's), lifts to ``capture_height_mm`` above it, and takes
-``frames_per_point`` frames. In each frame the spot is found, its depth read and
-deprojected; the median over the frames is the camera point. The similarity transform
-stage <- camera is fitted by SVD (Umeyama) with outlier rejection, and reported with its
-residuals and a leave-one-out error.
+``frames_per_point`` frames ``frame_spacing_s`` apart (so that they meet several of the
+depth image's modes). In each frame the spot is found, its depth read and deprojected;
+the median over the frames is the camera point. The similarity transform stage <- camera
+is fitted by SVD (Umeyama) with outlier rejection, and reported with its residuals and a
+leave-one-out error. Where a click on the cloud then sends the tip is
+``app.bench.targeting``'s.
 
 The calibration file is versioned JSON: the 4x4 ``stage_from_camera`` (mm), the
 intrinsics and serial of the camera it was made with, the date and the statistics.
