@@ -75,6 +75,28 @@ def test_a_session_has_one_writer_at_a_time(tmp_path):
     Session.open(tmp_path / "s").close()
 
 
+def test_no_other_path_to_a_live_session_gives_a_second_writer(tmp_path):
+    """A folder whose session.sqlite links to a session being written is the same
+    session: it takes the same lock; a hard link (another name of the same file) is
+    refused outright."""
+    live = Session.create(tmp_path / "live", {})
+    job = live.add_job("scan", {"plan": {}})
+    live.set_job_state(job, "running")
+    alias = tmp_path / "alias"
+    alias.mkdir()
+    (alias / "session.sqlite").symlink_to(tmp_path / "live" / "session.sqlite")
+    assert session_module.session_in_use(alias)
+    with pytest.raises(SessionError, match="open for writing by process"):
+        Session.open(alias)
+    hard = tmp_path / "hard"
+    hard.mkdir()
+    os.link(tmp_path / "live" / "session.sqlite", hard / "session.sqlite")
+    with pytest.raises(SessionError, match="has 2 hard links: a session is written through one"):
+        Session.open(hard)
+    assert live.job(job)["state"] == "running"  # neither alias touched the live job
+    live.close()
+
+
 def test_jobs_queued_behind_a_crash_are_interrupted_too_oldest_first(tmp_path):
     session = Session.create(tmp_path / "s", {})
     done, running, queued_a, queued_b = (session.add_job("scan", {"plan": {}}) for _ in range(4))

@@ -154,9 +154,27 @@ def new_session_dir(parent: Path | None = None) -> Path:
     return path
 
 
+def _lock_path(directory: Path) -> Path:
+    """The writer lock of the session in ``directory``: beside the database file itself
+    (symbolic links resolved), so that no other path to the same database, a folder whose
+    ``session.sqlite`` links to this one, takes another lock."""
+    database = directory / DB_NAME
+    if database.exists() or database.is_symlink():
+        return database.resolve().parent / LOCK_NAME
+    return directory.resolve() / LOCK_NAME
+
+
 def _lock_writer(directory: Path) -> io.TextIOWrapper:
-    """Take the session's writer lock (held until the returned file is closed)."""
-    path = directory / LOCK_NAME
+    """Take the session's writer lock (held until the returned file is closed). A
+    database with more than one hard link is refused: another name of the same file
+    would be another lock."""
+    database = directory / DB_NAME
+    if database.exists() and database.stat().st_nlink > 1:
+        raise SessionError(
+            f"{database} has {database.stat().st_nlink} hard links: a session is written "
+            "through one path only; copy the session instead of linking it"
+        )
+    path = _lock_path(directory)
     handle = open(path, "a+", encoding="utf-8")  # held open: it is the lock
     try:
         fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -177,7 +195,7 @@ def _lock_writer(directory: Path) -> io.TextIOWrapper:
 
 def session_in_use(directory: Path) -> bool:
     """Whether a live process holds the session open for writing."""
-    path = directory / LOCK_NAME
+    path = _lock_path(directory)
     if not path.exists():
         return False
     try:
