@@ -251,6 +251,24 @@ def test_chromium_over_https_enters_as_operator_and_sees_the_live_cloud_over_wss
     _no_secrets_anywhere(remote)
 
 
+def test_the_page_through_the_proxy_carries_the_security_headers_once(
+    tls: Tls, remote: Remote
+) -> None:
+    """nginx sends the console's page headers itself (on its own error pages too), each
+    once, with HSTS: the ``?websocket=`` link finds the page unable to talk elsewhere."""
+    import urllib.request
+
+    from app.console.access.page_headers import CONTENT_SECURITY_POLICY
+
+    with urllib.request.urlopen(remote.proxy.public_url + "/", context=tls.context) as page:
+        headers = page.headers
+        assert page.status == 200
+    assert headers.get_all("Content-Security-Policy") == [CONTENT_SECURITY_POLICY]
+    assert headers.get_all("X-Frame-Options") == ["DENY"]
+    assert headers.get_all("Referrer-Policy") == ["no-referrer"]
+    assert headers.get_all("Strict-Transport-Security") == ["max-age=31536000"]
+
+
 def test_through_the_proxy_only_invited_browsers_of_its_origin_get_the_scan(
     remote: Remote, tls: Tls
 ) -> None:

@@ -21,6 +21,7 @@ import trimesh
 import viser
 import viser.transforms as vtf
 
+from app.console.access import page_headers
 from app.console.access.guard import ConsoleGuard, install_guard
 from app.console.access.keys import allowed_origins, origin_of
 from app.console.cloud_stream import CloudStream
@@ -153,6 +154,7 @@ def start_console(
             ExposedBindWarning,
             stacklevel=2,
         )
+    page_headers.install()  # before viser starts serving its page
     server = viser.ViserServer(host=host, port=port, label="delineate", verbose=False)
     bound = server.get_port()
     origins = allowed_origins(host, bound, public_url=public_url, urls=direct_urls(host, bound))

@@ -29,6 +29,7 @@ from pathlib import Path
 from urllib.parse import urlsplit
 
 from app.console.access.keys import origin_of
+from app.console.access.page_headers import CONTENT_SECURITY_POLICY
 
 SITE_FILE = "delineate-nginx-site.conf"
 STANDALONE_FILE = "nginx.conf"
@@ -111,6 +112,8 @@ server {{
 
     access_log {access_log} delineate;
     add_header Strict-Transport-Security "max-age=31536000" always;
+    add_header Content-Security-Policy "{CONTENT_SECURITY_POLICY}" always;
+    add_header X-Frame-Options DENY always;
     add_header Referrer-Policy no-referrer always;
     add_header X-Content-Type-Options nosniff always;
     client_max_body_size 1m;
@@ -123,6 +126,11 @@ server {{
         proxy_set_header Host $host;
         proxy_set_header X-Real-IP $remote_addr;
         proxy_set_header X-Forwarded-Proto https;
+        # the console's own page headers, sent once, by nginx (error pages included)
+        proxy_hide_header Content-Security-Policy;
+        proxy_hide_header X-Frame-Options;
+        proxy_hide_header Referrer-Policy;
+        proxy_hide_header X-Content-Type-Options;
         proxy_buffering off;
         proxy_request_buffering off;
         proxy_buffer_size 256k;  # a socket's frames pass through it: a live cloud fits
