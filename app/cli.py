@@ -95,10 +95,25 @@ data, a timeout): one line on stderr and exit code 2. Anything else is a bug: a
 traceback. ``--debug`` (or ``DELINEATE_DEBUG=1``) shows the traceback always."""
 
 
+def use_the_environments_kernel_cache() -> None:
+    """Point numba at the kernels ``tools/dev setup`` compiled into this environment
+    (``<venv>/numba-cache``, ``app.bench.kernels``) unless ``NUMBA_CACHE_DIR`` is set:
+    without it every ``delineate`` process compiles librosa's MFCC kernels again (about
+    20 s of a core before its first probe). Called before anything imports numba."""
+    import os
+    from pathlib import Path
+
+    cache = Path(sys.prefix) / "numba-cache"
+    if "NUMBA_CACHE_DIR" not in os.environ and cache.is_dir():
+        os.environ["NUMBA_CACHE_DIR"] = str(cache)
+
+
 def main(argv: list[str] | None = None) -> None:
     """Entry point of the ``delineate`` console script."""
     import os
     import sqlite3
+
+    use_the_environments_kernel_cache()
 
     args = list(sys.argv[1:] if argv is None else argv)
     debug = os.environ.get("DELINEATE_DEBUG", "") not in ("", "0")

@@ -121,3 +121,24 @@ def test_devices_lists_cameras_audio_inputs_and_serial_ports_as_json():
         assert device["max_input_channels"] > 0
     text = run("devices").stdout
     assert "no RealSense found" in text
+
+
+def test_the_cli_uses_the_kernels_compiled_into_its_environment(tmp_path, monkeypatch):
+    """Run outside ``tools/dev`` (``.venv/bin/delineate``), the CLI still finds the numba
+    kernels set-up compiled (a probe: 9 s instead of 42 s here), and a cache the user
+    chose stands."""
+    import os
+    import sys
+
+    from app.cli import use_the_environments_kernel_cache
+
+    monkeypatch.setattr(sys, "prefix", str(tmp_path))
+    monkeypatch.delenv("NUMBA_CACHE_DIR", raising=False)
+    use_the_environments_kernel_cache()
+    assert "NUMBA_CACHE_DIR" not in os.environ  # no cache was compiled here: numba's own
+    (tmp_path / "numba-cache").mkdir()
+    use_the_environments_kernel_cache()
+    assert os.environ["NUMBA_CACHE_DIR"] == str(tmp_path / "numba-cache")
+    monkeypatch.setenv("NUMBA_CACHE_DIR", "/somewhere/mine")
+    use_the_environments_kernel_cache()
+    assert os.environ["NUMBA_CACHE_DIR"] == "/somewhere/mine"
