@@ -168,16 +168,23 @@ def is_calibration_file(path: Path) -> bool:
 EXPORT_PATTERNS = ("features.csv", "features.parquet", "*.wav", "*.ply", "*.mcap")
 
 
-def export_strangers(path: Path) -> list[str]:
-    """What in the folder ``path`` ``export`` did not write (a folder's name ends in /)."""
+def strangers(path: Path, patterns: tuple[str, ...], scratch_prefix: str = "") -> list[str]:
+    """What in the folder ``path`` a command did not write: entries that are neither a
+    file matching one of its ``patterns`` nor (with ``scratch_prefix``) a scratch folder
+    of its own; a folder's name ends in /."""
     return sorted(
         entry.name + ("/" if entry.is_dir() else "")
         for entry in path.iterdir()
         if not (
-            (entry.is_file() and any(entry.match(pattern) for pattern in EXPORT_PATTERNS))
-            or (entry.is_dir() and entry.name.startswith(".export."))
+            (entry.is_file() and any(entry.match(pattern) for pattern in patterns))
+            or (scratch_prefix and entry.is_dir() and entry.name.startswith(scratch_prefix))
         )
     )
+
+
+def export_strangers(path: Path) -> list[str]:
+    """What in the folder ``path`` ``export`` did not write."""
+    return strangers(path, EXPORT_PATTERNS, scratch_prefix=".export.")
 
 
 def is_export_folder(path: Path) -> bool:
@@ -191,12 +198,8 @@ REPORT_PATTERNS = ("report.md", "metrics.json", "fig_*.png")
 
 
 def report_strangers(path: Path) -> list[str]:
-    """What in the folder ``path`` ``report`` did not write (a folder's name ends in /)."""
-    return sorted(
-        entry.name + ("/" if entry.is_dir() else "")
-        for entry in path.iterdir()
-        if not (entry.is_file() and any(entry.match(p) for p in REPORT_PATTERNS))
-    )
+    """What in the folder ``path`` ``report`` did not write."""
+    return strangers(path, REPORT_PATTERNS)
 
 
 def is_report_folder(path: Path) -> bool:
