@@ -396,12 +396,19 @@ def load(path: Path) -> Model:
     plug-ins are loaded first), or whose payload is not a delineate model."""
     import skops.io as sio
 
+    from analysis.model_archive import ArchiveError, ArchiveTooLarge, check_archive
+
     try:
         if not path.is_file():
             raise ModelError(f"no model file at {path}")
+        check_archive(path)
         untrusted = sio.get_untrusted_types(file=path)
     except ModelError:
         raise
+    except ArchiveTooLarge as error:
+        raise ModelError(f"{path} is refused unread: {error}") from None
+    except ArchiveError as error:
+        raise ModelError(f"{path} is not a skops model file: {error}") from None
     except PermissionError:
         raise ModelError(f"{path}: cannot read the model file (permission denied)") from None
     except Exception as error:
@@ -422,7 +429,99 @@ def load(path: Path) -> Model:
         payload = sio.load(path, trusted=list(untrusted))
     except Exception as error:
         raise ModelError(f"{path}: the model file is corrupt: {error}") from None
-    return _model_from_payload(path, payload)
+    model = _model_from_payload(path, payload)
+    _check_estimators(path, model)
+    _check_predicts(path, model)
+    return model
+
+
+def _estimator_types(estimator: Any) -> dict[str, str]:
+    """The class of ``estimator`` and of each estimator among its parameters, by
+    parameter path (``""`` for itself)."""
+    from sklearn.base import BaseEstimator
+
+    def name(value: Any) -> str:
+        return f"{type(value).__module__}.{type(value).__qualname__}"
+
+    found = {"": name(estimator)}
+    if isinstance(estimator, BaseEstimator):
+        for key, value in estimator.get_params(deep=True).items():
+            if isinstance(value, BaseEstimator):
+                found[key] = name(value)
+    return found
+
+
+def _check_estimators(path: Path, model: Model) -> None:
+    """Refuse a pipeline that is not exactly what ``train`` builds for the model's
+    kind: a ``StandardScaler`` then that kind's classifier, every estimator inside of the
+    same class (a LogisticRegression labelled ``svm`` is not an SVM)."""
+    from sklearn.pipeline import Pipeline
+    from sklearn.preprocessing import StandardScaler
+
+    if model.kind not in CLASSIFIERS and model.kind not in classifier_kinds():
+        raise ModelError(
+            f"{path}: the model's kind {model.kind!r} is none delineate trains "
+            f"({', '.join(CLASSIFIERS)})"
+        )
+    pipeline = model.pipeline
+    steps = getattr(pipeline, "steps", None)
+    if (
+        type(pipeline) is not Pipeline
+        or not isinstance(steps, list)
+        or len(steps) != 2
+        or type(steps[0][1]) is not StandardScaler
+    ):
+        raise ModelError(
+            f"{path}: the model is not a StandardScaler and a classifier, as train writes"
+        )
+    expected = _estimator_types(CLASSIFIERS[model.kind].factory(0))
+    found = _estimator_types(steps[1][1])
+    if found != expected:
+        wrong = next(
+            k for k in sorted(set(expected) | set(found)) if found.get(k) != expected.get(k)
+        )
+        raise ModelError(
+            f"{path}: a '{model.kind}' model's classifier{' ' + wrong if wrong else ''} is "
+            f"{found.get(wrong, 'missing')}, where train writes {expected.get(wrong, 'none')}"
+        )
+
+
+PROBE_BATCH = 8
+"""Rows of the synthetic batch a loaded model must classify before it is accepted."""
+
+
+def _check_predicts(path: Path, model: Model) -> None:
+    """Refuse a model that cannot classify a small synthetic batch of its feature width
+    (rows around its scaler's mean): one whose fitted internals were altered fails here,
+    not at its first use on a bench."""
+    width = len(model.feature_names)
+    scaler = model.pipeline.steps[0][1]
+    mean = np.asarray(getattr(scaler, "mean_", np.zeros(width)), dtype=float)
+    scale = np.asarray(getattr(scaler, "scale_", np.ones(width)), dtype=float)
+    rng = np.random.default_rng(0)
+    try:
+        batch = mean + scale * rng.standard_normal((PROBE_BATCH, width))
+        batch[0] = mean
+        probabilities = np.asarray(model.pipeline.predict_proba(batch), dtype=float)
+    except Exception as error:
+        raise ModelError(
+            f"{path}: the model fails on a test batch of {width} features "
+            f"({type(error).__name__}: {error}); it cannot be used"
+        ) from None
+    if probabilities.shape != (PROBE_BATCH, len(model.classes)):
+        raise ModelError(
+            f"{path}: the model gives probabilities of shape {probabilities.shape} for "
+            f"{PROBE_BATCH} probes of {len(model.classes)} classes; it cannot be used"
+        )
+    if (
+        not np.isfinite(probabilities).all()
+        or (probabilities < -1e-9).any()
+        or not np.allclose(probabilities.sum(axis=1), 1.0, atol=1e-3)
+    ):
+        raise ModelError(
+            f"{path}: the model's probabilities on a test batch are not probabilities "
+            "(not finite, negative, or not summing to 1); it cannot be used"
+        )
 
 
 def _model_from_payload(path: Path, payload: Any) -> Model:

@@ -195,13 +195,147 @@ def test_a_malformed_model_is_refused_with_the_field_named(dataset, tmp_path, ch
         load(path)
 
 
-def test_review_offers_only_the_models_that_load(dataset, tmp_path):
-    from app.console.review import review_models
+def test_review_offers_only_the_models_that_load_each_loaded_once(dataset, tmp_path, monkeypatch):
+    """Review's model list never waits for a check (the first call queues them), offers
+    the good file once checked, and re-classifying uses the model its check loaded: one
+    load per file. A file rewritten is checked again."""
+    import analysis.models
+    from app.console.model_shelf import ModelShelf
 
     rows, labels = dataset
     model, _ = train(rows, labels, kind="svm", sensors="force")
-    save(model, tmp_path / "good.skops")
+    good = save(model, tmp_path / "good.skops")
     crafted_model(tmp_path / "evil.skops", tmp_path)
     (tmp_path / "garbage.skops").write_bytes(b"PK\x03\x04 not really")
-    offered = review_models([tmp_path], [])()
-    assert [p.name for p in offered] == ["good.skops"]
+    loads: list[str] = []
+    real_load = analysis.models.load
+
+    def counted(path):
+        loads.append(path.name)
+        return real_load(path)
+
+    monkeypatch.setattr(analysis.models, "load", counted)
+    shelf = ModelShelf([tmp_path], [])
+    changes: list[int] = []
+    shelf.on_change(lambda: changes.append(1))
+    try:
+        assert shelf.wait_checked(60)
+        assert [p.name for p in shelf()] == ["good.skops"]
+        assert shelf.load(good).classes == model.classes
+        with pytest.raises(ModelError, match="DataSource"):
+            shelf.load(tmp_path / "evil.skops")
+        assert sorted(loads) == ["evil.skops", "garbage.skops", "good.skops"]
+        assert len(changes) == 3
+        save(model, good)  # rewritten: a new file to check
+        import os
+
+        os.utime(good, ns=(1, 1))
+        assert shelf.wait_checked(60)
+        assert loads.count("good.skops") == 2
+        assert [p.name for p in shelf()] == ["good.skops"]
+    finally:
+        shelf.close()
+
+
+def _with_array_header(path, shape) -> None:
+    """Rewrite the skops file ``path`` so that its ``padding`` array's header declares
+    ``shape`` (float64) while its data stays a few bytes: what a crafted file can do."""
+    import io
+    import json
+    import zipfile
+
+    with zipfile.ZipFile(path) as archive:
+        members = {info.filename: archive.read(info) for info in archive.infolist()}
+    schema = json.loads(members["schema.json"])
+    name = schema["content"]["padding"]["file"]
+    header = io.BytesIO()
+    np.lib.format.write_array_header_1_0(
+        header, {"descr": "<f8", "fortran_order": False, "shape": shape}
+    )
+    members[name] = header.getvalue() + bytes(16)
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as archive:
+        for member, data in members.items():
+            archive.writestr(member, data)
+
+
+def test_a_model_file_that_would_allocate_gigabytes_is_refused_before_loading(dataset, tmp_path):
+    """A small file whose array header declares 1.6 GB, or which names one 1 MiB array a
+    hundred times, is refused from its archive alone, with the bound in the message;
+    nothing the size of the claim is allocated."""
+    import resource
+
+    import skops.io as sio
+
+    rows, labels = dataset
+    model, _ = train(rows, labels, kind="svm", sensors="force")
+    base = {
+        "format_version": 1,
+        "pipeline": model.pipeline,
+        "kind": "svm",
+        "sensors": "force",
+        "feature_names": list(model.feature_names),
+        "classes": list(model.classes),
+        "versions": {},
+        "metrics": {},
+    }
+    declared = tmp_path / "declared.skops"
+    sio.dump({**base, "padding": np.zeros(2)}, declared)
+    _with_array_header(declared, (200_000_000,))
+    assert declared.stat().st_size < 200_000
+    repeated = tmp_path / "repeated.skops"
+    sio.dump({**base, "padding": [np.zeros(2**17)] * 100}, repeated)
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    with pytest.raises(ModelError, match=r"allocate 1,526 MiB over \d+ arrays, above the 64 MiB"):
+        load(declared)
+    with pytest.raises(ModelError, match=r"allocate 10\d MiB over 1\d\d arrays"):
+        load(repeated)
+    assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before < 50_000  # kB
+    assert "refused unread" in (is_loadable(declared) or "")
+
+
+def test_a_model_of_another_class_than_its_kind_is_refused(dataset, tmp_path):
+    """A LogisticRegression labelled ``svm`` works as a classifier but is not what
+    ``train`` writes: refused, both classes named."""
+    from sklearn.linear_model import LogisticRegression
+    from sklearn.pipeline import Pipeline
+    from sklearn.preprocessing import StandardScaler
+
+    rows, labels = dataset
+    model, _ = train(rows, labels, kind="svm", sensors="force")
+    other = Pipeline([("scale", StandardScaler()), ("classify", LogisticRegression())])
+    other.fit(model.matrix(rows), labels)
+    path = _resaved(model, tmp_path, pipeline=other)
+    with pytest.raises(
+        ModelError,
+        match=r"'svm' model's classifier is sklearn.linear_model._logistic.LogisticRegression, "
+        r"where train writes sklearn.calibration.CalibratedClassifierCV",
+    ):
+        load(path)
+
+
+@pytest.mark.parametrize(
+    ("alter", "message"),
+    [
+        ("scale", "fails on a test batch of 3 features"),
+        ("calibration", "are not probabilities"),
+    ],
+)
+def test_a_model_with_altered_internals_is_refused_at_load(dataset, tmp_path, alter, message):
+    """A model whose fitted numbers were altered passes every field check but cannot
+    classify: it is refused when loaded (and so never offered by review), not at its
+    first use on a bench."""
+    import copy
+
+    rows, labels = dataset
+    model, _ = train(rows, labels, kind="svm", sensors="force")
+    pipeline = copy.deepcopy(model.pipeline)
+    if alter == "scale":
+        pipeline.steps[0][1].scale_ = np.ones(2)
+    else:
+        for calibrated in pipeline.steps[1][1].calibrated_classifiers_:
+            for calibrator in calibrated.calibrators:
+                calibrator.a_ = np.nan
+    path = _resaved(model, tmp_path, pipeline=pipeline)
+    with pytest.raises(ModelError, match=message):
+        load(path)
+    assert message in (is_loadable(path) or "")

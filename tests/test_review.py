@@ -472,8 +472,9 @@ def test_an_unclassified_session_says_so_and_a_chosen_model_colours_it(tmp_path)
     try:
         client, panel = _reviewer(app)
         with client:
-            _wait(lambda: "not classified" in panel.info.content, 30, "the unclassified hint")
-            assert "Re-classify with" in panel.info.content
+            # the model is offered once checked (in the background): the hint follows
+            _wait(lambda: "Re-classify with" in panel.info.content, 30, "the unclassified hint")
+            assert "not classified" in panel.info.content and model.name in panel._model_choices
             client.send_gui_update(
                 _gui_id(client, "Re-classify with", "GuiDropdownMessage"), {"value": model.name}
             )

@@ -22,8 +22,9 @@ from app.console.access.admission import AccessGate
 from app.console.access.keys import Keys, KeyWatcher
 from app.console.access.roles import OperatorGate, new_token
 from app.console.control import Controller
+from app.console.model_shelf import ModelShelf
 from app.console.operator import LatestCloud, OperatorPanel
-from app.console.review import ReviewPanel, Timelines, console_sessions, review_models
+from app.console.review import ReviewPanel, Timelines, console_sessions
 from app.console.server import Console, move_camera, show_live, start_console
 from app.console.views import OPERATOR_HELP, ClientView, ViewRefresher
 from app.recording.bus import CloudFrame, EventBus, JobStateChanged
@@ -216,7 +217,7 @@ def open_console(
 
     timelines = Timelines()
     model_dirs = [session_dir.parent] + ([Path(model_path).parent] if model_path else [])
-    models = review_models(model_dirs, [Path(model_path)] if model_path else [])
+    models = ModelShelf(model_dirs, [Path(model_path)] if model_path else [])
     reviews: dict[int, ReviewPanel] = {}
 
     def _show_cloud(client_id: int, shown: bool) -> None:
@@ -306,6 +307,7 @@ def open_console(
     app._closers.append(doors.close)
     app._closers.append(writer.close)
     app._closers.append(timelines.close)
+    app._closers.append(models.close)
     app._closers.append(reader_lock.close)
     app._closers.append(bus.subscribe(on_cloud, kinds=(CloudFrame,)))
     app._closers.append(bus.subscribe(on_job, kinds=(JobStateChanged,)))

@@ -33,6 +33,8 @@ import numpy.typing as npt
 import viser
 
 from analysis.geometry import Cloud, CloudProjector, stage_crop_box_mm, voxel_decimate
+from analysis.models import ModelError
+from app.console.model_shelf import ModelShelf
 from app.console.views import ClientView
 from app.recording.bus import ProbeClassified
 from app.recording.probability_colours import probability_cmap
@@ -204,7 +206,7 @@ class ReviewPanel:
         timelines: Timelines,
         *,
         sessions: Callable[[], list[Path]],
-        models: Callable[[], list[Path]] = list,
+        models: ModelShelf | None = None,
         live_state: ScanState | None = None,
         live_cloud: Callable[[bool], None] | None = None,
         order: float = 30.0,
@@ -250,6 +252,9 @@ class ReviewPanel:
             self.reclassify_button = gui.add_button("Re-classify and compare", disabled=True)
             self.comparison = gui.add_image(np.full((8, 8, 3), 255, np.uint8), visible=False)
         self._guarded(self.list_sessions)
+        self._stop_listening = (
+            models.on_change(lambda: self._guarded(self.list_sessions)) if models else None
+        )
         self.open_button.on_click(lambda _e: self._guarded(self._open_selected))
         self.live_button.on_click(lambda _e: self._guarded(self.back_to_live))
         self.probe_slider.on_update(lambda _e: self._guarded(self._probe_moved))
@@ -267,7 +272,7 @@ class ReviewPanel:
         they were made and their probe count; what this browser picked stays picked.
         The browser is sent the lists only when they changed."""
         choices = self.timelines.catalog.labels(self.sessions())
-        model_choices = {p.name: p for p in self.models()}
+        model_choices = {p.name: p for p in self.models()} if self.models else {}
         with self._lock:
             previous, self._choices = self._choices, choices
             _offer(self.session_dropdown, choices, previous)
@@ -275,6 +280,8 @@ class ReviewPanel:
             _offer(self.model_dropdown, model_choices, previous)
             if self.timeline is not None:
                 self.reclassify_button.disabled = not model_choices
+                if self.moment is not None and bool(previous) != bool(model_choices):
+                    self.info.content = self._info_text(self.timeline, self.moment)
 
     def chosen(self) -> Path | None:
         """The session picked in this browser's list (``None``: none offered)."""
@@ -294,6 +301,8 @@ class ReviewPanel:
                 action()
         except SessionError as error:
             self.client.add_notification("Cannot open the session", str(error), color="red")
+        except ModelError as error:
+            self.client.add_notification("Cannot use the model", str(error), color="red")
         except Exception as error:
             log.exception("review action failed")
             self.client.add_notification(
@@ -365,15 +374,18 @@ class ReviewPanel:
             self._syncing = False
         self._set_time_slider(moment.time_s)
         self._draw_scene(timeline, moment)
+        self.info.content = self._info_text(timeline, moment)
+        return moment
+
+    def _info_text(self, timeline: SessionTimeline, moment: Moment) -> str:
         meta = timeline.meta
-        self.info.content = (
+        return (
             f"**{html.escape(timeline.directory.name)}** ({meta.get('bench', '?')}"
             + (f", scene {meta['scene']}" if meta.get("scene") else "")
             + f"): {moment.probes} of {timeline.probe_count} probes, "
             f"{moment.time_s:.1f} of {timeline.duration_s:.1f} s"
             + self._classification_note(timeline)
         )
-        return moment
 
     def _classification_note(self, timeline: SessionTimeline) -> str:
         """What colours the probes, said plainly when nothing recorded does."""
@@ -450,6 +462,8 @@ class ReviewPanel:
 
     def close(self) -> None:
         """Stop playing (the browser left)."""
+        if self._stop_listening is not None:
+            self._stop_listening()
         self._closed.set()
         self._playing.clear()
 
@@ -510,8 +524,6 @@ class ReviewPanel:
     def _reclassify(self) -> None:
         """Classify the probes shown with the chosen model and show both maps side by
         side; a session recorded without a classifier is coloured by it from then on."""
-        from analysis.models import load
-
         timeline = self.timeline
         if timeline is None or self.moment is None:
             raise SessionError("open a session first")
@@ -519,7 +531,9 @@ class ReviewPanel:
         path = self._model_choices.get(choice)
         if path is None:
             raise SessionError(f"no model called {choice!r} here; pick one from the list")
-        model = load(path)
+        if self.models is None:
+            raise SessionError("this review offers no models")
+        model = self.models.load(path)
         recorded = timeline.moment(self.moment.events).state  # without any re-classifying
         probes, jobs = recorded.snapshot()
         scored = ScanState(classes=tuple(model.classes))
@@ -819,38 +833,3 @@ def console_sessions(session_dir: Path) -> list[Path]:
         for path in list_session_dirs(folder):
             found.setdefault(path.resolve(), path)
     return sorted(found.values(), key=_mtime, reverse=True)
-
-
-def review_models(directories: list[Path], extra: list[Path]) -> Callable[[], list[Path]]:
-    """A function listing the ``.skops`` models in ``directories`` plus ``extra`` ones that
-    ``analysis.models.load`` accepts. A file dropped into a shared sessions folder is
-    untrusted: one that holds anything but a delineate model's types, or a malformed
-    model, is left out (and logged once), never offered to a reviewer."""
-    from analysis.models import is_loadable
-
-    verdicts: dict[tuple[Path, float, int], str | None] = {}
-
-    def acceptable(path: Path) -> bool:
-        try:
-            stat = path.stat()
-        except OSError:
-            return False
-        key = (path, stat.st_mtime, stat.st_size)
-        if key not in verdicts:
-            verdicts[key] = is_loadable(path)
-            if verdicts[key] is not None:
-                log.warning("not offering the model %s: %s", path, verdicts[key])
-        return verdicts[key] is None
-
-    def models() -> list[Path]:
-        found = list(extra)
-        for directory in directories:
-            if directory.is_dir():
-                found += sorted(directory.glob("*.skops"))
-        unique: dict[str, Path] = {}
-        for path in found:
-            if path.name not in unique and acceptable(path):
-                unique[path.name] = path
-        return list(unique.values())
-
-    return models

@@ -10,7 +10,8 @@ from typing import Any
 
 from app.console.access.admission import AccessGate
 from app.console.access.keys import Keys, KeyWatcher, new_secret
-from app.console.review import ReviewPanel, Timelines, list_session_dirs, review_models
+from app.console.model_shelf import ModelShelf
+from app.console.review import ReviewPanel, Timelines, list_session_dirs
 from app.console.server import Console, start_console
 from app.console.views import ClientView, ViewRefresher
 from app.recording.scan_state import ScanState
@@ -102,7 +103,7 @@ def open_review(
     timelines = Timelines()
     views = ViewRefresher(ScanState())
     folders = sorted({p.parent for p in sessions} | set(sessions))
-    listing = review_models(folders, list(models or []))
+    listing = ModelShelf(folders, list(models or []))
     app = ReviewApp(
         console=console, timelines=timelines, views=views, sessions=sessions, doors=doors
     )
@@ -133,6 +134,7 @@ def open_review(
     doors.on_admitted(connected)
     doors.on_left(disconnected)
     app._closers.append(doors.close)
+    app._closers.append(listing.close)
     if access_file is not None:
         watcher = KeyWatcher(
             access_file,
