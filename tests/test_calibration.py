@@ -183,6 +183,18 @@ def test_a_pose_no_camera_could_have_is_refused(calibrated, tmp_path):
     path.write_text(json.dumps(metres))
     with pytest.raises(CalibrationError, match="scales camera millimetres by 1000"):
         load_calibration(path)
+    for factor, refused in ((1.06, True), (1.03, False)):
+        scaled = json.loads(json.dumps(data))
+        scaled["stage_from_camera"] = [
+            [v * factor if j < 3 else v for j, v in enumerate(row)] if i < 3 else row
+            for i, row in enumerate(data["stage_from_camera"])
+        ]
+        path.write_text(json.dumps(scaled))
+        if refused:
+            with pytest.raises(CalibrationError, match=r"within 0\.95-1\.05"):
+                load_calibration(path)
+        else:
+            load_calibration(path)
 
 
 def test_without_a_file_the_sim_uses_the_nominal_pose_and_hardware_warns(caplog):

@@ -526,6 +526,36 @@ def test_the_full_disk_advice_works_once_space_is_freed(tmp_path, monkeypatch):
     assert indices == list(range(6))
 
 
+def test_a_duplicate_write_is_reported_as_one_not_as_a_disk_fault(tmp_path, monkeypatch):
+    """A probe row another program already wrote (what a second writer bypassing the lock
+    does) fails the job with a message saying so, not "check the disk"; the probes
+    committed before are kept."""
+    import app.recording.session as session_module
+
+    bench = SimBench("materials", seed=0)
+    plan = raster(bench.scene.sample("pla5").center_xy_mm, 2, 2, 1.0)
+    real_record = Session.record_probe
+
+    def someone_else_wrote_probe_2(self, job_id, index, *args, **kwargs):
+        if index == 2:
+            with sqlite3.connect(self.directory / "session.sqlite") as other:
+                other.execute(
+                    "INSERT INTO probes (job_id, idx, x_mm, y_mm, started_s, ended_s, "
+                    "stop_reason, features) VALUES (?, ?, 0, 0, 0, 0, '', '{}')",
+                    (job_id, index),
+                )
+        return real_record(self, job_id, index, *args, **kwargs)
+
+    monkeypatch.setattr(session_module.Session, "record_probe", someone_else_wrote_probe_2)
+    failed = _scan(tmp_path, bench, plan)
+    assert failed.state == "failed"
+    assert "refused a write as a duplicate" in failed.message
+    assert "UNIQUE" in failed.message and "check the disk" not in failed.message
+    reader = SessionReader(tmp_path / "s")
+    (job,) = reader.jobs()
+    assert [p["index"] for p in reader.probes(job["id"])][:2] == [0, 1]
+
+
 def test_a_scan_stopped_by_its_force_limit_is_not_continued(tmp_path):
     from app.recording.scan import resume_scan
 

@@ -204,8 +204,12 @@ def _intrinsics(path: Path, table: Any) -> CameraIntrinsics:
 MAX_CAMERA_DISTANCE_MM = 3000.0
 """The farthest a calibrated camera may sit from the stage's origin, mm: the D435i's
 depth is specified to 3 m, and the bench's camera looks from about 350 mm."""
-SCALE_RANGE = (0.5, 2.0)
-"""The similarity's scale a calibration file may hold (a fit gives about 1)."""
+SCALE_RANGE = (0.95, 1.05)
+"""The similarity's scale a calibration file may hold. Both frames are in millimetres, so
+a fit gives 1 up to the camera's depth-scale error: Intel specifies the D435i's absolute
+depth error as under 2 % at 2 m (an out-of-box D435 read 980.7 mm for 1,000 mm), and the
+fit over the spot's 27 points averages its noise; 5 % off means a unit slip or a broken
+fit, not a camera."""
 
 
 def load_calibration(path: Path) -> Calibration:
@@ -263,7 +267,7 @@ def load_calibration(path: Path) -> Calibration:
         raise CalibrationError(
             f"{path}: stage_from_camera scales camera millimetres by {scale:.4g}; a fit "
             f"is within {SCALE_RANGE[0]:g}-{SCALE_RANGE[1]:g} (metres for millimetres "
-            "gives 1000)"
+            "gives 1000); calibrate again"
         )
     return Calibration(
         stage_from_camera=matrix,

@@ -123,6 +123,13 @@ def write_failure(directory: Path, error: BaseException) -> SessionWriteError:
     import errno
 
     text = str(error)
+    if isinstance(error, sqlite3.IntegrityError):
+        return SessionWriteError(
+            f"the session {directory} refused a write as a duplicate ({text}): something "
+            "other than this scan wrote into its database (the writer lock keeps out "
+            "delineate's own commands, not a program editing the file). Everything committed "
+            "before is kept; stop whatever else writes to it before scanning into it again"
+        )
     full = "full" in text.lower() or getattr(error, "errno", None) == errno.ENOSPC
     what = "the disk is full" if full else f"a write failed ({text})"
     advice = (
