@@ -126,7 +126,11 @@ def test_export_fills_a_new_folder_and_replaces_only_its_own_with_force(session,
     assert run("export", str(session), "--to", "csv", "--out", str(out)).returncode == 0
     assert (out / "features.csv").is_file()
     assert run("export", str(session), "--to", "parquet", "--out", str(out)).returncode == 0
-    assert sorted(p.name for p in out.iterdir()) == ["features.csv", "features.parquet"]
+    assert sorted(p.name for p in out.iterdir()) == [
+        ".delineate-manifest.json",
+        "features.csv",
+        "features.parquet",
+    ]
     refused(run("export", str(session), "--to", "csv", "--out", str(out)), "--force")
     assert run("export", str(session), "--to", "csv", "--out", str(out), "--force").returncode == 0
     mine = tmp_path / "mine"
@@ -463,6 +467,33 @@ def test_report_force_never_takes_what_the_report_did_not_write(tmp_path):
     refused(done, "holds what report did not write (notes.txt, session1/)", "move those away")
     assert sorted(p.relative_to(out) for p in out.rglob("*")) == before
     assert (session / "session.sqlite").read_bytes() == b"16 probes"
+
+
+def test_a_file_named_like_the_reports_own_but_not_in_its_manifest_is_kept(tmp_path):
+    """The report's manifest, not its file patterns, says what --force may replace: a
+    figure the operator saved as fig_mine.png beside an earlier report is refused by
+    name; so is an export folder's wav that export never wrote."""
+    out = tmp_path / "report"
+    out.mkdir()
+    for name in ("report.md", "metrics.json", "fig_pca.png"):
+        (out / name).write_text("an earlier report's")
+    (out / ".delineate-manifest.json").write_text(
+        json.dumps({"written_by": "report", "files": ["report.md", "metrics.json", "fig_pca.png"]})
+    )
+    (out / "fig_mine.png").write_text("the operator's own figure")
+    refused(run("report", "--quick", "--out", str(out), "--force"), "(fig_mine.png)")
+    assert (out / "fig_mine.png").read_text() == "the operator's own figure"
+
+
+def test_export_keeps_a_manifest_and_refuses_a_file_it_did_not_list(tmp_path, session):
+    out = tmp_path / "out"
+    assert run("export", str(session), "--to", "csv", "--out", str(out)).returncode == 0
+    manifest = json.loads((out / ".delineate-manifest.json").read_text())
+    assert manifest["files"] == ["features.csv"]
+    (out / "interview.wav").write_text("not the export's")
+    done = run("export", str(session), "--to", "wav", "--out", str(out), "--force")
+    refused(done, "holds what export did not write (interview.wav)")
+    assert (out / "interview.wav").read_text() == "not the export's"
 
 
 def test_export_names_what_it_did_not_write_in_its_folder(tmp_path, recorded):

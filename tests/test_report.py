@@ -44,6 +44,9 @@ def test_quick_report_writes_every_artifact(quick_report):
     assert boundary["mean_error_mm"] < 3.0  # the true TPU edge is 14 mm from the centre
     # the polyline's probes are classified as the tissue they really pressed on
     assert metrics["tissue"]["agreement_with_truth"] >= 0.9 and metrics["tissue"]["probes"] >= 20
+    manifest = json.loads((tmp_path / ".delineate-manifest.json").read_text())
+    assert manifest["written_by"] == "report"  # what --force may replace, and nothing else
+    assert set(manifest["files"]) == {"report.md", "metrics.json", *FIGURES}
     report = (tmp_path / "report.md").read_text()
     for figure in FIGURES:
         assert f"({figure})" in report

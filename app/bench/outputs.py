@@ -3,13 +3,16 @@
 ``train --out``, ``export --out``, ``calibrate --out`` and ``report --out`` check their
 target here before any work is done: a path inside a session directory (one holding
 ``session.sqlite``) is refused, and so is an existing file or folder that is not of the
-command's own kind; one of its own kind is replaced only with ``--force``. What they
+command's own kind; one of its own kind is replaced only with ``--force``. A folder
+``report`` or ``export`` writes keeps a manifest of their files (:data:`MANIFEST_NAME`):
+anything else in it makes them refuse, naming it. What they
 write goes through :func:`write_atomically`, so a crash leaves the old file or the new
 one, never half of either.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import tempfile
@@ -168,17 +171,53 @@ def is_calibration_file(path: Path) -> bool:
 EXPORT_PATTERNS = ("features.csv", "features.parquet", "*.wav", "*.ply", "*.mcap")
 
 
-def strangers(path: Path, patterns: tuple[str, ...], scratch_prefix: str = "") -> list[str]:
-    """What in the folder ``path`` a command did not write: entries that are neither a
-    file matching one of its ``patterns`` nor (with ``scratch_prefix``) a scratch folder
-    of its own; a folder's name ends in /."""
-    return sorted(
-        entry.name + ("/" if entry.is_dir() else "")
-        for entry in path.iterdir()
-        if not (
-            (entry.is_file() and any(entry.match(pattern) for pattern in patterns))
-            or (scratch_prefix and entry.is_dir() and entry.name.startswith(scratch_prefix))
+MANIFEST_NAME = ".delineate-manifest.json"
+"""The list a folder-writing command (``report``, ``export``) keeps of the files it
+wrote there; only those are ever replaced."""
+
+
+def read_manifest(folder: Path) -> set[str] | None:
+    """The names the manifest in ``folder`` lists, or ``None`` if it has none (a folder
+    an older delineate wrote) or one that cannot be read as a list of names."""
+    try:
+        data = json.loads((folder / MANIFEST_NAME).read_text())
+    except (OSError, ValueError):
+        return None
+    files = data.get("files") if isinstance(data, dict) else None
+    if not isinstance(files, list) or not all(isinstance(n, str) for n in files):
+        return None
+    return set(files)
+
+
+def record_in_manifest(folder: Path, names: list[str], *, command: str) -> None:
+    """Add ``names`` (files ``command`` just wrote into ``folder``) to its manifest."""
+    listed = read_manifest(folder) or set()
+    with write_atomically(folder / MANIFEST_NAME) as temporary:
+        temporary.write_text(
+            json.dumps({"written_by": command, "files": sorted(listed | set(names))}, indent=1)
         )
+
+
+def strangers(path: Path, patterns: tuple[str, ...], scratch_prefix: str = "") -> list[str]:
+    """What in the folder ``path`` a command did not write: entries its manifest does not
+    list (in a folder without one, an older delineate's: files matching none of its
+    ``patterns``), other than (with ``scratch_prefix``) a scratch folder of its own; a
+    folder's name ends in /."""
+    listed = read_manifest(path)
+
+    def own(entry: Path) -> bool:
+        if entry.name == MANIFEST_NAME:
+            return True
+        if scratch_prefix and entry.is_dir() and entry.name.startswith(scratch_prefix):
+            return True
+        if not entry.is_file():
+            return False
+        if listed is not None:
+            return entry.name in listed
+        return any(entry.match(pattern) for pattern in patterns)
+
+    return sorted(
+        entry.name + ("/" if entry.is_dir() else "") for entry in path.iterdir() if not own(entry)
     )
 
 

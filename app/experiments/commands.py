@@ -78,6 +78,7 @@ def report(
     from app.bench.outputs import (
         check_output,
         is_report_folder,
+        record_in_manifest,
         report_strangers,
         write_directory_atomically,
     )
@@ -94,6 +95,7 @@ def report(
     )
     with write_directory_atomically(target) as folder:
         metrics = run_report(folder, quick=quick, seed=seed, noise=noise_profile(noise))
+        record_in_manifest(folder, [p.name for p in folder.iterdir()], command="report")
     if json_output:
         print(json.dumps(metrics))
     else:

@@ -374,7 +374,7 @@ def export(
 def _export_into(
     session: Path, to: Literal["parquet", "csv", "wav", "ply", "mcap"], target: Path, force: bool
 ) -> None:
-    from app.bench.outputs import OutputError, move_into
+    from app.bench.outputs import OutputError, move_into, record_in_manifest
     from app.recording.export import export_session
 
     if to == "mcap" and (target / f"{session.resolve().name}.mcap").exists() and not force:
@@ -388,6 +388,7 @@ def _export_into(
         if bar is not None:
             bar.close()
         move_into(written, target, force=force)
+        record_in_manifest(target, [f.name for f in written], command="export")
     print(f"wrote {len(written)} file(s) to {target}")
     if left_out:
         print(f"left out ({len(left_out)}; the rest is in the file):")
