@@ -1269,7 +1269,7 @@ def test_the_login_lock_holds_across_reconnects_sockets_and_addresses(tmp_path: 
         )
 
         # many addresses together: after GLOBAL_MAX_FAILURES wrong tokens in a minute,
-        # every login waits, from an address that never guessed too
+        # every address that guessed waits; one that never guessed logs in at once
         so_far = MAX_ATTEMPTS + 2
         k = 10
         while so_far < roles_module.GLOBAL_MAX_FAILURES:
@@ -1278,13 +1278,14 @@ def test_the_login_lock_holds_across_reconnects_sockets_and_addresses(tmp_path: 
                 assert _try_token(guesser, "wrong-many-xxxxxxxxxx").startswith("wrong token")
                 so_far += 1
             k += 1
-        fresh = browser("127.0.0.99")
-        refusal = _try_token(fresh, app.token)
+        late = browser(f"127.0.0.{k}")  # a guesser's first wrong token, then the right one
+        assert _try_token(late, "wrong-late-xxxxxxxxxx").startswith("wrong token")
+        assert any("locked for every address that guessed" in line for line in lines.lines)
+        refusal = _try_token(late, app.token)
         assert refusal.startswith("locked: too many wrong tokens from several addresses"), refusal
-        assert any("locked for everyone" in line for line in lines.lines)
         assert roles.operator is None
-        # a minute on, the right token from there makes it the operator
-        clock.now += roles_module.GLOBAL_WINDOW_S + 1.0
+        # an address that never guessed is not held back: the operator logs in
+        fresh = browser("127.0.0.99")
         fresh.send_gui_update(fresh.gui_id("Operator token"), {"value": app.token})
         fresh.click_button(fresh.gui_id("Become operator"))
         _wait(lambda: roles.operator is not None, 30, "the login from 127.0.0.99")

@@ -47,9 +47,13 @@ def test_the_login_limiter_keys_backs_off_trusts_and_forgets():
     assert locks[r.MAX_ATTEMPTS - 1 : r.MAX_ATTEMPTS + 2] == [30.0, 60.0, 120.0]
     assert locks[-1] == r.LONGEST_LOCK_S
     assert limiter.failures("::ffff:10.0.0.1") == limiter.failures("10.0.0.1") > 2000
-    # an address the right token came from is not held back by the limit for everyone
+    # 2000 failures in this minute: an address that guessed once is held back by the
+    # limit for all addresses; one that never guessed, or that the right token came
+    # from, is not (so guessers cannot lock the operator out)
+    limiter.failed("10.0.0.4")
+    assert limiter.wait_s("10.0.0.4")[1] == "everyone"
+    assert limiter.wait_s("10.0.0.3") == (0.0, "")
     limiter.succeeded("10.0.0.2")
-    assert limiter.wait_s("10.0.0.3")[1] == "everyone"  # 2000 failures in this minute
     assert limiter.wait_s("10.0.0.2") == (0.0, "")
     # a day without wrong tokens forgets an address's count
     now[0] += r.FORGET_AFTER_S + 1.0

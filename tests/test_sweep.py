@@ -254,21 +254,10 @@ def test_a_sweep_writes_one_row_per_task_and_budget_and_says_what_it_found(one_w
         assert (out / "plots" / f"{scene}-evidence.png").stat().st_size > 10_000
 
 
-def test_two_workers_give_the_same_rows_as_one(one_worker, tiny_spec, tmp_path):
-    reference = one_worker[1]
-    temp = short_temp_dir()
-    try:
-        done = sweep(tiny_spec, tmp_path / "two", "--workers", "2", "--ray-temp-dir", str(temp))
-    finally:
-        shutil.rmtree(temp, ignore_errors=True)
-    assert done.returncode == 0, done.stderr[-3000:]
-    rows = read_rows(tmp_path / "two" / "rows.parquet")
-    assert results_only(rows) == results_only(reference)
-    assert {r["task_wall_s"] for r in rows} != {None}  # the timing columns are there
-    assert set(TIMING_COLUMNS) <= set(rows[0])
-
-
 def test_a_stopped_sweep_resumes_to_the_same_table(one_worker, tiny_spec, tmp_path):
+    """Ctrl-C on a sweep of two workers keeps every finished task's rows; run again, it
+    runs only the rest, and the table is the one a single worker gives (so two workers
+    give the same rows as one)."""
     reference = one_worker[1]
     out = tmp_path / "stopped"
     temp = short_temp_dir()
@@ -307,7 +296,10 @@ def test_a_stopped_sweep_resumes_to_the_same_table(one_worker, tiny_spec, tmp_pa
         shutil.rmtree(temp, ignore_errors=True)
     assert done.returncode == 0, done.stderr[-3000:]
     assert f"8 tasks: {len(kept)} done before, {8 - len(kept)} run now" in done.stderr
-    assert results_only(read_rows(table)) == results_only(reference)
+    rows = read_rows(table)
+    assert results_only(rows) == results_only(reference)
+    assert {r["task_wall_s"] for r in rows} != {None}  # the timing columns are there
+    assert set(TIMING_COLUMNS) <= set(rows[0])
 
 
 def test_a_failing_task_leaves_its_error_in_its_row_and_the_others_go_on(tmp_path):

@@ -17,7 +17,6 @@ bench's noise profile (``hardware.sim.noise``).
 
 from __future__ import annotations
 
-import itertools
 import math
 from dataclasses import dataclass
 
@@ -128,25 +127,27 @@ class ForceSensorChain:
         h = self._hysteresis_n
         if h == 0 or force_n.size == 0:
             return force_n
-        scale = HYSTERESIS_SCALE * self.params.range_n
-        steps = np.diff(force_n, prepend=self._last_force_n)
-        direction = np.sign(steps)
-        direction[0] = direction[0] or self._last_direction
-        # A sample where the force holds keeps the direction before it (forward fill).
-        last_moving = np.where(direction != 0, np.arange(direction.size), 0)
-        direction = direction[np.maximum.accumulate(last_moving)]
-        error = np.empty_like(force_n)
-        state = self._hysteresis_state_n
-        starts = np.concatenate([[0], np.flatnonzero(np.diff(direction)) + 1, [force_n.size]])
-        for begin, end in itertools.pairwise(starts):
-            s = float(direction[begin])
-            travelled = np.cumsum(np.abs(steps[begin:end]))
-            error[begin:end] = -s * h + (state + s * h) * np.exp(-travelled / scale)
-            state = float(error[end - 1])
+        decay = 1.0 / (HYSTERESIS_SCALE * self.params.range_n)
+        # Per sample, as measure_one: the true force reverses direction every sample or
+        # two (200 runs in 256 samples), so a loop over runs cost numpy's call overhead
+        # per run; this is the same recurrence, e_i = -s h + (e_(i-1) + s h) exp(-|df|/S).
+        state, last, direction = self._hysteresis_state_n, self._last_force_n, self._last_direction
+        error: list[float] = []
+        exp = math.exp
+        for value in force_n.tolist():
+            step = value - last
+            if step > 0:
+                direction = 1.0
+            elif step < 0:
+                direction = -1.0
+                step = -step
+            state = -direction * h + (state + direction * h) * exp(-step * decay)
+            error.append(state)
+            last = value
         self._hysteresis_state_n = state
-        self._last_force_n = float(force_n[-1])
-        self._last_direction = float(direction[-1])
-        return force_n + error
+        self._last_force_n = last
+        self._last_direction = direction
+        return force_n + np.asarray(error)
 
     def measure_one(self, force_n: float) -> int:
         """ADC counts for one true force sample, N: ``measure([force_n])[0]`` (the same

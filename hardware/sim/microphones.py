@@ -144,7 +144,7 @@ class SimMicrophones:
         self._add_hum(out, times)
         vibration = amplitude(self.noise.vibration_db)
         if vibration > 0:  # the table's vibration reaches both microphones alike
-            out += (vibration * self._band_noise("vibration", first, n, 1))[:, :1]
+            out += vibration * self._band_noise("vibration", first, n, 1, channels=1)
         t_first, t_after = first / self._rate, last / self._rate
         motor_noise = None
         for segment in motion:
@@ -221,15 +221,19 @@ class SimMicrophones:
         white = self._blocks(first, n, lambda b: self._white(b, 0))
         return (white * level).astype(np.float32)
 
-    def _band_noise(self, which: str, first: int, n: int, stream: int) -> npt.NDArray[np.float64]:
-        """Unit-RMS noise (n, 2) in the band of filter ``which``: white noise of stream
-        ``stream`` through the band's FIR filter, the previous block its filter's history.
-        Each block's white noise is drawn once, and each block is filtered alone, so any
-        interval gives the same samples."""
+    def _band_noise(
+        self, which: str, first: int, n: int, stream: int, channels: int = 2
+    ) -> npt.NDArray[np.float64]:
+        """Unit-RMS noise (n, ``channels``) in the band of filter ``which``: white noise of
+        stream ``stream`` (its first ``channels`` columns) through the band's FIR filter,
+        the previous block its filter's history. Each block's white noise is drawn once,
+        and each block is filtered alone, so any interval gives the same samples."""
         spectrum = self._filter_spectra[which][:, None]
         first_block, last_block = first // BLOCK, (first + n - 1) // BLOCK
-        white = [self._white(b, stream) for b in range(first_block - 1, last_block + 1)]
-        shaped = np.empty(((last_block - first_block + 1) * BLOCK, 2))
+        white = [
+            self._white(b, stream)[:, :channels] for b in range(first_block - 1, last_block + 1)
+        ]
+        shaped = np.empty(((last_block - first_block + 1) * BLOCK, channels))
         for k in range(last_block - first_block + 1):
             pair = np.concatenate([white[k], white[k + 1]])
             filtered = np.asarray(sp_fft.rfft(pair, FFT_LENGTH, axis=0)) * spectrum

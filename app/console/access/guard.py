@@ -65,6 +65,8 @@ import viser.infra._infra as viser_infra
 from viser import _gui_handles, _messages
 from viser.infra import ClientId
 
+from app.console.access.door import Door
+from app.console.access.door import register as register_door
 from app.console.access.link_meter import LinkMeter, MeteredSocket
 
 log = logging.getLogger(__name__)
@@ -198,6 +200,8 @@ class ConsoleGuard:
         self._connections: dict[int, Any] = {}
         self._meters: dict[int, LinkMeter] = {}
         self._metered: dict[int, MeteredSocket] = {}
+        self.door = register_door(Door(self, proxy_only=forwarded_for))
+        """The limits on sockets before admission (``door.py``)."""
         # Found by the guarded consumer and producer before any socket counts as known:
         # a socket registered below is then guarded, one before it is cut as unknown.
         _GUARDS.add(self)
@@ -290,11 +294,32 @@ class ConsoleGuard:
         """(IP address, port) of the browser behind ``websocket``: the TCP peer, or
         for a proxy's socket (``forwarded_for``, from loopback) its ``X-Real-IP``."""
         host, port = _peer(websocket)
-        if self.forwarded_for and _is_loopback_ip(host):
-            reported = _header(websocket, "X-Real-IP")
-            if reported is not None and _valid_ip(reported):
-                return reported, 0
-        return host, port
+        request = getattr(websocket, "request", None)
+        address = self.address_from(host, request.headers if request is not None else None)
+        return (address, 0) if address != host else (host, port)
+
+    def address_from(self, peer: str, headers: Any) -> str:
+        """The browser's IP address for a socket from ``peer`` with these request
+        ``headers``: ``peer``, or for a proxy's socket (``forwarded_for``, from
+        loopback) its last ``X-Real-IP``."""
+        if self.forwarded_for and _is_loopback_ip(peer) and headers is not None:
+            values = headers.get_all("X-Real-IP")
+            if values and _valid_ip(values[-1]):
+                return values[-1]
+        return peer
+
+    @property
+    def port(self) -> int:
+        """The TCP port the server listens on."""
+        return self.server.get_port()
+
+    def has_registered(self, websocket: Any) -> bool:
+        """Whether the browser on ``websocket`` has registered (sent its camera)."""
+        for client_id, connection in list(self._websock._live_connections.items()):
+            if connection is websocket:
+                with self._lock:
+                    return client_id in self._registered
+        return False
 
     # -- admission ---------------------------------------------------------------------
 
@@ -321,6 +346,9 @@ class ConsoleGuard:
 
     def admit(self, client_id: int) -> None:
         """Let ``client_id``'s socket have the shared scene from now on (any thread)."""
+        connection = self._websock._live_connections.get(client_id)
+        if connection is not None:
+            self.door.admitted(connection)
         with self._lock:
             self._admitted.add(client_id)
             event = self._admit_events.get(client_id)
@@ -676,14 +704,6 @@ def _finite(value: Any) -> bool:
     if isinstance(value, (list, tuple)):
         return all(_finite(item) for item in value)
     return True
-
-
-def _header(websocket: Any, name: str) -> str | None:
-    request = getattr(websocket, "request", None)
-    if request is None:
-        return None
-    values = request.headers.get_all(name)
-    return values[-1] if values else None
 
 
 def _valid_ip(text: str) -> bool:

@@ -60,10 +60,26 @@ def add_headers(_connection: Any, _request: Any, response: Any) -> Any:
     return response
 
 
+def _with_door(hook: Callable[[Any, Any], Any]) -> Callable[[Any, Any], Any]:
+    """viser's page hook, after the door's check of each websocket upgrade
+    (``door.py``: caps and deadlines before admission, the proxy rule)."""
+    from app.console.access import door
+
+    def viser_http_server(connection: Any, request: Any) -> Any:
+        if request.headers.get("Upgrade", "").lower() == "websocket":
+            refused = door.check_upgrade(connection, request)
+            if refused is not None:
+                return refused
+        return hook(connection, request)
+
+    return viser_http_server
+
+
 def _serve_with_headers(*args: Any, **kwargs: Any) -> Any:
     hook = kwargs.get("process_request")
     if getattr(hook, "__name__", "") == VISER_PAGE_HOOK and kwargs.get("process_response") is None:
         kwargs["process_response"] = add_headers
+        kwargs["process_request"] = _with_door(hook)  # type: ignore[arg-type]
     assert _ORIGINAL_SERVE is not None
     return _ORIGINAL_SERVE(*args, **kwargs)
 

@@ -34,9 +34,10 @@ LONGEST_LOCK_S = 3600.0
 GLOBAL_WINDOW_S = 60.0
 """The window of the limit on wrong tokens from all addresses together, s."""
 GLOBAL_MAX_FAILURES = 30
-"""Wrong tokens from all addresses together in ``GLOBAL_WINDOW_S`` before every login
-waits (a guesser with many addresses gets at most this many guesses a minute), but
-from an address the right token once came from."""
+"""Wrong tokens from all addresses together in ``GLOBAL_WINDOW_S`` before every address
+that has itself sent a wrong one waits (a guesser with many addresses gets at most this
+many guesses a minute). An address that has not failed is never held back by it, so
+guessers, however many, cannot lock the operator out."""
 FORGET_AFTER_S = 24 * 3600.0
 """An address's wrong tokens are forgotten after this long without another, s."""
 MAX_ADDRESSES = 10_000
@@ -90,7 +91,11 @@ class LoginLimiter:
         while self._recent and now - self._recent[0] >= GLOBAL_WINDOW_S:
             self._recent.popleft()
         shared = 0.0
-        if len(self._recent) >= GLOBAL_MAX_FAILURES and key not in self._trusted:
+        if (
+            len(self._recent) >= GLOBAL_MAX_FAILURES
+            and key not in self._trusted
+            and self.failures(address) > 0
+        ):
             shared = self._recent[0] + GLOBAL_WINDOW_S - now
         if own <= 0 and shared <= 0:
             return 0.0, ""
@@ -168,7 +173,8 @@ class Roles:
                 _, whose = self.limiter.wait_s(address)
                 if whose == "everyone":
                     log.warning(
-                        "operator logins locked for everyone: %d wrong tokens in %.0f s",
+                        "operator logins locked for every address that guessed: "
+                        "%d wrong tokens in %.0f s",
                         GLOBAL_MAX_FAILURES,
                         GLOBAL_WINDOW_S,
                     )
