@@ -131,20 +131,25 @@ def test_a_socket_that_never_registers_or_never_gives_a_key_is_closed(rig: Rig) 
             client.close()
 
 
-def test_behind_the_proxy_an_upgrade_from_another_machine_is_refused() -> None:
+def test_behind_the_proxy_only_the_proxys_upgrades_are_taken() -> None:
     """With ``--public-url`` the console is reached through its https proxy on
-    loopback; a plain ws:// upgrade from another address (the key in clear) gets 403
-    and is never counted as waiting; the proxy's own (loopback) upgrades go on. The
-    responses are websockets' own (``ServerProtocol.reject``, what ``respond`` does)."""
+    loopback: a plain ws:// upgrade from another address (the key in clear) gets 403,
+    and so does one from loopback without the proxy key (another local process); the
+    proxy's own go on. The guard's rule and websockets' own responses
+    (``ServerProtocol.reject``, what ``respond`` does) are the real ones."""
     from websockets.datastructures import Headers
     from websockets.http11 import Request
     from websockets.server import ServerProtocol
 
-    class Guard:
-        admission = False  # so that a taken upgrade returns before needing a loop
+    from app.console.access.guard import ConsoleGuard
+    from app.console.access.keys import PROXY_HEADER
 
-        def address_from(self, peer, _headers):
-            return peer
+    class Guard:
+        admission = False  # a taken upgrade then returns before it needs a loop
+        forwarded_for = True
+        proxy_key = "k" * 22
+        is_proxy = ConsoleGuard.is_proxy
+        address_from = ConsoleGuard.address_from
 
     class Connection:
         def __init__(self, peer: str) -> None:
@@ -155,12 +160,33 @@ def test_behind_the_proxy_an_upgrade_from_another_machine_is_refused() -> None:
             return self.protocol.reject(status, text)
 
     door = Door(Guard(), proxy_only=True)  # type: ignore[arg-type]
-    request = Request("/", Headers({"Upgrade": "websocket"}))
-    for peer in ("192.0.2.7", "2001:db8::7", "::ffff:192.0.2.8"):
+    plain = Request("/", Headers({"Upgrade": "websocket"}))
+    proxied = Request("/", Headers({"Upgrade": "websocket", PROXY_HEADER: "k" * 22}))
+    wrong = Request("/", Headers({"Upgrade": "websocket", PROXY_HEADER: "j" * 22}))
+    for peer, request in [
+        ("192.0.2.7", proxied),  # another machine, even with the key
+        ("2001:db8::7", plain),
+        ("127.0.0.1", plain),  # a local process without the key
+        ("::1", wrong),
+    ]:
         response = door.check_upgrade(Connection(peer), request)
-        assert response.status_code == HTTPStatus.FORBIDDEN
+        assert response.status_code == HTTPStatus.FORBIDDEN, peer
         assert response.headers["Retry-After"] and b"https address only" in response.body
     for peer in ("127.0.0.1", "::1", "::ffff:127.0.0.1"):
-        assert door.check_upgrade(Connection(peer), request) is None
-    assert door.refused == {"not through the proxy": 3}
+        assert door.check_upgrade(Connection(peer), proxied) is None
+    assert door.refused == {"not through the proxy": 4}
     assert door.waiting() == 0
+
+
+def test_the_proxy_key_lives_in_the_access_file_and_outlives_a_rotation(tmp_path: Path) -> None:
+    from app.console.access.keys import keys_with_proxy_key, read_keys, rotate_keys
+
+    path = tmp_path / "access.toml"
+    made = keys_with_proxy_key(path)
+    assert made.proxy_key is not None and len(made.proxy_key) >= 16
+    assert keys_with_proxy_key(path) == made  # kept, not replaced, on a second proxy run
+    rotated = rotate_keys(path)
+    assert rotated.proxy_key == made.proxy_key != None  # noqa: E711
+    assert rotated.observer_key != made.observer_key
+    assert read_keys(path) == rotated
+    assert path.stat().st_mode & 0o077 == 0

@@ -20,13 +20,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+import websockets.exceptions
 from viser_wire import ViserWireClient, tls_client_context
 
 from app.bench.build import build_bench
 from app.bench.config import SimBenchConfig
 from app.cli import main as delineate
 from app.console.access.admission import REMEMBERED_KEY
-from app.console.access.keys import Keys, load_or_create_keys
+from app.console.access.keys import PROXY_HEADER, Keys, load_or_create_keys, read_keys
 from app.console.app import ConsoleApp, open_console
 from app.console.review_app import ReviewApp, open_review
 from hardware.sim.scene import load_scene
@@ -106,8 +107,9 @@ class Proxy:
         return path.read_text() if path.exists() else ""
 
 
-def start_proxy(folder: Path, console_port: int, tls: Tls) -> Proxy:
-    """``delineate proxy`` writes the configuration; nginx runs it as it is."""
+def start_proxy(folder: Path, console_port: int, tls: Tls, access_file: Path) -> Proxy:
+    """``delineate proxy`` writes the configuration (the proxy key into ``access_file``);
+    nginx runs it as it is."""
     _require_nginx()
     for _attempt in range(3):  # another process may take the free port first
         port = _free_port()
@@ -127,6 +129,8 @@ def start_proxy(folder: Path, console_port: int, tls: Tls) -> Proxy:
                 str(folder),
                 "--listen-host",
                 "127.0.0.1",
+                "--access-file",
+                str(access_file),
             ]
         )
         conf, errors = folder / "nginx.conf", folder / "error.log"
@@ -166,6 +170,7 @@ class Remote:
     proxy: Proxy
     keys: Keys
     log: Secrets
+    access_file: Path
 
 
 @pytest.fixture(scope="module")
@@ -177,13 +182,16 @@ def remote(tmp_path_factory: pytest.TempPathFactory, tls: Tls) -> Iterator[Remot
     root.addHandler(handler)
     previous_level = root.level
     root.setLevel(logging.INFO)
-    keys, _ = load_or_create_keys(folder / "access.toml")
+    access_file = folder / "access.toml"
+    load_or_create_keys(access_file)
     bench = build_bench(SimBenchConfig(scene="materials"))
     bench.stage_from_camera = bench.camera.stage_from_camera  # type: ignore[union-attr]
     console_port = _free_port()
     proxy_folder = folder / "proxy"
     # the console must know its public URL before it starts: pick the proxy's port first
-    proxy = start_proxy(proxy_folder, console_port, tls)
+    proxy = start_proxy(proxy_folder, console_port, tls, access_file)
+    keys = read_keys(access_file)
+    assert keys.proxy_key is not None  # `delineate proxy` gave the access file one
     app = open_console(
         bench,
         load_scene("materials"),
@@ -195,7 +203,7 @@ def remote(tmp_path_factory: pytest.TempPathFactory, tls: Tls) -> Iterator[Remot
         public_url=proxy.public_url,
     )
     try:
-        yield Remote(app=app, proxy=proxy, keys=keys, log=handler)
+        yield Remote(app=app, proxy=proxy, keys=keys, log=handler, access_file=access_file)
     finally:
         app.close()
         bench.close()
@@ -208,12 +216,15 @@ def remote(tmp_path_factory: pytest.TempPathFactory, tls: Tls) -> Iterator[Remot
 def _no_secrets_anywhere(remote: Remote) -> None:
     keys = remote.keys
     assert keys.observer_key is not None
+    error_log = remote.proxy.folder / "error.log"
     places = {
         "the proxy's access log": remote.proxy.access_log(),
+        "the proxy's error log": error_log.read_text() if error_log.exists() else "",
         "delineate's log": "\n".join(remote.log.lines),
     }
     for place, text in places.items():
-        for secret in (keys.observer_key, keys.operator_token):
+        for secret in (keys.observer_key, keys.operator_token, keys.proxy_key):
+            assert secret is not None
             assert secret not in text, f"a secret in {place}"
 
 
@@ -288,21 +299,22 @@ def test_through_the_proxy_only_invited_browsers_of_its_origin_get_the_scan(
         origin="https://attacker.example",
         local_storage={REMEMBERED_KEY: key},
     )
-    # straight to the console's port, as a page on the bench PC could: not its origin
-    direct = ViserWireClient(
-        remote.app.console.server.get_port(),
-        origin=f"http://127.0.0.1:{remote.app.console.server.get_port()}",
-        local_storage={REMEMBERED_KEY: key},
-    )
-    with invited, stranger, foreign, direct:
+    # straight to the console's port, as a page on the bench PC could: not the proxy
+    port = remote.app.console.server.get_port()
+    with pytest.raises(websockets.exceptions.InvalidStatus) as refused:
+        ViserWireClient(
+            port, origin=f"http://127.0.0.1:{port}", local_storage={REMEMBERED_KEY: key}
+        )
+    assert refused.value.response.status_code == 403
+    with invited, stranger, foreign:
         invited.wait_replay_done(WAIT_S)
         _wait(
             lambda: _clouds(invited) >= 3,
             f"the live cloud through the proxy ({len(invited.frames)} frames)",
         )
-        assert foreign.closed.wait(WAIT_S) and direct.closed.wait(WAIT_S)
-        assert foreign.close_code == direct.close_code == 1008
-        assert foreign.bytes_received == direct.bytes_received == 0
+        assert foreign.closed.wait(WAIT_S)
+        assert foreign.close_code == 1008
+        assert foreign.bytes_received == 0
         assert not stranger.replay_done.is_set()
         assert not any(m.type.startswith("Scene") for m in stranger.messages)
         assert stranger.scene_names == set()
@@ -317,7 +329,7 @@ def test_review_through_the_proxy_needs_the_key(tmp_path: Path, tls: Tls, remote
     assert key is not None
     session_dir = remote.app.session.directory
     port = _free_port()
-    proxy = start_proxy(tmp_path / "proxy", port, tls)
+    proxy = start_proxy(tmp_path / "proxy", port, tls, remote.access_file)
     review: ReviewApp = open_review(
         session_dir, port=port, keys=remote.keys, public_url=proxy.public_url
     )
@@ -347,3 +359,55 @@ def test_review_through_the_proxy_needs_the_key(tmp_path: Path, tls: Tls, remote
         errors = proxy.stop()
     assert remote.keys.operator_token not in proxy.access_log() + errors
     assert key not in proxy.access_log() + errors
+
+
+def test_only_the_proxy_is_believed_about_the_browsers_address(remote: Remote) -> None:
+    """A local process on the console's port is not the proxy, whatever address it
+    claims: without the proxy key its upgrade is refused (403); with it (what the written
+    configuration sends) its X-Real-IP is the browser's address."""
+    port = remote.app.console.server.get_port()
+    origin = remote.proxy.public_url
+    with pytest.raises(websockets.exceptions.InvalidStatus) as refused:
+        ViserWireClient(port, origin=origin, headers={"X-Real-IP": "203.0.113.9"})
+    assert refused.value.response.status_code == 403
+    assert remote.keys.proxy_key is not None
+    with ViserWireClient(
+        port,
+        origin=origin,
+        headers={"X-Real-IP": "203.0.113.10", PROXY_HEADER: remote.keys.proxy_key},
+    ) as proxied:
+        guard = remote.app.console.guard
+        _wait(lambda: any(t.address == "203.0.113.10" for t in guard.tallies.values()), "it")
+        assert not proxied.closed.is_set()
+    assert not any(t.address == "203.0.113.9" for t in guard.tallies.values())
+
+
+def test_the_proxy_refuses_a_query_string_and_limits_one_addresss_requests(
+    remote: Remote, tls: Tls
+) -> None:
+    """A URL with a query string (a key pasted into a link) never reaches the console,
+    so no log line nginx writes holds it; one address sending faster than 20 requests a
+    second (past a burst of 40) is answered 429."""
+    import http.client
+    import urllib.error
+    import urllib.request
+
+    pasted = "pasted-key-" + "x" * 16
+    with pytest.raises(urllib.error.HTTPError) as refused:
+        urllib.request.urlopen(f"{remote.proxy.public_url}/?key={pasted}", context=tls.context)
+    assert refused.value.code == 404
+    host, port = "localhost", int(remote.proxy.public_url.rsplit(":", 1)[1])
+    connection = http.client.HTTPSConnection(host, port, context=tls.context, timeout=30)
+    statuses = []
+    try:
+        for _ in range(100):  # one keep-alive connection: far faster than 20 a second
+            connection.request("GET", "/")
+            response = connection.getresponse()
+            response.read()
+            statuses.append(response.status)
+    finally:
+        connection.close()
+    assert statuses[0] == 200 and 429 in statuses, statuses
+    assert pasted not in remote.proxy.access_log()
+    error_log = remote.proxy.folder / "error.log"
+    assert pasted not in (error_log.read_text() if error_log.exists() else "")

@@ -310,6 +310,7 @@ def proxy(
     out: Path = Path("delineate-proxy"),
     access_log: Path | None = None,
     listen_host: str | None = None,
+    access_file: Path | None = None,
 ) -> None:
     """Write the nginx configuration that serves a loopback console over https (docs/REMOTE.md).
 
@@ -322,6 +323,9 @@ def proxy(
         access_log: Where nginx logs requests (default: /var/log/nginx/ for the site
             file, the folder for the standalone one).
         listen_host: Address nginx listens on (default: every interface).
+        access_file: The console's access file, which gets a proxy key if it has none
+            (default: ~/.config/delineate/access.toml); the configuration sends it, and
+            the console believes a forwarded address only from a socket that does.
     """
     from app.console.access.proxy import (
         SITE_FILE,
@@ -333,7 +337,11 @@ def proxy(
     for name, path in (("certificate", certificate), ("certificate key", certificate_key)):
         if not path.is_file():
             raise ValueError(f"the {name} {path} is not a file")
-    settings = ProxySettings(
+    from dataclasses import replace
+
+    from app.console.access.keys import default_access_file, keys_with_proxy_key
+
+    settings = ProxySettings(  # checked before the access file is touched
         public_url=public_url,
         console_port=port,
         certificate=certificate.resolve(),
@@ -341,11 +349,14 @@ def proxy(
         access_log=access_log,
         listen_host=listen_host,
     )
-    write_proxy_files(settings, out)
+    keys = keys_with_proxy_key(access_file or default_access_file())
+    write_proxy_files(replace(settings, proxy_key=keys.proxy_key), out)
     folder = out.resolve()
     print(f"wrote {folder / SITE_FILE} and {folder / STANDALONE_FILE}")
     print(
         f"  system nginx: sudo cp {folder / SITE_FILE} /etc/nginx/conf.d/ && sudo nginx -s reload"
     )
     print(f"  or on its own: nginx -p {folder} -c {folder / STANDALONE_FILE} -e {folder}/error.log")
-    print(f"  then: delineate serve --public-url {public_url} --port {port}")
+    access = f" --access-file {access_file}" if access_file is not None else ""
+    print(f"  then: delineate serve --public-url {public_url} --port {port}{access}")
+    print("  (the files hold the proxy key from the access file: keep them private)")

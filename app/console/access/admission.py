@@ -56,6 +56,7 @@ class AccessGate:
         self.server = server
         self.guard = guard
         self.keys = keys
+        guard.proxy_key = keys.proxy_key
         self.limiter = LoginLimiter(clock) if clock is not None else LoginLimiter()
         self.operator_login: Callable[[viser.ClientHandle, str], object] | None = None
         self._admitted_callbacks: list[ClientCallback] = []
@@ -96,6 +97,7 @@ class AccessGate:
         Runs on the access file watcher's thread."""
         with self._lock:
             self.keys = keys
+            self.guard.proxy_key = keys.proxy_key
             self._generation += 1
             cut = set(self._admitted)
         log.warning("the access keys changed: %d browser(s) cut, they need the new key", len(cut))

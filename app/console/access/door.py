@@ -13,7 +13,8 @@ websocket upgrade at the HTTP handshake, before viser makes anything for it:
   ``silent_s``, or has not been admitted within ``deadline_s`` (a person typing the key),
   is closed; the page reconnects by itself and shows the key panel again;
 * with ``--public-url`` the console is reached only through its https proxy: an upgrade
-  from another machine (plain ws://, the key in clear) is answered 403.
+  from another machine (plain ws://, the key in clear), or from a local process without
+  the proxy key (when the access file has one), is answered 403.
 
 Admitted sockets (observers, the operator) are never counted or closed here. Every
 refusal is one log line with the address and the reason, at most one per address per
@@ -96,7 +97,7 @@ class Door:
         """``None`` to let the upgrade of ``connection`` proceed, else the HTTP response
         that refuses it (on the server's event loop)."""
         peer = _peer_host(connection)
-        if self.proxy_only and not _is_loopback(peer):
+        if self.proxy_only and not self.guard.is_proxy(peer, request.headers):
             return self._refuse(
                 connection,
                 peer,
@@ -226,18 +227,6 @@ def _peer_host(connection: Any) -> str:
     if isinstance(address, (tuple, list)) and address:
         return str(address[0])
     return str(address)
-
-
-def _is_loopback(host: str) -> bool:
-    import ipaddress
-
-    try:
-        ip = ipaddress.ip_address(host)
-    except ValueError:
-        return False
-    if isinstance(ip, ipaddress.IPv6Address) and ip.ipv4_mapped is not None:
-        ip = ip.ipv4_mapped
-    return ip.is_loopback
 
 
 def _closed(connection: Any) -> bool:

@@ -48,6 +48,7 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import hmac
 import ipaddress
 import logging
 import math
@@ -67,6 +68,7 @@ from viser.infra import ClientId
 
 from app.console.access.door import Door
 from app.console.access.door import register as register_door
+from app.console.access.keys import PROXY_HEADER
 from app.console.access.link_meter import LinkMeter, MeteredSocket
 
 log = logging.getLogger(__name__)
@@ -179,6 +181,9 @@ class ConsoleGuard:
         self.origins = origins
         self.admission = admission
         self.forwarded_for = forwarded_for
+        self.proxy_key: str | None = None
+        """The proxy key (set from the access keys): with one, only a socket carrying it
+        is the proxy's."""
         self._admitted: set[int] = set()
         self._admit_events: dict[int, asyncio.Event] = {}
         self.refused_origins = 0
@@ -300,13 +305,25 @@ class ConsoleGuard:
 
     def address_from(self, peer: str, headers: Any) -> str:
         """The browser's IP address for a socket from ``peer`` with these request
-        ``headers``: ``peer``, or for a proxy's socket (``forwarded_for``, from
-        loopback) its last ``X-Real-IP``."""
-        if self.forwarded_for and _is_loopback_ip(peer) and headers is not None:
+        ``headers``: ``peer``, or for the proxy's socket its last ``X-Real-IP``."""
+        if self.is_proxy(peer, headers):
             values = headers.get_all("X-Real-IP")
             if values and _valid_ip(values[-1]):
                 return values[-1]
         return peer
+
+    def is_proxy(self, peer: str, headers: Any) -> bool:
+        """Whether a socket from ``peer`` with these request ``headers`` is the https
+        proxy's (``forwarded_for``): from loopback, and carrying the proxy key if the
+        keys have one (another process on the machine is not the proxy)."""
+        if not self.forwarded_for or not _is_loopback_ip(peer) or headers is None:
+            return False
+        if self.proxy_key is None:
+            return True
+        values = headers.get_all(PROXY_HEADER)
+        return len(values) == 1 and hmac.compare_digest(
+            values[0].strip().encode(), self.proxy_key.encode()
+        )
 
     @property
     def port(self) -> int:
@@ -715,10 +732,15 @@ def _valid_ip(text: str) -> bool:
 
 
 def _is_loopback_ip(text: str) -> bool:
+    """Whether ``text`` is a loopback address (an IPv4 one mapped into IPv6 included,
+    as a dual-stack listener sees an IPv4 peer)."""
     try:
-        return ipaddress.ip_address(text).is_loopback
+        ip = ipaddress.ip_address(text)
     except ValueError:
         return False
+    if isinstance(ip, ipaddress.IPv6Address) and ip.ipv4_mapped is not None:
+        return ip.ipv4_mapped.is_loopback
+    return ip.is_loopback
 
 
 def _peer(websocket: Any) -> tuple[str, int]:

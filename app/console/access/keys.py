@@ -5,6 +5,7 @@ The access file is TOML, readable by its owner only (mode 0600)::
 
     observer_key = "..."     # lets a browser watch (and review)
     operator_token = "..."   # lets one browser command the bench
+    proxy_key = "..."        # optional: what the https proxy proves itself with
 
 ``delineate serve`` and ``delineate review`` read it (making it on first use) and keep
 watching it: ``delineate access rotate`` writes new values, and a running console
@@ -31,6 +32,8 @@ from hardware.sim.fields import load_toml
 
 log = logging.getLogger(__name__)
 
+PROXY_HEADER = "X-Delineate-Proxy"
+"""The request header in which the https proxy sends the proxy key."""
 MIN_SECRET_CHARS = 16
 """Shortest observer key or operator token accepted from the access file, characters."""
 WATCH_INTERVAL_S = 1.0
@@ -49,12 +52,23 @@ class Keys:
 
     observer_key: str | None
     operator_token: str
+    proxy_key: str | None = None
+    """What the https proxy ``delineate proxy`` configured sends in ``PROXY_HEADER``:
+    only a socket carrying it is the proxy's, whose ``X-Real-IP`` is believed
+    (``None``: every loopback socket is, as before the proxy had a key)."""
 
     def admits(self, attempt: str) -> bool:
         """Whether ``attempt`` is the observer key (constant time)."""
         if self.observer_key is None:
             return True
         return hmac.compare_digest(attempt.strip().encode(), self.observer_key.encode())
+
+    def is_proxy(self, presented: str | None) -> bool:
+        """Whether ``presented`` (a socket's ``PROXY_HEADER``) is the proxy key
+        (constant time); ``False`` without a proxy key."""
+        if self.proxy_key is None or presented is None:
+            return False
+        return hmac.compare_digest(presented.strip().encode(), self.proxy_key.encode())
 
     def is_operator_token(self, attempt: str) -> bool:
         """Whether ``attempt`` is the operator token (constant time)."""
@@ -103,7 +117,7 @@ def read_keys(path: Path) -> Keys:
         table = load_toml(path)
     except SceneError as error:
         raise AccessError(f"not a valid access file: {error}") from None
-    unknown = sorted(set(table) - {"observer_key", "operator_token"})
+    unknown = sorted(set(table) - {"observer_key", "operator_token", "proxy_key"})
     if unknown:
         raise AccessError(f"{path}: unknown entries {', '.join(unknown)}")
     for name in ("observer_key", "operator_token"):
@@ -112,6 +126,9 @@ def read_keys(path: Path) -> Keys:
     return Keys(
         observer_key=_check_secret("observer_key", table["observer_key"], path),
         operator_token=_check_secret("operator_token", table["operator_token"], path),
+        proxy_key=(
+            _check_secret("proxy_key", table["proxy_key"], path) if "proxy_key" in table else None
+        ),
     )
 
 
@@ -122,6 +139,8 @@ def write_keys(path: Path, keys: Keys) -> None:
         raise AccessError("an access file always holds an observer key")
     path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
     text = f'observer_key = "{keys.observer_key}"\noperator_token = "{keys.operator_token}"\n'
+    if keys.proxy_key is not None:
+        text += f'proxy_key = "{keys.proxy_key}"\n'
     descriptor, temporary = tempfile.mkstemp(prefix=".access-", dir=path.parent)
     try:
         os.fchmod(descriptor, 0o600)
@@ -151,11 +170,29 @@ def rotate_keys(path: Path, *, observer: bool = True, operator: bool = True) -> 
     keys."""
     partial = not (observer and operator)
     old = read_keys(path) if partial and path.exists() else None
+    if old is None and path.exists():
+        try:
+            old_proxy = read_keys(path).proxy_key
+        except AccessError:
+            old_proxy = None
+    else:
+        old_proxy = old.proxy_key if old is not None else None
     keys = Keys(
         observer_key=new_secret() if observer or old is None else old.observer_key,
         operator_token=new_secret() if operator or old is None else old.operator_token,
+        proxy_key=old_proxy,  # the proxy's configuration keeps working
     )
     write_keys(path, keys)
+    return keys
+
+
+def keys_with_proxy_key(path: Path) -> Keys:
+    """The keys at ``path`` (made if missing) with a proxy key, made now if they had
+    none (``delineate proxy`` writes it into the proxy's configuration)."""
+    keys, _ = load_or_create_keys(path)
+    if keys.proxy_key is None:
+        keys = Keys(keys.observer_key, keys.operator_token, proxy_key=new_secret())
+        write_keys(path, keys)
     return keys
 
 

@@ -14,10 +14,19 @@ What the block does, and why:
 * ``proxy_buffering off``: each frame goes to the browser as the console sends it,
   so the console's per-socket backlog is the browser's real one.
 * Long read/send timeouts (an observer can watch a quiet bench for an hour).
-* ``X-Real-IP``: the browser's address, which the console's login limits key by
-  (it trusts the header only from loopback, and only with ``--public-url``).
-* An access log without query strings or headers: no key or token can land in it
-  (delineate never puts them in a URL anyway).
+* ``X-Real-IP``: the browser's address, which the console's login limits key by. The
+  console believes it only with ``--public-url``, from loopback, and only on a socket
+  that carries the proxy key (``X-Delineate-Proxy``, from the access file): another
+  process on the machine is not the proxy. The files hold that key, so they are
+  written readable by their owner only.
+* Per address at most ``CONNECTIONS_PER_ADDRESS`` connections and ``REQUESTS_PER_S``
+  requests a second (a burst of ``REQUEST_BURST``), answered 429 above: one address
+  cannot fill nginx's connections however many sockets it opens.
+* No query string: delineate's pages and sockets never use one, so a URL with one is
+  refused (404) before it reaches the console. A query string could only carry what
+  someone pasted into a link (a key), which nginx's error log would otherwise record
+  with every upstream failure.
+* An access log without query strings or headers: no key or token can land in it.
 * TLS 1.2 and 1.3 only, HSTS, no referrer.
 """
 
@@ -28,11 +37,18 @@ from dataclasses import dataclass
 from pathlib import Path
 from urllib.parse import urlsplit
 
-from app.console.access.keys import origin_of
+from app.console.access.keys import PROXY_HEADER, origin_of
 from app.console.access.page_headers import CONTENT_SECURITY_POLICY
 
 SITE_FILE = "delineate-nginx-site.conf"
 STANDALONE_FILE = "nginx.conf"
+CONNECTIONS_PER_ADDRESS = 32
+"""Connections nginx holds at once for one client address (a browser opens up to 6 for a
+page plus one socket per tab)."""
+REQUESTS_PER_S = 20
+"""Requests a second nginx takes from one client address (a page load is about 10)."""
+REQUEST_BURST = 40
+"""Requests above the rate one address may send at once before nginx answers 429."""
 
 
 @dataclass(frozen=True)
@@ -51,6 +67,9 @@ class ProxySettings:
     """Where nginx logs requests (default: nginx's own folder, ``delineate.access.log``)."""
     listen_host: str | None = None
     """The address nginx listens on (``None``: every interface, as a lab needs)."""
+    proxy_key: str | None = None
+    """The access file's proxy key, sent to the console on every request (``None``:
+    none; the console then believes any loopback socket's ``X-Real-IP``)."""
 
     def __post_init__(self) -> None:
         origin = origin_of(self.public_url)
@@ -63,6 +82,8 @@ class ProxySettings:
             raise ValueError(f"{name!r} is not a host name nginx can serve")
         if self.listen_host is not None and not re.fullmatch(r"[0-9A-Fa-f:.]+", self.listen_host):
             raise ValueError(f"listen host {self.listen_host!r} is not an IP address")
+        if self.proxy_key is not None and not re.fullmatch(r"[A-Za-z0-9_-]{16,}", self.proxy_key):
+            raise ValueError("the proxy key must be 16 or more letters, digits, '-' or '_'")
 
     @property
     def listen_port(self) -> int:
@@ -89,6 +110,11 @@ def http_context(settings: ProxySettings, access_log: str) -> str:
     port = settings.listen_port
     host = settings.listen_host
     listen = f"{f'[{host}]' if host and ':' in host else host}:{port}" if host else str(port)
+    proof = (
+        f'        proxy_set_header {PROXY_HEADER} "{settings.proxy_key}";  # the proxy key\n'
+        if settings.proxy_key is not None
+        else ""
+    )
     return f"""\
 # delineate console behind nginx (written by `delineate proxy`): TLS here, the
 # console on 127.0.0.1:{settings.console_port}. Start the console with
@@ -100,6 +126,9 @@ map $http_upgrade $delineate_connection {{
 # no query string and no headers: nothing secret can be logged
 log_format delineate '$remote_addr [$time_local] "$request_method $uri $server_protocol" '
                      '$status $body_bytes_sent $request_time';
+# one address cannot fill nginx's connections or flood the console
+limit_conn_zone $binary_remote_addr zone=delineate_connections:1m;
+limit_req_zone $binary_remote_addr zone=delineate_requests:1m rate={REQUESTS_PER_S}r/s;
 
 server {{
     listen {listen} ssl;
@@ -118,7 +147,17 @@ server {{
     add_header X-Content-Type-Options nosniff always;
     client_max_body_size 1m;
 
+    limit_conn delineate_connections {CONNECTIONS_PER_ADDRESS};
+    limit_req zone=delineate_requests burst={REQUEST_BURST} nodelay;
+    limit_conn_status 429;
+    limit_req_status 429;
+
     location / {{
+        # delineate never uses a query string: one is refused here, so nothing pasted
+        # into a link (a key) reaches the console or nginx's error log
+        if ($args) {{
+            return 404;
+        }}
         proxy_pass http://127.0.0.1:{settings.console_port};
         proxy_http_version 1.1;
         proxy_set_header Upgrade $http_upgrade;
@@ -126,7 +165,7 @@ server {{
         proxy_set_header Host $host;
         proxy_set_header X-Real-IP $remote_addr;
         proxy_set_header X-Forwarded-Proto https;
-        # the console's own page headers, sent once, by nginx (error pages included)
+{proof}        # the console's own page headers, sent once, by nginx (error pages included)
         proxy_hide_header Content-Security-Policy;
         proxy_hide_header X-Frame-Options;
         proxy_hide_header Referrer-Policy;
@@ -183,6 +222,11 @@ def write_proxy_files(settings: ProxySettings, folder: Path) -> list[Path]:
     (folder / "temp").mkdir(parents=True, exist_ok=True)
     site = folder / SITE_FILE
     standalone = folder / STANDALONE_FILE
-    site.write_text(site_config(settings), encoding="utf-8")
-    standalone.write_text(standalone_config(settings, folder), encoding="utf-8")
+    for path, text in (
+        (site, site_config(settings)),
+        (standalone, standalone_config(settings, folder)),
+    ):
+        path.touch(mode=0o600)
+        path.chmod(0o600)  # it holds the proxy key
+        path.write_text(text, encoding="utf-8")
     return [site, standalone]
