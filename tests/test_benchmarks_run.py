@@ -195,3 +195,12 @@ def test_bench_network_prints_one_json_line():
     assert figures["observers_many"]["min_client_hz"] > 0
     assert figures["stalled"]["catch_up_s"] is not None
     assert set(figures["meets_goal"]) >= {"static_bytes", "shaped_age", "many_observers"}
+
+
+def test_bench_door_prints_one_json_line():
+    figures = one_json_line("bench_door.py", "--quick", "--seconds", "2", "--sockets", "60")
+    assert figures["baseline_hz"] > 0 and figures["during_attack_hz"] > 0
+    # the door held 8 of one address's keyless sockets and refused the rest at once
+    assert figures["attack"] == {"refused": 52, "taken": 8, "failed": 0}
+    assert figures["newcomer_admitted_s"] is not None  # (its 2 s goal: BENCHMARKS.md)
+    assert figures["operator_after_guessers"] == "operator"

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import logging
 import math
+import secrets
 import threading
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -30,10 +31,9 @@ log = logging.getLogger(__name__)
 
 REMEMBERED_KEY = "delineate-observer-key"
 """The browser's local-storage entry that remembers the observer key."""
-REMEMBERED_TIMEOUT_S = 10.0
-"""How long the console waits for a browser to say what key it remembered, s."""
 ASKERS = 8
-"""Browsers asked for their remembered key at once (more wait their turn)."""
+"""Remembered keys checked at once (more wait their turn; a check takes milliseconds).
+No thread waits for a browser's answer."""
 
 ClientCallback = Callable[[viser.ClientHandle], None]
 
@@ -67,7 +67,7 @@ class AccessGate:
         self._generation = 0
         """Counts the key changes: an admission checked against older keys is void."""
         self._askers = ThreadPoolExecutor(max_workers=ASKERS, thread_name_prefix="remembered-key")
-        """Ask browsers for their remembered key (each waits for an answer; bounded)."""
+        """Check the keys browsers remembered, as their answers come."""
         server.on_client_connect(self._connected)
         server.on_client_disconnect(self._disconnected)
 
@@ -132,14 +132,38 @@ class AccessGate:
             field.value = ""
             self._try(client, attempt)
 
-        self._askers.submit(self._ask_remembered, client)
+        self._ask_remembered(client)
 
     def _ask_remembered(self, client: viser.ClientHandle) -> None:
-        try:
-            remembered = client.local_storage.get_item(REMEMBERED_KEY, timeout=REMEMBERED_TIMEOUT_S)
-        except (RuntimeError, TimeoutError):
-            return  # gone, or a browser without local storage: the panel stays
-        if not remembered or self.guard.is_admitted(client.client_id):
+        """Ask ``client``'s browser for the key it remembered, without waiting: its
+        answer is checked on the askers' pool when it comes. A socket that never answers
+        (a script) holds no thread; the door closes it at its deadline."""
+        from viser import _messages
+
+        request_uuid = secrets.token_hex(16)
+        connection = client._websock_connection
+        message_type = _messages.LocalStorageGetItemResponseMessage
+
+        def answered(_client_id: int, message: Any) -> None:
+            if message.request_uuid != request_uuid:
+                return
+            connection.unregister_handler(message_type, answered)
+            if message.error is None and message.value:
+                try:
+                    self._askers.submit(self._remembered, client, str(message.value))
+                except RuntimeError:  # the console is stopping
+                    pass
+
+        connection.register_handler(message_type, answered)
+        connection.queue_message(
+            _messages.LocalStorageGetItemRequestMessage(
+                key=REMEMBERED_KEY, request_uuid=request_uuid
+            )
+        )
+        client.flush()
+
+    def _remembered(self, client: viser.ClientHandle, remembered: str) -> None:
+        if self.guard.is_admitted(client.client_id):
             return
         if not self._try(client, remembered, remembered_key=True):
             client.local_storage.remove_item(REMEMBERED_KEY)  # a key from before a rotation

@@ -45,7 +45,7 @@ TOTAL = 64
 """Sockets all addresses together may have waiting for admission."""
 SILENT_S = 10.0
 """How long a waiting socket may go without registering, s (a browser registers within
-a second; its remembered key is asked for and answered within ``REMEMBERED_TIMEOUT_S``)."""
+a second, and answers the question for its remembered key as quickly)."""
 DEADLINE_S = 120.0
 """How long a registered socket may wait for admission, s: long enough to type a key."""
 RETRY_AFTER_S = 5
