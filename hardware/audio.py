@@ -77,6 +77,8 @@ ADC_SLACK_S = 0.01
 """ADC times claiming samples older than the input latency plus this (s) are not trusted."""
 MIN_BLOCK_FRAMES = 64
 """Smallest block the anchor ring is sized for; smaller blocks shorten the buffer."""
+CLOSE_WAIT_S = 2.0
+"""How long closing waits for PortAudio to stop the stream, s (it takes milliseconds)."""
 
 
 class AudioWindowError(ValueError):
@@ -555,11 +557,26 @@ class MicrophoneInput:
         if self._closing:
             return
         self._closing = True
-        try:
-            self._stream.abort()
-            self._stream.close()
-        except Exception as error:  # a stream whose device is gone may fail to stop
-            log.warning("closing audio input %r: %s", self.device_name, error)
+
+        def stop() -> None:
+            try:
+                self._stream.abort()
+                self._stream.close()
+            except Exception as error:  # a stream whose device is gone may fail to stop
+                log.warning("closing audio input %r: %s", self.device_name, error)
+
+        # PortAudio's abort of a stream whose server died can block (seen once in a
+        # loaded test run, on a killed PulseAudio daemon): it gets CLOSE_WAIT_S on a
+        # thread of its own, and a caller that is shutting down is not held by it.
+        closer = threading.Thread(target=stop, name=f"close {self.device_name}", daemon=True)
+        closer.start()
+        closer.join(CLOSE_WAIT_S)
+        if closer.is_alive():
+            log.warning(
+                "audio input %r did not stop within %g s (its device is gone); left behind",
+                self.device_name,
+                CLOSE_WAIT_S,
+            )
 
     def __enter__(self) -> MicrophoneInput:
         return self
