@@ -166,10 +166,10 @@ def test_bench_delineation_prints_one_json_line_per_scene(tmp_path):
         .stdout.strip()
         .splitlines()
     )
-    assert len(out) == 2
+    assert len(out) == 1  # one line per scene: the smoke spec has one
     for line in out:
         figures = json.loads(line)
-        assert figures["scene"] in {"concentric", "porcine"}
+        assert figures["scene"] == "concentric"
         raster = figures["raster"]
         assert raster["probes"] > 40 and 0 < raster["mean_mm"] < 2.0
         assert raster["hausdorff_mm"] >= raster["mean_mm"]

@@ -43,7 +43,7 @@ PER_ADDRESS = 8
 """Sockets one address may have waiting for admission (a lab PC with a few tabs open)."""
 TOTAL = 64
 """Sockets all addresses together may have waiting for admission."""
-SILENT_S = 10.0
+SILENT_S = 30.0
 """How long a waiting socket may go without registering, s (a browser registers within
 a second, and answers the question for its remembered key as quickly)."""
 DEADLINE_S = 120.0
