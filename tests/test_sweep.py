@@ -425,6 +425,29 @@ def test_a_sweep_will_not_write_into_a_folder_it_did_not_make(tiny_spec, tmp_pat
     assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"]
 
 
+def test_a_sweep_folder_holding_a_file_sweep_did_not_write_is_refused(
+    one_worker, tiny_spec, tmp_path
+):
+    """The folder's manifest lists what sweep wrote; a summary.txt or a figure of the
+    user's own is named and left as it is, nothing is written."""
+    import json
+
+    out = tmp_path / "sweep"
+    shutil.copytree(one_worker[0], out)
+    manifest = json.loads((out / ".delineate-manifest.json").read_text())
+    assert manifest["written_by"] == "sweep"
+    assert {"sweep.toml", "rows.parquet", "summary.json", "summary.txt", "plots"} <= set(
+        manifest["files"]
+    )
+    (out / "plots" / "mine.png").write_text("kept")  # inside its own plots/: its to replace
+    (out / "notes.md").write_text("mine")
+    before = {p: p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    done = sweep(tiny_spec, out)
+    assert done.returncode == 2
+    assert "holds what sweep did not write (notes.md)" in done.stderr
+    assert {p: p.read_bytes() for p in out.rglob("*") if p.is_file()} == before
+
+
 # -- the spec: every mistake is named before anything runs ---------------------------------
 
 

@@ -198,23 +198,30 @@ def record_in_manifest(folder: Path, names: list[str], *, command: str) -> None:
         )
 
 
-def strangers(path: Path, patterns: tuple[str, ...], scratch_prefix: str = "") -> list[str]:
+def strangers(
+    path: Path,
+    patterns: tuple[str, ...],
+    scratch_prefix: str = "",
+    folders: tuple[str, ...] = (),
+) -> list[str]:
     """What in the folder ``path`` a command did not write: entries its manifest does not
     list (in a folder without one, an older delineate's: files matching none of its
-    ``patterns``), other than (with ``scratch_prefix``) a scratch folder of its own; a
-    folder's name ends in /."""
+    ``patterns`` and folders not named in ``folders``), other than (with
+    ``scratch_prefix``) a scratch folder of its own; a folder's name ends in /."""
     listed = read_manifest(path)
 
     def own(entry: Path) -> bool:
         if entry.name == MANIFEST_NAME:
             return True
+        if entry.name.startswith(".") and entry.name.endswith(".partial"):
+            return True  # a write_atomically of this command's, cut short
         if scratch_prefix and entry.is_dir() and entry.name.startswith(scratch_prefix):
             return True
-        if not entry.is_file():
-            return False
         if listed is not None:
             return entry.name in listed
-        return any(entry.match(pattern) for pattern in patterns)
+        if entry.is_dir():
+            return entry.name in folders
+        return entry.is_file() and any(entry.match(pattern) for pattern in patterns)
 
     return sorted(
         entry.name + ("/" if entry.is_dir() else "") for entry in path.iterdir() if not own(entry)
@@ -253,6 +260,19 @@ def is_report_folder(path: Path) -> bool:
 
 
 SWEEP_SPEC_COPY = "sweep.toml"
+SWEEP_PATTERNS = (
+    SWEEP_SPEC_COPY,
+    "rows.parquet",
+    "rows.parquet.old",
+    "summary.json",
+    "summary.txt",
+)
+"""Every file ``sweep`` writes at the top of its folder (and its ``plots/``)."""
+
+
+def sweep_strangers(path: Path) -> list[str]:
+    """What in the folder ``path`` ``sweep`` did not write."""
+    return strangers(path, SWEEP_PATTERNS, folders=("plots",))
 
 
 def is_sweep_folder(path: Path) -> bool:

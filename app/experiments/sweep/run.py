@@ -402,7 +402,13 @@ def prepare_folder(out: Path, spec_path: Path, *, fresh: bool) -> str | None:
     when it resumes a sweep whose spec has changed. Refuses (``OutputError``) a folder in
     a session or one that holds anything but a sweep's. ``fresh``: set the old table
     aside as ``rows.parquet.old`` and start over."""
-    from app.bench.outputs import SWEEP_SPEC_COPY, OutputError, is_sweep_folder, session_holding
+    from app.bench.outputs import (
+        SWEEP_SPEC_COPY,
+        OutputError,
+        is_sweep_folder,
+        session_holding,
+        sweep_strangers,
+    )
 
     resolved = out.expanduser().resolve()
     session = session_holding(resolved if resolved.exists() else resolved.parent)
@@ -415,7 +421,23 @@ def prepare_folder(out: Path, spec_path: Path, *, fresh: bool) -> str | None:
             raise OutputError(
                 f"{out} exists and is not a sweep's folder: it is left alone; choose another --out"
             )
+        foreign = sweep_strangers(resolved) if is_sweep_folder(resolved) else []
+        if foreign:
+            shown = ", ".join(foreign[:5]) + (
+                f" and {len(foreign) - 5} more" if len(foreign) > 5 else ""
+            )
+            raise OutputError(
+                f"{out} holds what sweep did not write ({shown}): it is left alone; move "
+                "those away or choose another --out"
+            )
     resolved.mkdir(parents=True, exist_ok=True)
+    from app.bench.outputs import MANIFEST_NAME, SWEEP_PATTERNS, record_in_manifest
+
+    # everything here is the sweep's (checked above): the manifest lists it, and every
+    # name this run may write, before anything is written
+    present = [p.name for p in resolved.iterdir() if p.name != MANIFEST_NAME]
+    own = [n for n in present if not (n.startswith(".") and n.endswith(".partial"))]
+    record_in_manifest(resolved, [*own, *SWEEP_PATTERNS, "plots"], command="sweep")
     text = spec_path.read_text()
     copy = resolved / SWEEP_SPEC_COPY
     note = None
