@@ -759,16 +759,27 @@ class SerialBench:
         self._alarm = None
 
     def _home_timeout(self) -> float:
-        """The longest HOME can take at the bench's homing settings, s: on each axis a
-        seek over 1.5 times its travel at ``home_feed``, two pull-offs at ``home_feed``
-        and a slow re-approach over two pull-offs at ``home_slow``; plus a half and 3 s."""
+        """The longest HOME can take from here at the bench's homing settings, s: on
+        each axis a seek to its switch at ``home_feed`` (the distance left to it, plus
+        two pull-offs, on a homed stage; 1.5 times its travel, the firmware's own limit,
+        on one that is not), two pull-offs at ``home_feed`` and a slow re-approach over
+        two pull-offs at ``home_slow``; plus a half and 3 s."""
         feed = self.settings.get("home_feed", 5.0)
         slow = self.settings.get("home_slow", 1.0)
         pulloff = self.settings.get("home_pulloff", 2.0)
+        try:
+            status = self._refresh_status()
+        except BenchTimeoutError:
+            status = None
         total = 0.0
-        for axis in "zxy":
+        for k, axis in enumerate("xyz"):
             travel = self.settings.get(f"travel_{axis}", 200.0)
-            total += 1.5 * travel / feed + 2 * pulloff / feed + 2 * pulloff / slow
+            seek = 1.5 * travel
+            if status is not None and status.homed:
+                at = status.position_mm[k]
+                left = travel - at if axis == "z" else at  # Z homes up, X and Y to 0
+                seek = min(seek, max(left, 0.0) + 2 * pulloff)
+            total += seek / feed + 2 * pulloff / feed + 2 * pulloff / slow
         return total * 1.5 + 3.0
 
     def relieve(self) -> StagePosition:
