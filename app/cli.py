@@ -114,7 +114,9 @@ def main(argv: list[str] | None = None) -> None:
     import sqlite3
 
     use_the_environments_kernel_cache()
+    from app.bench.compute_threads import limit_compute_threads
 
+    limit_compute_threads()
     args = list(sys.argv[1:] if argv is None else argv)
     debug = os.environ.get("DELINEATE_DEBUG", "") not in ("", "0")
     if "--debug" in args:

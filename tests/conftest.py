@@ -16,12 +16,16 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-import pytest
-from filelock import FileLock
+from app.bench.compute_threads import limit_compute_threads
 
-from hardware.interfaces import ProbeSettings, ProbeTrace
-from hardware.sim.bench import SimBench
+limit_compute_threads()  # before numpy loads: the suite's processes as the product's
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+from filelock import FileLock  # noqa: E402
+
+from hardware.interfaces import ProbeSettings, ProbeTrace  # noqa: E402
+from hardware.sim.bench import SimBench  # noqa: E402
 
 FIRMWARE = Path(__file__).resolve().parents[1] / "firmware"
 

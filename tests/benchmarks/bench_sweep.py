@@ -105,9 +105,11 @@ _PLAIN_MODEL: list = []
 def plain_processes(spec: Path) -> dict:
     """The first two tasks one after the other, then in two processes at once (s), and
     a pure-Python loop likewise: how much faster two cores do this machine's work."""
+    from app.bench.compute_threads import limit_compute_threads
     from app.experiments.sweep.run import train_classifier
     from app.experiments.sweep.spec import load_spec
 
+    limit_compute_threads()  # as the Ray workers and every delineate process (forked below)
     _PLAIN[:] = load_spec(spec).tasks()[:2]
     _PLAIN_MODEL[:] = [train_classifier(_PLAIN[0])]
     context = multiprocessing.get_context("fork")

@@ -123,7 +123,10 @@ def ray_instance(
 def train_classifier(task: DelineationTask) -> Any:
     """The classifier of ``task``'s scene and profile (from this node's model cache, or
     trained now and cached)."""
+    from app.bench.compute_threads import limit_compute_threads
     from app.classifiers.model_cache import cached_scene_model
+
+    limit_compute_threads()  # a Ray worker: as every delineate process
 
     per_material, per_edge = task.training
     return cached_scene_model(
@@ -133,6 +136,9 @@ def train_classifier(task: DelineationTask) -> Any:
 
 def run_remote_task(task: DelineationTask, model: Any) -> dict[str, Any]:
     """``run_task`` as a Ray task: its rows and wall time, or the error that stopped it."""
+    from app.bench.compute_threads import limit_compute_threads
+
+    limit_compute_threads()
     started = time.perf_counter()
     node = _node_name()
     try:
