@@ -206,6 +206,23 @@ def test_without_a_file_the_sim_uses_the_nominal_pose_and_hardware_warns(caplog)
     assert pose is None and "not registered" in caplog.text
 
 
+def test_cli_calibrate_into_a_log_writes_one_progress_line_per_point(tmp_path):
+    """Into a pipe or a log (not a terminal), progress is a line per point, never
+    carriage returns piling up on one line."""
+    exe = Path(sys.executable).with_name("delineate")
+    result = subprocess.run(
+        [str(exe), "calibrate", "--out", str(tmp_path / "c.json"), "--frames", "1"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert result.returncode == 0, result.stderr
+    assert "\r" not in result.stdout
+    progress = [line for line in result.stdout.splitlines() if "/27  point" in line]
+    assert len(progress) == 27 and progress[-1].lstrip().startswith("[" + "#" * 30 + "]")
+    assert "calibration written to" in result.stdout
+
+
 def test_cli_calibrate_prints_the_figures_and_writes_the_file(tmp_path):
     out = tmp_path / "calibration.json"
     exe = Path(sys.executable).with_name("delineate")

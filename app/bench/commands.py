@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 from typing import Annotated, Literal
 
@@ -171,18 +172,22 @@ def calibrate(
         if not device.motion.homed:
             device.motion.home()
 
+        on_terminal = sys.stdout.isatty()
+
         def show(progress) -> None:
+            """One line redrawn in place on a terminal; into a log or a pipe, a line per
+            point (no carriage returns piling up on one line)."""
             if json_output:
                 return
             bar = "#" * round(30 * progress.done / progress.total)
-            print(
-                f"\r  [{bar:<30}] {progress.done}/{progress.total}  {progress.message[:60]:<60}",
-                end="",
-                flush=True,
-            )
+            line = f"  [{bar:<30}] {progress.done}/{progress.total}  {progress.message[:60]}"
+            if on_terminal:
+                print(f"\r{line:<100}", end="", flush=True)
+            else:
+                print(line, flush=True)
 
         calibration, report = run_calibration(device.motion, device.camera, plan, progress=show)
-        if not json_output:
+        if not json_output and on_terminal:
             print()
         if device.kind == "sim":
             calibration.statistics.update(
