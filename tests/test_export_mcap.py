@@ -314,3 +314,15 @@ def test_the_shipped_foxglove_layout_is_the_one_built_and_shows_the_exported_top
     shown |= {s["value"].split(".")[0] for s in found["Plot"]["paths"]}
     shown |= {found["Audio"]["topic"], found["Log"]["topicToRender"]}
     assert shown <= set(TOPICS)
+
+
+def test_a_session_with_nothing_recorded_is_refused_with_no_file_written(tmp_path):
+    """As the CSV export does: a session that holds no probe, frame, plan or log line is
+    said to be empty (exit 2), and no file of no channels is left behind."""
+    empty = tmp_path / "empty"
+    Session.create(empty, {"bench": "sim"}).close()
+    out = tmp_path / "out"
+    done = _export_command(empty, out)
+    assert done.returncode == 2, done.stderr
+    assert "has nothing to export" in done.stderr and "\n" not in done.stderr.strip()
+    assert not out.exists() or not list(out.glob("*.mcap"))

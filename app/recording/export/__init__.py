@@ -11,7 +11,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Literal
 
-from app.recording.session import SessionReader
+from app.recording.session import SessionError, SessionReader
 
 ExportFormat = Literal["parquet", "csv", "wav", "ply", "mcap"]
 
@@ -35,6 +35,12 @@ def export_session(
         result = export_mcap(
             session_dir, out_dir / f"{session_dir.resolve().name}.mcap", progress=progress
         )
+        if not sum(result.messages.values()):
+            result.path.unlink(missing_ok=True)
+            raise SessionError(
+                f"{session_dir} has nothing to export: no probe, camera frame, plan or log "
+                "line was recorded in it (no file written)"
+            )
         if left_out is not None:
             left_out.extend(result.left_out)
         return [result.path]
