@@ -291,7 +291,9 @@ def test_a_stopped_sweep_resumes_to_the_same_table(one_worker, tiny_spec, tmp_pa
         kept = {r["task_id"] for r in read_rows(table)}
         assert 1 <= len(kept) < 8
 
-        done = sweep(tiny_spec, out, "--workers", "2", "--ray-temp-dir", str(temp))
+        # a RAY_ADDRESS left in the environment (for --address) does not divert it
+        elsewhere = {**os.environ, "RAY_ADDRESS": "127.0.0.1:9"}
+        done = sweep(tiny_spec, out, "--workers", "2", "--ray-temp-dir", str(temp), env=elsewhere)
     finally:
         shutil.rmtree(temp, ignore_errors=True)
     assert done.returncode == 0, done.stderr[-3000:]
@@ -494,6 +496,16 @@ SCENE = f'[[scene]]\nname = "concentric"\nclass = "tpu"\nroi = {ROI}\n'
             "plan 'active' on scene 'concentric'",
         ),
         (SCENE, '[[plan]]\nkind = "raster"\nbudget = 3\n', "plan[0].budget: unknown field"),
+        (
+            SCENE,
+            '[[plan]]\nkind = "raster"\nparams = { step_mm = 0.01 }\n',
+            "params.step_mm = 0.01 mm is finer than the 0.1 mm",
+        ),
+        (
+            SCENE.replace(ROI, "[[20, 20], [180, 20], [180, 180], [20, 180]]"),
+            '[[plan]]\nkind = "raster"\nparams = { step_mm = 0.5 }\n',
+            "makes a raster of 103,041 probes, over the 10,000",
+        ),
         (
             SCENE,
             '[[plan]]\nkind = "raster"\n[[plan]]\nkind = "raster"\n',

@@ -81,9 +81,11 @@ def ray_instance(
         ray = import_ray()
         ray.init(address=address, log_to_driver=False, configure_logging=False)
     else:
-        previous = {name: os.environ.get(name) for name in LOCAL_ENVIRONMENT}
+        previous = {name: os.environ.get(name) for name in (*LOCAL_ENVIRONMENT, "RAY_ADDRESS")}
         # read by Ray when imported, here and in every process the instance starts
         os.environ.update(LOCAL_ENVIRONMENT)
+        # a RAY_ADDRESS of the user's is for --address: this sweep starts its own Ray
+        os.environ.pop("RAY_ADDRESS", None)
         ray = import_ray()
         import ray._private.ray_constants as constants
 
@@ -91,6 +93,7 @@ def ray_instance(
     try:
         if address is None:
             ray.init(
+                address="local",  # a new instance, never one an earlier `ray start` left
                 num_cpus=workers or os.cpu_count() or 1,
                 include_dashboard=False,
                 _temp_dir=str(temp_dir) if temp_dir is not None else None,

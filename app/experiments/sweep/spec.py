@@ -339,6 +339,14 @@ def _plan(fields: Fields, index: int, seeds: tuple[int, ...]) -> PlanEntry:
     return PlanEntry(PlanSpec(kind, label, params, counts, budgets), plan_seeds, auto, tenths)
 
 
+MIN_STEP_MM = 0.1
+"""The finest raster step a sweep takes, mm: the simulated indenter is a flat punch of
+1 mm radius (``hardware.sim.contact.TIP_RADIUS_MM``), so probes a tenth of a millimetre
+apart press on 95 % the same material, and a finer step is a typo (0.01 for 1.0)."""
+MAX_RASTER_PROBES = 10_000
+"""The most probes one raster task may have (a 1 mm raster of a 100 × 100 mm ROI)."""
+
+
 def _check_plan_on(scene: SceneSpec, entry: PlanEntry, prefix: str) -> None:
     """Build the plan once on ``scene`` (targets only, nothing probed), so a bad
     parameter stops the sweep before it starts."""
@@ -350,9 +358,20 @@ def _check_plan_on(scene: SceneSpec, entry: PlanEntry, prefix: str) -> None:
             unknown = set(plan.params) - {"step_mm"}
             if unknown or not step > 0:
                 raise PlanError(f"raster takes params.step_mm > 0 only (got {plan.params})")
+            if step < MIN_STEP_MM:
+                raise PlanError(
+                    f"params.step_mm = {step:g} mm is finer than the {MIN_STEP_MM:g} mm a probe "
+                    "can tell apart (the paper's raster is 1 mm; is it a typo?)"
+                )
             roi, _ = stage_roi(_probe_task(scene, plan))
-            if raster_points(roi, step).shape[0] < 3:
+            count = raster_points(roi, step).shape[0]
+            if count < 3:
                 raise PlanError("fewer than 3 raster points in the ROI")
+            if count > MAX_RASTER_PROBES:
+                raise PlanError(
+                    f"params.step_mm = {step:g} mm makes a raster of {count:,} probes, over "
+                    f"the {MAX_RASTER_PROBES:,} a sweep task may take; use a coarser step"
+                )
         elif plan.kind == "spokes":
             unknown = set(plan.params) - {"step_mm", "margin_mm"}
             if unknown:
