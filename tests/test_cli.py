@@ -142,3 +142,15 @@ def test_the_cli_uses_the_kernels_compiled_into_its_environment(tmp_path, monkey
     monkeypatch.setenv("NUMBA_CACHE_DIR", "/somewhere/mine")
     use_the_environments_kernel_cache()
     assert os.environ["NUMBA_CACHE_DIR"] == "/somewhere/mine"
+
+
+def test_counts_read_right_in_the_singular_and_the_plural():
+    from app.bench.wording import counted
+
+    assert [counted(n, "probe") for n in (0, 1, 2, 1200)] == [
+        "0 probes",
+        "1 probe",
+        "2 probes",
+        "1,200 probes",
+    ]
+    assert counted(1, "vertex") == "1 vertex" and counted(3, "vertex") == "3 vertices"

@@ -170,7 +170,7 @@ def test_a_device_that_disappears_mid_scan_fails_the_job_and_keeps_the_probes(tm
     job = worker.submit(Job(id=job_id, spec=spec))
     assert job.wait(60) == JobState.FAILED
     worker.shutdown()
-    assert "DeviceDisconnectedError" in job.message
+    assert "disconnected" in job.message and not job.message.startswith("DeviceDisconnected")
     assert [p["index"] for p in SessionReader(session.directory).probes(job_id)] == [0, 1, 2, 3]
 
 
@@ -477,7 +477,7 @@ def test_a_scan_failed_by_a_disconnect_is_continued_by_resume_as_a_new_job_of_it
     plan = raster(bench.scene.sample("tpu").center_xy_mm, 3, 3, 1.0)
     bench.faults.disconnect_after = 4  # the cable: gone after 4 probes
     failed = _scan(tmp_path, bench, plan)
-    assert failed.state == "failed" and "DeviceDisconnectedError" in failed.message
+    assert failed.state == "failed" and "disconnected" in failed.message
     again = SimBench("materials", seed=0)  # plugged back in
     result = resume_scan(
         Bench(again, again.audio, "sim", "materials"), tmp_path / "s", progress=False

@@ -22,6 +22,7 @@ import numpy as np
 import viser
 
 from analysis.planning import Plan, PlanError
+from app.bench.wording import counted
 from app.console.control import (
     PLAN_KINDS,
     ControlError,
@@ -341,7 +342,11 @@ class OperatorPanel:
         except Exception as error:
             log.exception("operator action failed")
             self.client.add_notification(
-                "Failed", f"{type(error).__name__}: {error}", color="red", auto_close_seconds=12.0
+                "Failed",
+                f"an internal error ({type(error).__name__}: {error}); nothing was changed, "
+                "and the console's log has the details",
+                color="red",
+                auto_close_seconds=12.0,
             )
 
     def _notify_job(self, what: str, job_id: int) -> None:
@@ -446,12 +451,12 @@ class OperatorPanel:
             status = (
                 "closed"
                 if d.closed
-                else f"{n} vertices" + (" · Close it to plan" if n >= 3 else "")
+                else counted(n, "vertex") + (" · Close it to plan" if n >= 3 else "")
             )
         elif d.mode == "box":
             status = "box ready" if d.ready else "shift-drag a rectangle (or click two corners)"
         else:
-            status = f"{n} vertices" + ("" if n >= 2 else " · at least 2")
+            status = counted(n, "vertex") + ("" if n >= 2 else " · at least 2")
         self.drawing_status.content = f"{d.mode}: {status}"
         self._update_preview()
 
@@ -552,7 +557,9 @@ class OperatorPanel:
             target_z_mm=self.preview_heights,
         )
         self.client.add_notification(
-            "Scan queued", f"job {job_id}: {plan.probe_count} probes", auto_close_seconds=4.0
+            "Scan queued",
+            f"job {job_id}: {counted(plan.probe_count, 'probe')}",
+            auto_close_seconds=4.0,
         )
 
     def remove(self) -> None:

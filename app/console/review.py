@@ -306,7 +306,9 @@ class ReviewPanel:
         except Exception as error:
             log.exception("review action failed")
             self.client.add_notification(
-                "Review failed", f"{type(error).__name__}: {error}", color="red"
+                "Review failed",
+                f"an internal error ({type(error).__name__}: {error}); the log has the details",
+                color="red",
             )
 
     def _open_selected(self) -> None:

@@ -331,7 +331,7 @@ class Worker:
                 final, message = JobState.CANCELLED, f"cancelled after {job.probes_done} probes"
         except BenchError as error:
             final = JobState.FAILED
-            message = "E-stop" if self._estopped.is_set() else f"{type(error).__name__}: {error}"
+            message = "E-stop" if self._estopped.is_set() else failure_message(error)
             continuable = isinstance(error, CONTINUABLE) and not self._estopped.is_set()
         except SessionError as error:  # a full disk, say: what is committed stays
             log.error("job %d failed: %s", job.id, error)
@@ -339,7 +339,7 @@ class Worker:
             continuable = True
         except Exception as error:  # anything else: record it, never leave the job running
             log.exception("job %d failed", job.id)
-            final, message = JobState.FAILED, f"{type(error).__name__}: {error}"
+            final, message = JobState.FAILED, failure_message(error)
         finally:
             retracted = False
             try:
@@ -373,7 +373,7 @@ class Worker:
             if self._estopped.is_set():
                 return JobState.FAILED, "E-stop"
             log.warning("could not park after job %d: %s", job.id, error)
-            note = f"could not park: {type(error).__name__}: {error}"
+            note = f"could not park: {failure_message(error)}"
             return final, f"{message}; {note}" if message else note
         if self._estopped.is_set():
             return JobState.FAILED, "E-stop"
@@ -402,10 +402,10 @@ class Worker:
             message = "E-stop" if self._estopped.is_set() else "cancelled"
         except BenchError as error:
             final = JobState.FAILED
-            message = "E-stop" if self._estopped.is_set() else f"{type(error).__name__}: {error}"
+            message = "E-stop" if self._estopped.is_set() else failure_message(error)
         except Exception as error:
             log.exception("job %d (%s) failed", job.id, job.spec.kind)
-            final, message = JobState.FAILED, f"{type(error).__name__}: {error}"
+            final, message = JobState.FAILED, failure_message(error)
         finally:
             try:
                 if job.spec.kind == "calibrate" and self.motion.alarm() is None:
@@ -574,6 +574,15 @@ def _advance(steps, result):
         return steps.send(result)
     except StopIteration:
         return None
+
+
+def failure_message(error: BaseException) -> str:
+    """What a failed job says, in the operator's words: a bench's or a session's error is
+    its own sentence (each says what happened and what to do); anything else is a fault
+    of delineate's, named as such with its type (the log has the traceback)."""
+    if isinstance(error, (BenchError, SessionError)):
+        return str(error) or "the bench reported a failure without a reason"
+    return f"an internal error ({type(error).__name__}: {error}); the log has the details"
 
 
 class SessionWriter:

@@ -19,6 +19,7 @@ from analysis.planning import (
     Workspace,
 )
 from app.bench.build import Bench
+from app.bench.wording import counted
 from app.recording.bus import EventBus, JobStateChanged, ProbeCompleted, Progress
 from app.recording.jobs import FINAL_STATES, Job, JobSpec, JobState, SessionWriter, Worker
 from app.recording.session import Session, SessionError
@@ -249,7 +250,7 @@ def plan_summary(plan: Plan, motion_model: MotionModel, *, emphasis: str = "") -
         eta = f"{hours} h {minutes_left:02d} min"
     else:
         eta = f"{minutes} min {rest:02d} s" if minutes else f"{rest} s"
-    count = f"{emphasis}{plan.probe_count} probes{emphasis}"
+    count = f"{emphasis}{counted(plan.probe_count, 'probe')}{emphasis}"
     return f"{plan.kind}: {count}, about {eta}, {plan.travel_mm():.0f} mm of travel"
 
 
