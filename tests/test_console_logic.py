@@ -373,11 +373,22 @@ def test_an_active_search_comes_from_the_drawing_and_needs_a_class():
         )
 
 
+class _Motion:
+    """The bench as the controller asks it: only its latched alarm."""
+
+    def __init__(self) -> None:
+        self.latched = None
+
+    def alarm(self):
+        return self.latched
+
+
 class _RecordingWorker:
     """Stands in for the worker: keeps what was submitted."""
 
     def __init__(self) -> None:
         self.jobs: list[object] = []
+        self.motion = _Motion()
 
     def submit(self, job: object) -> object:
         self.jobs.append(job)
@@ -451,5 +462,43 @@ def test_every_plan_kind_is_capped_by_probe_count_and_estimated_time(tmp_path):
         small = plan_from_drawing("raster", roi, PlanParameters(raster_step_mm=20.0), Workspace())
         job_id = controller.run_scan(small, probe)
         assert _session_jobs(session) == [job_id] and len(worker.jobs) == 1
+    finally:
+        session.close()
+
+
+def test_run_twice_queues_one_job_and_run_in_alarm_says_press_home(tmp_path):
+    """A double click on Run queues the plan once (the second is refused while the first
+    is queued or running); with no job running and an alarm latched, Run says to press
+    Home instead of queueing a job that would fail at once."""
+    from app.console.control import Controller
+    from app.recording.session import Session
+    from hardware.interfaces import AlarmState
+
+    session = Session.create(tmp_path / "session", {"bench": "sim"})
+    worker = _RecordingWorker()
+    state = ScanState()
+    controller = Controller(
+        worker,  # type: ignore[arg-type]
+        session,
+        state,
+        workspace=Workspace(),
+        force_limit_n=4.5,
+    )
+    roi = Drawing()
+    _square(roi, 60.0)
+    roi.close()
+    plan = plan_from_drawing("raster", roi, PlanParameters(raster_step_mm=20.0), Workspace())
+    try:
+        worker.motion.latched = AlarmState("estop", "E-stop pressed", 0.0)
+        with pytest.raises(ControlError, match=r"in alarm \(E-stop pressed\): press Home"):
+            controller.run_scan(plan, ProbeSettings())
+        assert worker.jobs == []
+        worker.motion.latched = None
+        first = controller.run_scan(plan, ProbeSettings())
+        with pytest.raises(ControlError, match=f"already queued as job {first}"):
+            controller.run_scan(plan, ProbeSettings())
+        other = plan_from_drawing("raster", roi, PlanParameters(raster_step_mm=15.0), Workspace())
+        controller.run_scan(other, ProbeSettings())  # another plan queues behind it
+        assert len(worker.jobs) == 2 and len(_session_jobs(session)) == 2
     finally:
         session.close()

@@ -20,6 +20,7 @@ from app.recording.jobs import Job, JobSpec, Worker
 from app.recording.scan import continuation, plan_summary
 from app.recording.scan_state import ACTIVE_STATES, ScanState
 from app.recording.session import Session
+from hardware.errors import BenchError
 from hardware.interfaces import ProbeSettings
 
 PLAN_KINDS = ("spokes", "raster", "polyline", "single", "active")
@@ -234,12 +235,42 @@ class Controller:
         plan.validate(self.workspace)
         probe.validate(force_limit_n=self.force_limit_n)
         self.check_limits(plan, probe, surface_z_mm=z_mm)
+        self._refuse_a_repeat_or_an_alarm(plan)
         if label is not None:
             label = label.strip() or None
             if label is not None and (len(label) > 64 or not label.replace("_", "").isalnum()):
                 raise ControlError("a label is up to 64 letters, digits or underscores")
         spec = JobSpec(plan=plan.to_dict(), probe=probe, model=self.model_path, label=label)
         return self._submit(spec, plan, z_mm, target_z_mm)
+
+    def _refuse_a_repeat_or_an_alarm(self, plan: Plan) -> None:
+        """A ``ControlError`` if the same plan is already queued or running (a double
+        click on Run), or if no job runs and the bench has a latched alarm (the job
+        would fail at once)."""
+        _, jobs = self.state.snapshot()
+        active = [job for job in jobs.values() if job.state in ACTIVE_STATES]
+        for job in active:
+            if (
+                job.plan is not None
+                and job.plan.kind == plan.kind
+                and job.plan.targets.shape == plan.targets.shape
+                and np.array_equal(job.plan.targets, plan.targets)
+            ):
+                raise ControlError(
+                    f"this plan is already {job.state} as job {job.id}; to run it again, "
+                    "wait for it or press Cancel first"
+                )
+        if active:
+            return  # the queue runs it after them; the worker checks the bench then
+        try:
+            alarm = self.worker.motion.alarm()
+        except BenchError:
+            return  # a bench that cannot answer: the job says why when it runs
+        if alarm is not None:
+            raise ControlError(
+                f"the bench is in alarm ({alarm.message or alarm.code}): press Home to clear "
+                "it, then Run"
+            )
 
     def model_for(
         self, probe: ProbeSettings | None = None, *, surface_z_mm: float | None = None
