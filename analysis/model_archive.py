@@ -39,8 +39,32 @@ class ArchiveError(ValueError):
     """The archive is not one a delineate model could be (the message says why)."""
 
 
-class ArchiveTooLarge(ArchiveError):
+class ArchiveRefused(ArchiveError):
+    """The archive is a skops file, but one no delineate model could be."""
+
+
+class ArchiveTooLarge(ArchiveRefused):
     """The archive would allocate more than a delineate model needs."""
+
+
+LOADERS = frozenset(
+    {
+        "CachedNode",
+        "DictNode",
+        "JsonNode",
+        "ListNode",
+        "NdArrayNode",
+        "ObjectNode",
+        "RandomStateNode",
+        "TupleNode",
+        "TypeNode",
+    }
+)
+"""The skops loaders delineate's models use (the MLP's random state included; the test
+suite checks every built-in kind's file against it). Others build what a model never
+holds, some at a cost the file chooses: ``SparseMatrixNode`` inflates a compressed
+``.npz`` of the file's, ``RandomGeneratorNode`` seeds with a pool size of the file's
+(quadratic in it)."""
 
 
 @dataclass(frozen=True)
@@ -74,11 +98,17 @@ def _member_bytes(archive: zipfile.ZipFile, info: zipfile.ZipInfo) -> int:
 
 
 def _file_references(node: Any) -> Iterator[str]:
-    """Every member name the schema tree ``node`` refers to, once per reference."""
+    """Every member name the schema tree ``node`` refers to, once per reference;
+    ``ArchiveRefused`` at a node of a loader not in ``LOADERS``."""
     stack = [node]
     while stack:
         item = stack.pop()
         if isinstance(item, dict):
+            loader = item.get("__loader__")
+            if loader is not None and loader not in LOADERS:
+                raise ArchiveRefused(
+                    f"it holds a {str(loader)[:40]!r} object, which delineate's models never do"
+                )
             name = item.get("file")
             if isinstance(name, str):
                 yield name

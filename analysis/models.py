@@ -396,7 +396,7 @@ def load(path: Path) -> Model:
     plug-ins are loaded first), or whose payload is not a delineate model."""
     import skops.io as sio
 
-    from analysis.model_archive import ArchiveError, ArchiveTooLarge, check_archive
+    from analysis.model_archive import ArchiveError, ArchiveRefused, check_archive
 
     try:
         if not path.is_file():
@@ -405,7 +405,7 @@ def load(path: Path) -> Model:
         untrusted = sio.get_untrusted_types(file=path)
     except ModelError:
         raise
-    except ArchiveTooLarge as error:
+    except ArchiveRefused as error:
         raise ModelError(f"{path} is refused unread: {error}") from None
     except ArchiveError as error:
         raise ModelError(f"{path} is not a skops model file: {error}") from None
@@ -430,8 +430,15 @@ def load(path: Path) -> Model:
     except Exception as error:
         raise ModelError(f"{path}: the model file is corrupt: {error}") from None
     model = _model_from_payload(path, payload)
-    _check_estimators(path, model)
-    _check_predicts(path, model)
+    try:
+        _check_estimators(path, model)
+        _check_predicts(path, model)
+    except ModelError:
+        raise
+    except Exception as error:  # a crafted object that breaks the checks themselves
+        raise ModelError(
+            f"{path}: the model cannot be checked ({type(error).__name__}: {error}); refused"
+        ) from None
     return model
 
 
@@ -474,8 +481,20 @@ def _check_estimators(path: Path, model: Model) -> None:
         raise ModelError(
             f"{path}: the model is not a StandardScaler and a classifier, as train writes"
         )
-    expected = _estimator_types(CLASSIFIERS[model.kind].factory(0))
+    reference = CLASSIFIERS[model.kind].factory(0)
+    expected = _estimator_types(reference)
     found = _estimator_types(steps[1][1])
+    # what predicts is the fitted copies (a calibrated SVM's calibrated_classifiers_), not
+    # the template among the parameters: each must be of the template's class too
+    template = expected.get("estimator")
+    for k, fitted in enumerate(getattr(steps[1][1], "calibrated_classifiers_", None) or []):
+        inner = getattr(fitted, "estimator", None)
+        name = f"{type(inner).__module__}.{type(inner).__qualname__}"
+        if template is not None and name != template:
+            raise ModelError(
+                f"{path}: a '{model.kind}' model's fitted classifier {k} is {name}, where "
+                f"train writes {template}"
+            )
     if found != expected:
         wrong = next(
             k for k in sorted(set(expected) | set(found)) if found.get(k) != expected.get(k)
@@ -498,6 +517,12 @@ def _check_predicts(path: Path, model: Model) -> None:
     scaler = model.pipeline.steps[0][1]
     mean = np.asarray(getattr(scaler, "mean_", np.zeros(width)), dtype=float)
     scale = np.asarray(getattr(scaler, "scale_", np.ones(width)), dtype=float)
+    for name, values in (("mean", mean), ("scale", scale)):
+        if values.shape != (width,) or not np.isfinite(values).all():
+            raise ModelError(
+                f"{path}: the model's scaler {name} is not {width} finite numbers "
+                f"(shape {values.shape}); it cannot be used"
+            )
     rng = np.random.default_rng(0)
     try:
         batch = mean + scale * rng.standard_normal((PROBE_BATCH, width))

@@ -496,6 +496,35 @@ def test_export_keeps_a_manifest_and_refuses_a_file_it_did_not_list(tmp_path, se
     assert (out / "interview.wav").read_text() == "not the export's"
 
 
+def test_one_commands_folder_is_not_anothers(tmp_path, session):
+    """An export into a report's folder is refused (the manifest is the report's), so a
+    later report --force there can never take an export's files with it; and an export
+    into an older export folder (no manifest) keeps its earlier files its own."""
+    out = tmp_path / "report"
+    out.mkdir()
+    for name in ("report.md", "metrics.json"):
+        (out / name).write_text("an earlier report's")
+    (out / ".delineate-manifest.json").write_text(
+        json.dumps({"written_by": "report", "files": ["report.md", "metrics.json"]})
+    )
+    refused(
+        run("export", str(session), "--to", "csv", "--out", str(out)),
+        "holds what export did not write",
+    )
+    assert sorted(p.name for p in out.iterdir()) == [
+        ".delineate-manifest.json",
+        "metrics.json",
+        "report.md",
+    ]
+    older = tmp_path / "older"
+    older.mkdir()
+    (older / "left.wav").write_text("an older export's")
+    assert run("export", str(session), "--to", "csv", "--out", str(older)).returncode == 0
+    manifest = json.loads((older / ".delineate-manifest.json").read_text())
+    assert set(manifest["files"]) == {"left.wav", "features.csv"}
+    assert run("export", str(session), "--to", "parquet", "--out", str(older)).returncode == 0
+
+
 def test_export_names_what_it_did_not_write_in_its_folder(tmp_path, recorded):
     out = tmp_path / "out"
     out.mkdir()

@@ -316,7 +316,7 @@ def test_a_model_of_another_class_than_its_kind_is_refused(dataset, tmp_path):
 @pytest.mark.parametrize(
     ("alter", "message"),
     [
-        ("scale", "fails on a test batch of 3 features"),
+        ("scale", "scaler scale is not 3 finite numbers"),
         ("calibration", "are not probabilities"),
     ],
 )
@@ -339,3 +339,60 @@ def test_a_model_with_altered_internals_is_refused_at_load(dataset, tmp_path, al
     with pytest.raises(ModelError, match=message):
         load(path)
     assert message in (is_loadable(path) or "")
+
+
+def _loaders(path) -> set[str]:
+    import json
+    import zipfile
+
+    found: set[str] = set()
+    stack = [json.loads(zipfile.ZipFile(path).read("schema.json"))]
+    while stack:
+        item = stack.pop()
+        if isinstance(item, dict):
+            if "__loader__" in item:
+                found.add(item["__loader__"])
+            stack.extend(item.values())
+        elif isinstance(item, list):
+            stack.extend(item)
+    return found
+
+
+def test_only_the_loaders_delineates_models_use_are_read(dataset, tmp_path):
+    """Every built-in kind's file uses only ``LOADERS``; a file holding a numpy random
+    Generator (its seeding cost is the file's to choose) or a sparse matrix (a compressed
+    npz inside) is refused unread, naming it."""
+    import copy
+
+    import scipy.sparse
+    import skops.io as sio
+
+    from analysis.model_archive import LOADERS
+
+    rows, labels = dataset
+    for kind in ("svm", "mlp"):
+        model, _ = train(rows, labels, kind=kind, sensors="force")
+        assert _loaders(save(model, tmp_path / f"{kind}.skops")) <= LOADERS, kind
+    model, _ = train(rows, labels, kind="svm", sensors="force")
+    for extra in (np.random.default_rng(0), scipy.sparse.csr_matrix(np.eye(3))):
+        path = _resaved(model, tmp_path, pipeline=copy.deepcopy(model.pipeline))
+        payload = sio.load(path, trusted=sio.get_untrusted_types(file=path))
+        payload["padding"] = extra
+        sio.dump(payload, path)
+        with pytest.raises(ModelError, match=r"refused unread: it holds a '\w+Node' object"):
+            load(path)
+
+
+def test_a_calibrated_svm_whose_fitted_classifier_was_swapped_is_refused(dataset, tmp_path):
+    import copy
+
+    from sklearn.linear_model import LogisticRegression
+
+    rows, labels = dataset
+    model, _ = train(rows, labels, kind="svm", sensors="force")
+    pipeline = copy.deepcopy(model.pipeline)
+    swapped = LogisticRegression().fit(model.matrix(rows), labels)
+    pipeline.steps[1][1].calibrated_classifiers_[0].estimator = swapped
+    path = _resaved(model, tmp_path, pipeline=pipeline)
+    with pytest.raises(ModelError, match=r"fitted classifier 0 is sklearn\.linear_model"):
+        load(path)

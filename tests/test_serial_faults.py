@@ -173,14 +173,15 @@ def test_homes_bound_follows_from_the_travel_and_homing_rates(close_after):
 
 
 def test_on_a_homed_stage_homes_bound_follows_from_the_distance_left(close_after):
-    """Homed, at x 10, y 20, z 78 of (100, 100, 80) mm: the seeks are 10 + 1, 20 + 1 and
-    2 + 1 mm (the distance left plus two pull-offs), not 1.5 times each travel."""
+    """Homed, at x 10, y 20, z 78 of (100, 100, 80) mm: the seeks are 10 + 1 + 25, 20 + 1
+    + 25 and 2 + 1 + 20 mm (the distance left, two pull-offs and a quarter of the travel
+    for lost steps), not 1.5 times each travel."""
     fast = {"home_feed": 40.0, "home_slow": 10.0, "home_pulloff": 0.5}
     fast |= {"travel_x": 100.0, "travel_y": 100.0, "travel_z": 80.0}
     peer, bench = connected(settings=fast)
     close_after.append((peer, bench))
     peer.homed = True
-    per_axis = [seek / 40 + 1 / 40 + 1 / 10 for seek in (11.0, 21.0, 3.0)]
+    per_axis = [seek / 40 + 1 / 40 + 1 / 10 for seek in (36.0, 46.0, 23.0)]
     assert bench._home_timeout() == pytest.approx(sum(per_axis) * 1.5 + 3.0)
     peer.homed = False  # unknown position: the firmware's own seek limit
     assert bench._home_timeout() > 10.0

@@ -59,7 +59,9 @@ def limit_compute_threads() -> int:
     if "numpy" in sys.modules:  # its pools already run: limit them where they are
         from threadpoolctl import threadpool_limits
 
-        threadpool_limits(
-            limits=int(os.environ.get("OPENBLAS_NUM_THREADS", threads)), user_api="blas"
-        )
+        try:
+            limit = int(os.environ["OPENBLAS_NUM_THREADS"])
+        except (KeyError, ValueError):  # a user's empty or odd value: ours
+            limit = threads
+        threadpool_limits(limits=max(limit, 1), user_api="blas")
     return threads

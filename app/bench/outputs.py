@@ -176,22 +176,25 @@ MANIFEST_NAME = ".delineate-manifest.json"
 wrote there; only those are ever replaced."""
 
 
-def read_manifest(folder: Path) -> set[str] | None:
-    """The names the manifest in ``folder`` lists, or ``None`` if it has none (a folder
-    an older delineate wrote) or one that cannot be read as a list of names."""
+def read_manifest(folder: Path, command: str) -> set[str] | None:
+    """The names the manifest in ``folder`` lists as ``command``'s, or ``None`` if it has
+    none (a folder an older delineate wrote), one of another command's, or one that
+    cannot be read as a list of names."""
     try:
         data = json.loads((folder / MANIFEST_NAME).read_text())
     except (OSError, ValueError):
         return None
-    files = data.get("files") if isinstance(data, dict) else None
+    if not isinstance(data, dict) or data.get("written_by") != command:
+        return None
+    files = data.get("files")
     if not isinstance(files, list) or not all(isinstance(n, str) for n in files):
         return None
     return set(files)
 
 
 def record_in_manifest(folder: Path, names: list[str], *, command: str) -> None:
-    """Add ``names`` (files ``command`` just wrote into ``folder``) to its manifest."""
-    listed = read_manifest(folder) or set()
+    """Add ``names`` (files ``command`` writes into ``folder``) to its manifest."""
+    listed = read_manifest(folder, command) or set()
     with write_atomically(folder / MANIFEST_NAME) as temporary:
         temporary.write_text(
             json.dumps({"written_by": command, "files": sorted(listed | set(names))}, indent=1)
@@ -200,20 +203,22 @@ def record_in_manifest(folder: Path, names: list[str], *, command: str) -> None:
 
 def strangers(
     path: Path,
+    command: str,
     patterns: tuple[str, ...],
     scratch_prefix: str = "",
     folders: tuple[str, ...] = (),
 ) -> list[str]:
-    """What in the folder ``path`` a command did not write: entries its manifest does not
-    list (in a folder without one, an older delineate's: files matching none of its
-    ``patterns`` and folders not named in ``folders``), other than (with
-    ``scratch_prefix``) a scratch folder of its own; a folder's name ends in /."""
-    listed = read_manifest(path)
+    """What in the folder ``path`` ``command`` did not write: entries its manifest does
+    not list (in a folder without one of its own, an older delineate's: files matching
+    none of its ``patterns`` and folders not named in ``folders``), other than (with
+    ``scratch_prefix``) a scratch folder of its own; a folder's name ends in /. The
+    manifest of another command makes everything not matching ``patterns`` foreign."""
+    listed = read_manifest(path, command)
 
     def own(entry: Path) -> bool:
         if entry.name == MANIFEST_NAME:
-            return True
-        if entry.name.startswith(".") and entry.name.endswith(".partial"):
+            return listed is not None  # another command's, or unreadable: not ours
+        if entry.name.startswith(".") and entry.name.endswith(".partial") and entry.is_file():
             return True  # a write_atomically of this command's, cut short
         if scratch_prefix and entry.is_dir() and entry.name.startswith(scratch_prefix):
             return True
@@ -230,7 +235,7 @@ def strangers(
 
 def export_strangers(path: Path) -> list[str]:
     """What in the folder ``path`` ``export`` did not write."""
-    return strangers(path, EXPORT_PATTERNS, scratch_prefix=".export.")
+    return strangers(path, "export", EXPORT_PATTERNS, scratch_prefix=".export.")
 
 
 def is_export_folder(path: Path) -> bool:
@@ -245,7 +250,7 @@ REPORT_PATTERNS = ("report.md", "metrics.json", "fig_*.png")
 
 def report_strangers(path: Path) -> list[str]:
     """What in the folder ``path`` ``report`` did not write."""
-    return strangers(path, REPORT_PATTERNS)
+    return strangers(path, "report", REPORT_PATTERNS)
 
 
 def is_report_folder(path: Path) -> bool:
@@ -272,7 +277,7 @@ SWEEP_PATTERNS = (
 
 def sweep_strangers(path: Path) -> list[str]:
     """What in the folder ``path`` ``sweep`` did not write."""
-    return strangers(path, SWEEP_PATTERNS, folders=("plots",))
+    return strangers(path, "sweep", SWEEP_PATTERNS, folders=("plots",))
 
 
 def is_sweep_folder(path: Path) -> bool:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import logging
 import threading
+from collections import OrderedDict
 from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -23,6 +24,9 @@ log = logging.getLogger(__name__)
 
 _Key = tuple[Path, int, int]
 """A file as checked: its path, modification time (ns) and size; a change is a new key."""
+KEPT_MODELS = 8
+"""Loaded models kept for re-classifying (the least recently used go first; an accepted
+file whose model was let go is loaded again when used)."""
 
 
 class ModelShelf:
@@ -35,7 +39,8 @@ class ModelShelf:
         self.directories = list(directories)
         self.extra = list(extra)
         self._lock = threading.Lock()
-        self._loaded: dict[_Key, Model] = {}
+        self._accepted: set[_Key] = set()
+        self._loaded: OrderedDict[_Key, Model] = OrderedDict()
         self._refused: dict[_Key, str] = {}
         self._queued: set[_Key] = set()
         self._pending: list[_Key] = []
@@ -48,15 +53,24 @@ class ModelShelf:
         """The models offered now (one per file name, the first found), in listing order;
         files not yet checked are queued for checking."""
         offered: dict[str, Path] = {}
+        present: set[_Key] = set()
         for path in self._candidates():
             key = _key_of(path)
-            if key is None or path.name in offered:
+            if key is None:
+                continue
+            present.add(key)
+            if path.name in offered:
                 continue
             with self._lock:
-                if key in self._loaded:
+                if key in self._accepted:
                     offered[path.name] = path
                 elif key not in self._refused and key not in self._queued:
                     self._queue(key)
+        with self._lock:  # files gone or rewritten: forget what was kept of them
+            for table in (self._loaded, self._refused):
+                for key in [k for k in table if k not in present]:
+                    del table[key]
+            self._accepted &= present
         return list(offered.values())
 
     def load(self, path: Path) -> Model:
@@ -67,14 +81,24 @@ class ModelShelf:
         key = _key_of(path)
         with self._lock:
             if key is not None and key in self._loaded:
+                self._loaded.move_to_end(key)
                 return self._loaded[key]
             if key is not None and key in self._refused:
                 raise ModelError(self._refused[key])
         model = load(path)
         if key is not None:
             with self._lock:
-                self._loaded[key] = model
+                self._keep(key, model)
         return model
+
+    def _keep(self, key: _Key, model: Model) -> None:
+        """Keep ``model`` as ``key``'s, the least recently used past ``KEPT_MODELS``
+        let go (lock held)."""
+        self._accepted.add(key)
+        self._loaded[key] = model
+        self._loaded.move_to_end(key)
+        while len(self._loaded) > KEPT_MODELS:
+            self._loaded.popitem(last=False)
 
     def on_change(self, listener: Callable[[], None]) -> Callable[[], None]:
         """Call ``listener`` (on the shelf's thread) after a check that changed what is
@@ -142,7 +166,7 @@ class ModelShelf:
             with self._wake:
                 self._drop_older(path)
                 if model is not None:
-                    self._loaded[key] = model
+                    self._keep(key, model)
                 else:
                     self._refused[key] = reason or f"{path} could not be loaded"
                     log.warning("not offering the model %s: %s", path, self._refused[key])
@@ -161,6 +185,7 @@ class ModelShelf:
         for table in (self._loaded, self._refused):
             for old in [k for k in table if k[0] == path]:
                 del table[old]
+        self._accepted = {k for k in self._accepted if k[0] != path}
 
 
 def _key_of(path: Path) -> _Key | None:

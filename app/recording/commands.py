@@ -374,7 +374,7 @@ def export(
 def _export_into(
     session: Path, to: Literal["parquet", "csv", "wav", "ply", "mcap"], target: Path, force: bool
 ) -> None:
-    from app.bench.outputs import OutputError, move_into, record_in_manifest
+    from app.bench.outputs import MANIFEST_NAME, OutputError, move_into, record_in_manifest
     from app.recording.export import export_session
 
     if to == "mcap" and (target / f"{session.resolve().name}.mcap").exists() and not force:
@@ -387,8 +387,11 @@ def _export_into(
         written = export_session(session, to, Path(scratch), left_out=left_out, progress=bar)
         if bar is not None:
             bar.close()
+        # every entry here passed the check (ours, an earlier export's): the manifest
+        # lists them and the new files before the files arrive
+        present = [p.name for p in target.iterdir() if p.name != MANIFEST_NAME and p.is_file()]
+        record_in_manifest(target, [*present, *(f.name for f in written)], command="export")
         move_into(written, target, force=force)
-        record_in_manifest(target, [f.name for f in written], command="export")
     print(f"wrote {len(written)} file(s) to {target}")
     if left_out:
         print(f"left out ({len(left_out)}; the rest is in the file):")

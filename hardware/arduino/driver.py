@@ -761,9 +761,10 @@ class SerialBench:
     def _home_timeout(self) -> float:
         """The longest HOME can take from here at the bench's homing settings, s: on
         each axis a seek to its switch at ``home_feed`` (the distance left to it, plus
-        two pull-offs, on a homed stage; 1.5 times its travel, the firmware's own limit,
-        on one that is not), two pull-offs at ``home_feed`` and a slow re-approach over
-        two pull-offs at ``home_slow``; plus a half and 3 s."""
+        two pull-offs and a quarter of the travel, on a homed stage; 1.5 times its
+        travel, the firmware's own limit, on one that is not), two pull-offs at
+        ``home_feed`` and a slow re-approach over two pull-offs at ``home_slow``; plus a
+        half and 3 s."""
         feed = self.settings.get("home_feed", 5.0)
         slow = self.settings.get("home_slow", 1.0)
         pulloff = self.settings.get("home_pulloff", 2.0)
@@ -778,7 +779,9 @@ class SerialBench:
             if status is not None and status.homed:
                 at = status.position_mm[k]
                 left = travel - at if axis == "z" else at  # Z homes up, X and Y to 0
-                seek = min(seek, max(left, 0.0) + 2 * pulloff)
+                # the position is the firmware's belief: steps lost to a stall or a stage
+                # pushed by hand leave it off, so a quarter of the travel is kept in hand
+                seek = min(seek, max(left, 0.0) + 2 * pulloff + 0.25 * travel)
             total += seek / feed + 2 * pulloff / feed + 2 * pulloff / slow
         return total * 1.5 + 3.0
 

@@ -127,7 +127,7 @@ class ForceSensorChain:
         h = self._hysteresis_n
         if h == 0 or force_n.size == 0:
             return force_n
-        decay = 1.0 / (HYSTERESIS_SCALE * self.params.range_n)
+        scale = HYSTERESIS_SCALE * self.params.range_n
         # Per sample, as measure_one: the true force reverses direction every sample or
         # two (200 runs in 256 samples), so a loop over runs cost numpy's call overhead
         # per run; this is the same recurrence, e_i = -s h + (e_(i-1) + s h) exp(-|df|/S).
@@ -141,7 +141,7 @@ class ForceSensorChain:
             elif step < 0:
                 direction = -1.0
                 step = -step
-            state = -direction * h + (state + direction * h) * exp(-step * decay)
+            state = -direction * h + (state + direction * h) * exp(-step / scale)
             error.append(state)
             last = value
         self._hysteresis_state_n = state

@@ -96,8 +96,11 @@ class AccessGate:
         new key); a browser checked against the old keys and not yet in is not let in.
         Runs on the access file watcher's thread."""
         with self._lock:
-            self.keys = keys
+            old, self.keys = self.keys, keys
             self.guard.proxy_key = keys.proxy_key
+            if (old.observer_key, old.operator_token) == (keys.observer_key, keys.operator_token):
+                log.warning("the access file's proxy key changed: reload the proxy (nginx)")
+                return  # `delineate proxy` added or changed it: nobody's key is void
             self._generation += 1
             cut = set(self._admitted)
         log.warning("the access keys changed: %d browser(s) cut, they need the new key", len(cut))

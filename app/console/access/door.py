@@ -57,7 +57,9 @@ LOG_INTERVAL_S = 60.0
 @dataclass
 class _Waiting:
     address: str
+    """The browser's address, as its login limits count it (an IPv6 host by its /64)."""
     since_s: float
+    timers: list[asyncio.TimerHandle]
 
 
 class Door:
@@ -107,22 +109,36 @@ class Door:
             )
         if not self.guard.admission:
             return None  # every browser is admitted at once: none waits
+        from app.console.access.roles import limit_key
+
         address = self.guard.address_from(peer, request.headers)
+        counted_as = limit_key(address)
         now = self.clock()
+        loop = asyncio.get_running_loop()
         with self._lock:
-            waiting = [(c, w) for c, w in self._waiting.items() if not _closed(c)]
-            mine = sum(1 for _, w in waiting if w.address == address)
-            if mine >= self.per_address:
-                refuse = True
-                oldest = None
-            else:
-                refuse = False
-                oldest = (
-                    min(waiting, key=lambda item: item[1].since_s)[0]
-                    if len(waiting) >= self.total
-                    else None
+            for gone in [c for c in self._waiting if _closed(c)]:
+                self._forget(gone)
+            waiting = list(self._waiting.items())
+            mine = sum(1 for _, w in waiting if w.address == counted_as)
+            refuse = mine >= self.per_address
+            oldest = None
+            if not refuse:
+                if len(waiting) >= self.total:
+                    # make room: a socket that never registered first, else the longest-waiting
+                    oldest = min(
+                        waiting,
+                        key=lambda item: (self.guard.has_registered(item[0]), item[1].since_s),
+                    )[0]
+                    self._forget(oldest)
+                held = weakref.ref(connection)
+                self._waiting[connection] = _Waiting(
+                    counted_as,
+                    now,
+                    [
+                        loop.call_later(self.silent_s, self._expire, held, "registered"),
+                        loop.call_later(self.deadline_s, self._expire, held, "admitted"),
+                    ],
                 )
-                self._waiting[connection] = _Waiting(address, now)
         if refuse:
             return self._refuse(
                 connection,
@@ -134,10 +150,14 @@ class Door:
         if oldest is not None:
             self._note(address, f"{self.total} sockets wait for a key: the longest-waiting closed")
             self._abort(oldest)
-        loop = asyncio.get_running_loop()
-        loop.call_later(self.silent_s, self._expire, connection, "registered", self.silent_s)
-        loop.call_later(self.deadline_s, self._expire, connection, "admitted", self.deadline_s)
         return None
+
+    def _forget(self, connection: Any) -> None:
+        """Stop counting ``connection`` and cancel its deadlines (lock held)."""
+        entry = self._waiting.pop(connection, None)
+        if entry is not None:
+            for timer in entry.timers:
+                timer.cancel()
 
     def _refuse(
         self, connection: Any, address: str, reason: str, status: HTTPStatus, text: str
@@ -152,12 +172,12 @@ class Door:
     def admitted(self, connection: Any) -> None:
         """``connection``'s browser gave the key: it no longer waits."""
         with self._lock:
-            self._waiting.pop(connection, None)
+            self._forget(connection)
 
     def closed(self, connection: Any) -> None:
         """``connection`` is gone."""
         with self._lock:
-            self._waiting.pop(connection, None)
+            self._forget(connection)
 
     def waiting(self) -> int:
         """Sockets waiting for admission now."""
@@ -166,15 +186,23 @@ class Door:
 
     # -- deadlines ---------------------------------------------------------------------
 
-    def _expire(self, connection: Any, needed: str, after_s: float) -> None:
+    def _expire(self, held: weakref.ref[Any], needed: str) -> None:
+        connection = held()
+        if connection is None:
+            return
+        after_s = self.silent_s if needed == "registered" else self.deadline_s
         with self._lock:
             entry = self._waiting.get(connection)
-        if entry is None or _closed(connection):
-            return
-        if needed == "registered" and self.guard.has_registered(connection):
-            return
-        with self._lock:
-            self._waiting.pop(connection, None)
+            if entry is None:
+                return
+            if _closed(connection):
+                self._forget(connection)
+                return
+            if needed == "registered" and self.guard.has_registered(connection):
+                return
+            self._forget(connection)
+        if self.guard.is_admitted_socket(connection):
+            return  # admitted in the meantime
         self._note(entry.address, f"not {needed} within {after_s:g} s: closed")
         self._abort(connection)
 

@@ -203,6 +203,8 @@ class ConsoleGuard:
         self._tasks: set[asyncio.Task[None]] = set()
         self._websock = server._websock_server
         self._connections: dict[int, Any] = {}
+        self._websockets: dict[int, Any] = {}
+        """The websockets connection of each client id, for the door when it leaves."""
         self._meters: dict[int, LinkMeter] = {}
         self._metered: dict[int, MeteredSocket] = {}
         self.door = register_door(Door(self, proxy_only=forwarded_for))
@@ -217,6 +219,9 @@ class ConsoleGuard:
 
     def _socket_opened(self, connection: Any) -> None:
         self._connections[connection.client_id] = connection
+        websocket = self._websock._live_connections.get(connection.client_id)
+        if websocket is not None:
+            self._websockets[connection.client_id] = websocket
 
     def link_meter(self, client_id: int) -> LinkMeter:
         """The meter of ``client_id``'s socket (made on first use; dropped when it
@@ -247,6 +252,9 @@ class ConsoleGuard:
     def _socket_closed(self, connection: Any) -> None:
         client_id = connection.client_id
         self._connections.pop(client_id, None)
+        websocket = self._websockets.pop(client_id, None)
+        if websocket is not None:
+            self.door.closed(websocket)
         with self._lock:
             self._meters.pop(client_id, None)
             self._metered.pop(client_id, None)
@@ -329,6 +337,13 @@ class ConsoleGuard:
     def port(self) -> int:
         """The TCP port the server listens on."""
         return self.server.get_port()
+
+    def is_admitted_socket(self, websocket: Any) -> bool:
+        """Whether the browser on ``websocket`` has been admitted."""
+        for client_id, connection in list(self._websock._live_connections.items()):
+            if connection is websocket:
+                return self.is_admitted(client_id)
+        return False
 
     def has_registered(self, websocket: Any) -> bool:
         """Whether the browser on ``websocket`` has registered (sent its camera)."""
