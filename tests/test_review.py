@@ -502,8 +502,16 @@ def test_an_unclassified_session_says_so_and_a_chosen_model_colours_it(tmp_path)
                         return np.asarray(message.data["props"]["batched_colors"]).reshape(-1, 3)
                 return None
 
-            _wait(lambda: colours() is not None and len(colours()) == 2, 30, "2 probes drawn")
-            assert not (colours() == np.array(UNCLASSIFIED_RGB)).all(axis=1).any()
+            def coloured() -> bool:
+                drawn = colours()
+                return (
+                    drawn is not None
+                    and len(drawn) == 2
+                    and not (drawn == np.array(UNCLASSIFIED_RGB)).all(axis=1).any()
+                )
+
+            # (the refresher may draw the 2 probes once before their colours: wait for both)
+            _wait(coloured, 30, "2 probes drawn in the re-classification's colours")
 
             panel.open(root / "done")
             assert panel.reclassified is None and "not classified" not in panel.info.content

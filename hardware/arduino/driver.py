@@ -586,8 +586,15 @@ class SerialBench:
             if motion and now - max(self._heard_s, start) > self.status_silence_s:
                 return "silent"
             idle_s = now - max(self._idle_from, start)
-            if motion and self._moved_s < start and idle_s > IDLE_GRACE_S:
-                return "idle"  # it answers status, says Idle and never took the command
+            # it answers status, says Idle and never took the command: a long bound (a
+            # HOME's minutes) is cut short; a short one is its own answer, soon enough
+            if (
+                motion
+                and timeout_s > 2 * IDLE_GRACE_S
+                and self._moved_s < start
+                and idle_s > IDLE_GRACE_S
+            ):
+                return "idle"
             if now < deadline:
                 continue
             limit = start + timeout_s * MOTION_TIMEOUT_STRETCH + (self._held_s - held_before)

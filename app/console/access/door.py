@@ -32,10 +32,21 @@ import weakref
 from collections.abc import Callable
 from dataclasses import dataclass
 from http import HTTPStatus
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
-if TYPE_CHECKING:
-    from app.console.access.guard import ConsoleGuard
+
+class GuardedServer(Protocol):
+    """What the door asks of the guard of its server (``guard.ConsoleGuard``)."""
+
+    admission: bool
+
+    @property
+    def port(self) -> int: ...
+    def is_proxy(self, peer: str, headers: Any) -> bool: ...
+    def address_from(self, peer: str, headers: Any) -> str: ...
+    def has_registered(self, websocket: Any) -> bool: ...
+    def is_admitted_socket(self, websocket: Any) -> bool: ...
+
 
 log = logging.getLogger(__name__)
 
@@ -69,7 +80,7 @@ class Door:
 
     def __init__(
         self,
-        guard: ConsoleGuard,
+        guard: GuardedServer,
         *,
         per_address: int = PER_ADDRESS,
         total: int = TOTAL,
