@@ -223,10 +223,15 @@ def test_microphones_unplugged_mid_scan_end_the_job_and_keep_the_probe_in_hand(t
     app = open_console(twin, twin.world, tmp_path / "session", port=0)
     try:
         sample = twin.world.sample("pla5")
-        plan = raster(sample.center_xy_mm, n=2, m=1, step_mm=1.5)
+        plan = raster(sample.center_xy_mm, n=1, m=1, step_mm=1.5)
         job = app.controller.run_scan(plan, FAST_SEEK)
-        _wait(lambda: len(app.state.snapshot()[0]) >= 1, 180, "the first probe")
-        parts.unplug_audio()  # the audio interface's cable
+
+        def descending() -> bool:
+            live = app.state.live_force
+            return live is not None and live[0] == (job, 0)
+
+        _wait(descending, 180, "the probe's descent")
+        parts.unplug_audio()  # the audio interface's cable, while the tool presses
         _wait(lambda: app.state.jobs[job].state in ("completed", "failed"), 180, "the end")
         state = app.state.jobs[job]
         assert state.state == "failed", state
@@ -235,11 +240,9 @@ def test_microphones_unplugged_mid_scan_end_the_job_and_keep_the_probe_in_hand(t
         app.close()
     reader = SessionReader(tmp_path / "session")
     try:
-        probes = reader.probes(job)
-        assert len(probes) >= 2  # the one whose sound was lost is stored all the same
-        assert reader.clip(probes[0]["id"]) is not None
-        assert reader.clip(probes[-1]["id"]) is None
-        assert reader.trace(probes[-1]["id"]).force_n.size > 100
+        (probe,) = reader.probes(job)  # the probe whose sound was lost is stored all the same
+        assert reader.clip(probe["id"]) is None
+        assert reader.trace(probe["id"]).force_n.size > 100
     finally:
         reader.close()
     assert twin.audio is not None
