@@ -5,7 +5,6 @@ websocket clients from several addresses of 127.0.0.0/8 stand in for browsers.""
 from __future__ import annotations
 
 import logging
-import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from http import HTTPStatus
@@ -22,6 +21,7 @@ from app.console.access.door import PER_ADDRESS, Door
 from app.console.access.keys import load_or_create_keys
 from app.console.app import ConsoleApp, open_console
 from hardware.sim.scene import load_scene
+from tests.test_console_access import _wait
 
 WAIT_S = 60.0
 
@@ -45,14 +45,6 @@ def rig(tmp_path: Path) -> Iterator[Rig]:
     finally:
         app.close()
         bench.close()
-
-
-def _wait(condition, what: str, timeout_s: float = WAIT_S) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not condition():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.02)
 
 
 def _refused_status(port: int, source_ip: str) -> int | None:

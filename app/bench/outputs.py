@@ -72,13 +72,7 @@ def check_output(
     if not is_own(resolved):
         strangers = foreign(resolved) if foreign is not None and resolved.is_dir() else []
         if strangers:
-            shown = ", ".join(strangers[:5]) + (
-                f" and {len(strangers) - 5} more" if len(strangers) > 5 else ""
-            )
-            raise OutputError(
-                f"{path} holds what {what} did not write ({shown}): it is left alone; "
-                "move those away or choose another --out"
-            )
+            raise foreign_files_error(path, what, strangers)
         raise OutputError(
             f"{path} exists and is not {a_what} delineate wrote: it is left alone; "
             "choose another --out"
@@ -86,6 +80,16 @@ def check_output(
     if not force:
         raise OutputError(f"{path} already holds {a_what}; --force replaces it")
     return resolved
+
+
+def foreign_files_error(folder: Path, command: str, names: list[str]) -> OutputError:
+    """The refusal of ``folder`` as ``command``'s output because it holds ``names``,
+    which ``command`` did not write (the first five named)."""
+    shown = ", ".join(names[:5]) + (f" and {len(names) - 5} more" if len(names) > 5 else "")
+    return OutputError(
+        f"{folder} holds what {command} did not write ({shown}): it is left alone; "
+        "move those away or choose another --out"
+    )
 
 
 def _umask() -> int:

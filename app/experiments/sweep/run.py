@@ -414,6 +414,7 @@ def prepare_folder(out: Path, spec_path: Path, *, fresh: bool) -> str | None:
     from app.bench.outputs import (
         SWEEP_SPEC_COPY,
         OutputError,
+        foreign_files_error,
         is_sweep_folder,
         session_holding,
         sweep_strangers,
@@ -432,13 +433,7 @@ def prepare_folder(out: Path, spec_path: Path, *, fresh: bool) -> str | None:
             )
         foreign = sweep_strangers(resolved) if is_sweep_folder(resolved) else []
         if foreign:
-            shown = ", ".join(foreign[:5]) + (
-                f" and {len(foreign) - 5} more" if len(foreign) > 5 else ""
-            )
-            raise OutputError(
-                f"{out} holds what sweep did not write ({shown}): it is left alone; move "
-                "those away or choose another --out"
-            )
+            raise foreign_files_error(out, "sweep", foreign)
     resolved.mkdir(parents=True, exist_ok=True)
     from app.bench.outputs import MANIFEST_NAME, SWEEP_PATTERNS, record_in_manifest
 
