@@ -87,7 +87,8 @@ def test_pause_resume_cancel_need_a_running_job_and_cancel_takes_the_queue(tmp_p
         centre = bench.motion.scene.sample("tpu").center_xy_mm  # type: ignore[attr-defined]
         plan = raster(centre, n=3, m=3, step_mm=2.0)
         first = app.controller.run_scan(plan, ProbeSettings())
-        second = app.controller.run_scan(plan, ProbeSettings())
+        other = raster(centre, n=2, m=2, step_mm=2.5)  # the same plan again is refused
+        second = app.controller.run_scan(other, ProbeSettings())
         deadline = time.monotonic() + 60
         while app.state.jobs[first].done < 1 and time.monotonic() < deadline:
             time.sleep(0.05)

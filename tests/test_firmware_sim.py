@@ -408,7 +408,9 @@ def test_guarded_probe_measures_the_harness_spring(mega, bench):
     assert stiffness == pytest.approx(5.0, rel=0.05)
     assert trace.meta["dropped_samples"] == 0
     rate = (trace.time_s.size - 1) / (trace.time_s[-1] - trace.time_s[0])
-    assert rate > 500  # the sample stream: >= 500 Hz (1 kHz nominal)
+    # the sample stream: >= 500 Hz (1 kHz nominal) of the firmware's own time; in host time
+    # it is that over clock_rate (simavr runs slower than real time, more so under load)
+    assert rate * trace.meta["clock_rate"] > 500
     # the force is sampled by the firmware's 1 kHz timer: 1 ms between firmware stamps,
     # which last ``clock_rate`` host seconds each under simavr (slower than real time)
     firmware_span = (trace.time_s[-1] - trace.time_s[0]) / trace.meta["clock_rate"]
@@ -653,7 +655,7 @@ def test_a_port_that_disappears_mid_probe_gives_a_clear_error_and_recovers(mega,
     bench._command("SET", "heartbeat_ms", 500.0, timeout_s=2.0)  # the firmware's own
     bench.move_to(5.0, 5.0, 71.5)
     killer = when_below(mega, 71.3, bench._serial.close)  # the cable is pulled mid-probe
-    with pytest.raises(DeviceDisconnectedError, match="went away"):
+    with pytest.raises(DeviceDisconnectedError, match="was disconnected during"):
         bench.probe(ProbeSettings(seek_feed_mm_s=0.5))
     killer.join()
     mega.wait_sim(1.0)  # the firmware stops on the lost heartbeat (500 ms)

@@ -207,7 +207,7 @@ def test_a_stalled_axis_fails_the_job_cleanly(tmp_path):
     job = worker.submit(Job(id=job_id, spec=spec))
     assert job.wait(60) == JobState.FAILED
     worker.shutdown()
-    assert "StallError" in job.message and "X axis" in job.message
+    assert job.message.startswith("X axis did not reach") and "check the motor" in job.message
     assert len(SessionReader(session.directory).probes(job_id)) == 2
     assert SessionReader(session.directory).job(job_id)["state"] == "failed"
 

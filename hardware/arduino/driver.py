@@ -537,8 +537,9 @@ class SerialBench:
                     outcome = self._await_reply(pending, timeout_s, motion)
                     if pending.disconnected:
                         raise DeviceDisconnectedError(
-                            f"the bench on {self.port} went away during {name}; recorded "
-                            "data is kept. Reconnect, unlock and home before going on"
+                            f"the bench on {self.port} was disconnected during {name} (its "
+                            "USB cable or its power); recorded data is kept. Reconnect it, "
+                            "then unlock and home before going on"
                         )
                     if pending.rebooted:
                         raise self._reboot_error(name)
