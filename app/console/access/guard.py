@@ -338,20 +338,23 @@ class ConsoleGuard:
         """The TCP port the server listens on."""
         return self.server.get_port()
 
-    def is_admitted_socket(self, websocket: Any) -> bool:
-        """Whether the browser on ``websocket`` has been admitted."""
+    def _client_id_of(self, websocket: Any) -> int | None:
+        """viser's client id of the live ``websocket`` (``None``: not live)."""
         for client_id, connection in list(self._websock._live_connections.items()):
             if connection is websocket:
-                return self.is_admitted(client_id)
-        return False
+                return client_id
+        return None
+
+    def is_admitted_socket(self, websocket: Any) -> bool:
+        """Whether the browser on ``websocket`` has been admitted."""
+        client_id = self._client_id_of(websocket)
+        return client_id is not None and self.is_admitted(client_id)
 
     def has_registered(self, websocket: Any) -> bool:
         """Whether the browser on ``websocket`` has registered (sent its camera)."""
-        for client_id, connection in list(self._websock._live_connections.items()):
-            if connection is websocket:
-                with self._lock:
-                    return client_id in self._registered
-        return False
+        client_id = self._client_id_of(websocket)
+        with self._lock:
+            return client_id is not None and client_id in self._registered
 
     # -- admission ---------------------------------------------------------------------
 
