@@ -1045,6 +1045,16 @@ def test_the_operator_can_still_run_and_e_stop_and_observers_cannot_clear_it(
 
     _holds(still_stopped, 1.0)
     assert [j for j in _session_jobs(app) if j[0] not in jobs_before] == [(job, "scan", "failed")]
+    assert panel.run_button.disabled and "press Home" in panel.run_note.content
+
+    # the operator's Home clears it, and Run is on again
+    operator.click_button(panel.home_button._impl.uuid)
+    _wait(
+        lambda: app.worker.motion.alarm() is None and not panel.run_button.disabled,
+        60,
+        "Home to clear the alarm and turn Run on again",
+        details=lambda: panel.run_note.content,
+    )
 
 
 def test_a_plan_over_the_job_cap_is_refused_before_run_and_nothing_is_queued(

@@ -24,10 +24,11 @@ from app.console.access.roles import OperatorGate, new_token
 from app.console.control import Controller
 from app.console.model_shelf import ModelShelf
 from app.console.operator import LatestCloud, OperatorPanel
+from app.console.page.toasts import AlarmToasts
 from app.console.review import ReviewPanel, Timelines, console_sessions
 from app.console.server import Console, move_camera, show_live, start_console
-from app.console.views import OPERATOR_HELP, ClientView, ViewRefresher
-from app.recording.bus import CloudFrame, EventBus, JobStateChanged
+from app.console.views import ClientView, ViewRefresher
+from app.recording.bus import BenchStateChanged, CloudFrame, EventBus, JobStateChanged
 from app.recording.jobs import CalibrationFinished, SessionWriter, Worker
 from app.recording.live import LiveFeed
 from app.recording.scan import motion_model_of, workspace_of
@@ -182,6 +183,8 @@ def open_console(
         max_probes=limits.max_probes,
         max_duration_s=limits.max_job_hours * 3600.0,
     )
+    worker.publish_bench_state()
+    toasts = AlarmToasts()
     cloud = LatestCloud()
     views = ViewRefresher(state)
     reader_lock = _ClipLoader(session_dir)
@@ -190,10 +193,14 @@ def open_console(
     def build_operator(client: Any) -> list[Any]:
         view = views.view(client.client_id)
         panel = OperatorPanel(
-            client, controller, cloud, pinned=view.pinned if view is not None else None
+            client,
+            controller,
+            cloud,
+            pinned=view.pinned if view is not None else None,
+            toasts=toasts,
         )
         if view is not None:
-            view.set_help(OPERATOR_HELP)
+            view.set_operator()
         app_panels[client.client_id] = panel
 
         class _Remove:
@@ -263,6 +270,7 @@ def open_console(
             else:  # its view is still being built: that callback cleans up
                 departed.add(client.client_id)
         views.remove(client.client_id)
+        toasts.forget(client.client_id)
         review = reviews.pop(client.client_id, None)
         if review is not None:
             review.close()
@@ -275,9 +283,11 @@ def open_console(
             return
         advice = what_to_do(event.message)
         for client in doors.clients().values():
-            client.add_notification(
-                f"Job {event.job_id} stopped", f"{event.message}. {advice}", color="red"
-            )
+            toasts.show(client, f"Job {event.job_id} stopped", f"{event.message}. {advice}")
+
+    def on_bench(event: Any) -> None:
+        if event.connected and not event.alarm:
+            toasts.clear()  # recovered: the stops' notifications would only mislead
 
     app = ConsoleApp(
         console=console,
@@ -305,12 +315,14 @@ def open_console(
         ).start()
         app._closers.append(watcher.stop)
     app._closers.append(doors.close)
+    app._closers.append(gate.close)
     app._closers.append(writer.close)
     app._closers.append(timelines.close)
     app._closers.append(models.close)
     app._closers.append(reader_lock.close)
     app._closers.append(bus.subscribe(on_cloud, kinds=(CloudFrame,)))
     app._closers.append(bus.subscribe(on_job, kinds=(JobStateChanged,)))
+    app._closers.append(bus.subscribe(on_bench, kinds=(BenchStateChanged,)))
 
     if bench.camera is not None and bench.stage_from_camera is not None:
         tool_mesh = None
@@ -325,6 +337,7 @@ def open_console(
             bench.camera.intrinsics,
             tool_mesh=tool_mesh,
             audience=doors.clients,
+            toasts=toasts,
         )
         if live:
             travel = travel_mm or (scene.stage.travel_mm if scene is not None else (200, 200, 80))

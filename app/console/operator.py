@@ -32,7 +32,10 @@ from app.console.control import (
     probe_settings,
 )
 from app.console.drawing import MODES, Drawing, DrawingError
+from app.console.page.toasts import AlarmToasts
 from app.console.picking import Pick, PickError, pick, screen_ray, surface_heights
+from app.recording.jobs import failure_message
+from app.recording.scan_state import ACTIVE_STATES
 from hardware.interfaces import ProbeSettings
 
 log = logging.getLogger(__name__)
@@ -107,9 +110,12 @@ class OperatorPanel:
         base_probe: ProbeSettings | None = None,
         plane_z_mm: float = 0.0,
         pinned: Any = None,
+        toasts: AlarmToasts | None = None,
     ) -> None:
         """``pinned``: the container (a tab of the browser's status panel) the E-STOP and
-        Home go into; without it the panel makes a floating one of its own."""
+        Home go into; without it the panel makes a floating one of its own. ``toasts``:
+        where the E-stop's notification is kept (closed when the bench recovers)."""
+        self.toasts = toasts or AlarmToasts()
         self.client = client
         self.controller = controller
         self.cloud = cloud
@@ -141,7 +147,13 @@ class OperatorPanel:
             self.home_button = gui.add_button(
                 "Home", hint="clears a latched alarm and homes", order=1
             )
-        self.pinned_controls: list[Any] = [self.estop_button, self.home_button]
+        self.estop_key = gui.add_command(
+            "E-STOP",
+            description="stops the bench at once and latches an alarm",
+            hotkey="escape",
+            icon=viser.Icon.HAND_STOP,
+        )
+        self.pinned_controls: list[Any] = [self.estop_button, self.home_button, self.estop_key]
 
         bench = gui.add_folder("Bench", order=-10)
         self.folders.append(bench)
@@ -193,6 +205,7 @@ class OperatorPanel:
             self.label = gui.add_text("Label (for training)", initial_value="")
             self.preview_text = gui.add_markdown("draw an ROI to see the plan")
             self.run_button = gui.add_button("Run", color="green", disabled=True)
+            self.run_note = gui.add_markdown("", visible=False)
 
         probe = gui.add_folder("Probe settings", order=-7, expand_by_default=False)
         self.folders.append(probe)
@@ -221,7 +234,11 @@ class OperatorPanel:
                 "Cancel", hint="cancels the running and queued jobs"
             )
 
+        self._planned = False
+        """The preview holds a plan that passed every check (Run waits only on the bench)."""
+        self._run_lock = threading.Lock()
         self._wire()
+        self._unsubscribe = controller.state.subscribe(self._state_changed)
 
     # -- limits ---------------------------------------------------------------------------
 
@@ -290,7 +307,9 @@ class OperatorPanel:
     # -- wiring --------------------------------------------------------------------------
 
     def _wire(self) -> None:
-        self._on(self.estop_button, self._estop)
+        # E-STOP takes none of the panel's locks: nothing the panel is doing delays it
+        self.estop_button.on_click(lambda _event: self._estop())
+        self.estop_key.on_trigger(lambda _event: self._estop())
         self._on(self.home_button, lambda: self._notify_job("Homing", self.controller.home()))
         self._on(
             self.calibrate_button,
@@ -355,13 +374,55 @@ class OperatorPanel:
     # -- actions -------------------------------------------------------------------------
 
     def _estop(self) -> None:
-        self.controller.estop()
-        self.client.add_notification(
+        try:
+            self.controller.estop()
+        except Exception as error:
+            log.exception("the E-stop could not reach the bench")
+            self.toasts.show(
+                self.client,
+                "E-stop not confirmed",
+                f"The console could not reach the bench ({failure_message(error)}). Use the "
+                "hardware E-stop on the bench.",
+            )
+            return
+        self.toasts.show(
+            self.client,
             "E-stop",
             "The bench stopped and latched an alarm. Check the sample and the tool, then "
             "press Home to clear the alarm and re-home before going on.",
-            color="red",
         )
+
+    # -- Run and the bench ---------------------------------------------------------------
+
+    def run_blocked(self) -> str:
+        """Why Run is off whatever the plan (empty: it is not): a job running or queued,
+        an alarm latched, a bench that does not answer."""
+        bench = self.controller.state.bench
+        if bench is not None and not bench.connected:
+            return "the bench does not answer: check its USB cable and power, then press Home"
+        if bench is not None and bench.alarm:
+            return f"the bench is in alarm ({bench.alarm}): press Home to clear it"
+        _, jobs = self.controller.state.snapshot()
+        active = sorted(job.id for job in jobs.values() if job.state in ACTIVE_STATES)
+        if active:
+            return f"job {active[-1]} is running: wait for it to end, or press Cancel"
+        return ""
+
+    def _show_run(self) -> None:
+        """Run on or off, and why, from the preview and the bench as they are now."""
+        with self._run_lock:
+            blocked = self.run_blocked() if self._planned else ""
+            self.run_button.disabled = not self._planned or bool(blocked)
+            self.run_note.content = f"Run is off: {blocked}" if blocked else ""
+            self.run_note.visible = bool(blocked)
+
+    def _state_changed(self, what: str) -> None:
+        if what != "jobs":
+            return
+        try:
+            self._show_run()
+        except Exception:  # the browser left; its disconnect removes this panel
+            log.debug("could not update Run for client %d", self.client.client_id, exc_info=True)
 
     def _mode_changed(self) -> None:
         mode = str(self.mode.value)
@@ -482,7 +543,8 @@ class OperatorPanel:
             else self.drawing.ready and (kind == "polyline") == (self.drawing.mode == "polyline")
         )
         self.preview = None
-        self.run_button.disabled = True  # first: Run is never enabled beside a refusal
+        self._planned = False
+        self._show_run()  # first: Run is never enabled beside a refusal
         scene = self.client.scene
         if not ready:
             self.preview_text.content = _what_to_draw(kind)
@@ -520,7 +582,8 @@ class OperatorPanel:
             precision="float32",
         )
         self.preview_text.content = self.controller.describe(plan, settings, surface_z_mm=surface)
-        self.run_button.disabled = False
+        self._planned = True
+        self._show_run()
 
     def _probe_settings(self) -> ProbeSettings:
         """The probe settings in force (the bench file's, with the panel's values)."""
@@ -564,6 +627,7 @@ class OperatorPanel:
 
     def remove(self) -> None:
         """Take the controls away (the operator left or logged out)."""
+        self._unsubscribe()
         for folder in [*self.pinned_controls, self._own_panel, *self.folders]:
             if folder is None:
                 continue

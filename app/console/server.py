@@ -25,6 +25,7 @@ from app.console.access import page_headers
 from app.console.access.guard import ConsoleGuard, install_guard
 from app.console.access.keys import allowed_origins, origin_of
 from app.console.cloud_stream import CloudStream
+from app.console.page.toasts import AlarmToasts
 from app.recording.bus import CloudFrame, DeviceLost, EventBus, ToolMoved
 from hardware.interfaces import CameraIntrinsics
 from hardware.sim.meshes import sample_meshes, workspace_edges
@@ -331,12 +332,16 @@ def show_live(
     tool_mesh: trimesh.Trimesh | None = None,
     audience: Callable[[], Mapping[int, viser.ClientHandle]] | None = None,
     voxel_mm: float = 1.5,
+    toasts: AlarmToasts | None = None,
 ) -> Callable[[], None]:
     """Show the camera frustum, the live cloud and the tool; follow the bus's
     ``CloudFrame``, ``ToolMoved`` and ``DeviceLost`` events. Returns an unsubscribe.
     ``audience()``: the browsers a lost device is told to (default: every client).
     The cloud goes to each browser through ``console.cloud`` (``CloudStream``: tiles
-    sent when they change, at each link's pace); ``voxel_mm`` is the feed's voxel."""
+    sent when they change, at each link's pace); ``voxel_mm`` is the feed's voxel.
+    ``toasts``: where a lost device's notifications are kept (they close with the others
+    when the bench recovers)."""
+    toasts = toasts or AlarmToasts()
     audience = audience or console.server.get_clients
     server, nodes = console.server, console.nodes
     rotation, position = _frustum_pose(stage_from_camera)
@@ -403,6 +408,6 @@ def show_live(
         elif isinstance(event, DeviceLost):
             status.content = f"**{event.device} lost**: {event.message}"
             for client in audience().values():
-                client.add_notification(f"The {event.device} stopped", event.message, color="red")
+                toasts.show(client, f"The {event.device} stopped", event.message)
 
     return bus.subscribe(on_event, kinds=(CloudFrame, ToolMoved, DeviceLost))

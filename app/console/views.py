@@ -15,6 +15,7 @@ from __future__ import annotations
 import html
 import logging
 import threading
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -25,6 +26,8 @@ import trimesh.visual
 import viser
 import viser.uplot as uplot
 
+from app.console.page.style import pinned_style_html, stale_banner_html
+from app.recording.bus import BenchStateChanged
 from app.recording.probability_colours import LUT, probability_rgb
 from app.recording.scan_state import JobView, ProbabilityMap, ProbeMark, ScanState
 from hardware.interfaces import AudioClip, ProbeTrace
@@ -38,6 +41,12 @@ BOUNDARY_RGB = (255, 225, 0)
 white samples and on both ends of the probability colours."""
 MARKER_RADIUS_MM = 1.0
 PINNED_WIDTH_PX = 320
+PINNED_LEFT_PX = 352
+"""The status panel's gap from the canvas's left edge, px: right of the column viser's
+notifications stack in (1 em from the left, 20 em wide at 16 px), so no number of them
+covers E-STOP or Home."""
+STALE_REFRESH_S = 1.0
+"""How often the lost-link banner's "stale since" time is renewed, s."""
 OBSERVER_HELP = (
     "You are watching the bench live. Probes are coloured by the classifier's "
     "probability (bar under **Scan**); click one for its force curve and sound. "
@@ -45,7 +54,19 @@ OBSERVER_HELP = (
 )
 OPERATOR_HELP = (
     "Draw an ROI on the sample (**Draw**), check the plan's magenta targets, then "
-    "**Run**. **E-STOP** stops the bench at once."
+    "**Run**. **E-STOP** (or the Esc key) stops the bench at once."
+)
+OPERATOR_ALARM_HELP = (
+    "The bench is in alarm and will not move. Check the sample and the tool, then press "
+    "**Home** to clear the alarm and re-home. **E-STOP** (or Esc) stops it at once."
+)
+OPERATOR_LOST_HELP = (
+    "The bench does not answer. Use the **hardware E-stop** on the bench if anything "
+    "moves; check its USB cable and power, then press **Home**."
+)
+OBSERVER_ALARM_HELP = (
+    "The bench is in alarm; it moves again once the operator presses Home. Probes are "
+    "coloured by the classifier's probability (bar under **Scan**)."
 )
 LIFT_MM = 1.5
 """Probes, map and boundary are drawn this far above the probed surface, so the live
@@ -221,12 +242,19 @@ class ClientView:
         # operator's E-STOP joins it; see OperatorPanel).
         self.pinned_panel = gui.add_panel(order=-100)
         self.pinned = self.pinned_panel.add_tab("Bench status", viser.Icon.ACTIVITY)
+        self._help = OBSERVER_HELP
+        self._operator = False
+        self._stale_at = -1.0
         with self.pinned:
+            self._style = gui.add_html(pinned_style_html(), order=-1)
+            self._stale = gui.add_html(stale_banner_html(time.time()), order=-0.5)
+            self._bench = gui.add_markdown("", order=9, visible=False)
             self._status = gui.add_markdown("**Idle**: no job yet", order=10)
             self._progress = gui.add_progress_bar(0.0, animated=False, order=11, visible=False)
             self._queue = gui.add_markdown("", order=12)
             self._about = gui.add_markdown(OBSERVER_HELP, order=20)
-        self.pinned_panel.float(x=12, y=-12, width=PINNED_WIDTH_PX)
+        self.pinned_panel.float(x=PINNED_LEFT_PX, y=-12, width=PINNED_WIDTH_PX)
+        self.pinned_panel.expand()
         self._status_folder = gui.add_folder("Scan", order=order)
         with self._status_folder:
             classes = list(state.classes)
@@ -295,7 +323,23 @@ class ClientView:
 
     def set_help(self, text: str) -> None:
         """Replace the short explanation in the status panel (Markdown)."""
+        self._help = text
         self._about.content = text
+
+    def set_operator(self) -> None:
+        """This browser is the operator's: its help says what to press."""
+        self._operator = True
+        self.set_help(OPERATOR_HELP)
+        self._mark_dirty("jobs")
+
+    def keep_alive(self, now_s: float) -> None:
+        """Renew the lost-link banner's time (wall clock, s), at most every
+        ``STALE_REFRESH_S``: if the link drops, the banner the browser shows says since
+        when its view is stale."""
+        if now_s - self._stale_at < STALE_REFRESH_S:
+            return
+        self._stale_at = now_s
+        self._stale.content = stale_banner_html(now_s)
 
     # -- viewer choices ------------------------------------------------------------------
 
@@ -386,6 +430,19 @@ class ClientView:
             self._draw_live_force()
 
     def _draw_status(self, jobs: dict[int, JobView]) -> None:
+        bench = self.state.bench
+        line = bench_words(bench)
+        self._bench.content = line
+        self._bench.visible = bool(line)
+        latched = bench is not None and (bool(bench.alarm) or not bench.connected)
+        if self._operator and latched and bench is not None:
+            help_text = OPERATOR_ALARM_HELP if bench.connected else OPERATOR_LOST_HELP
+        elif latched:
+            help_text = OBSERVER_ALARM_HELP
+        else:
+            help_text = self._help
+        if self._about.content != help_text:
+            self._about.content = help_text
         current = self.state.current_job()
         waiting = [v for v in jobs.values() if v.state == "queued" and v is not current]
         self._status.content = status_words(current)
@@ -602,6 +659,20 @@ def duration_words(seconds: float) -> str:
     return f"{hours} h {minutes} min"
 
 
+def bench_words(bench: BenchStateChanged | None) -> str:
+    """What the bench has latched, in one Markdown line (empty: nothing to say)."""
+    if bench is None:
+        return ""
+    if not bench.connected:
+        return (
+            "**Bench not answering**: nothing it does is shown. Use its hardware E-stop if "
+            "it moves; check the USB cable and power, then press **Home**."
+        )
+    if bench.alarm:
+        return f"**Alarm latched: {html.escape(bench.alarm)}**. Press **Home** to clear it."
+    return ""
+
+
 def status_words(current: JobView | None) -> str:
     """The one-line status (Markdown) of the current job in plain words: what, its
     state, probes done of the total and the time left; a stopped job's reason."""
@@ -711,8 +782,10 @@ class ViewRefresher:
         """Redraw every view now (the thread does this every ``period_s``)."""
         with self._lock:
             views = list(self._views.items())
+        now = time.time()
         for client_id, view in views:
             try:
+                view.keep_alive(now)
                 view.refresh()
             except Exception:
                 log.exception("redrawing the view of client %d failed", client_id)

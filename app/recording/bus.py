@@ -37,6 +37,20 @@ class JobStateChanged(Event):
 
 
 @dataclass(frozen=True)
+class BenchStateChanged(Event):
+    """What the bench has latched, as the worker last saw it: after an E-stop, after
+    each job and when the bench stops answering (``job_id``: the job it was seen in, 0
+    for none). The console shows it whatever the last job's state says."""
+
+    alarm: str = ""
+    """The latched alarm in words (empty: none)."""
+    homed: bool = True
+    """The stage knows where it is (``False``: the next job homes it first)."""
+    connected: bool = True
+    """The bench answered (``False``: the cable, the power or the port is gone)."""
+
+
+@dataclass(frozen=True)
 class ProbeStarted(Event):
     index: int
     x_mm: float

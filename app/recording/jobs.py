@@ -21,7 +21,9 @@ from typing import Any
 from analysis.features import audio_window, probe_features
 from analysis.planning import MotionModel, Plan
 from app.bench.tool_mask import ToolVolume, frame_without_tool
+from app.bench.wording import alarm_words
 from app.recording.bus import (
+    BenchStateChanged,
     Event,
     EventBus,
     ForceSamples,
@@ -223,11 +225,37 @@ class Worker:
     def estop(self) -> None:
         """Stop the bench at once (not through the queue); the running job fails."""
         self._estopped.set()
-        self.motion.estop()
-        job = self._current
-        if job is not None:
-            job._cancel.set()
-            job._pause.clear()
+        try:
+            self.motion.estop()
+        finally:
+            job = self._current
+            if job is not None:
+                job._cancel.set()
+                job._pause.clear()
+        current = self._current
+        self.bus.publish(
+            BenchStateChanged(
+                self.clock(), current.id if current else 0, alarm_words("estop"), homed=False
+            ),
+            views_only=True,
+        )
+
+    def publish_bench_state(self, job_id: int = 0) -> BenchStateChanged:
+        """Ask the bench what it has latched and tell the listeners (on the worker's
+        thread, or before it runs a job)."""
+        try:
+            alarm = self.motion.alarm()
+            homed = self.motion.homed
+        except DeviceDisconnectedError:
+            event = BenchStateChanged(self.clock(), job_id, "", homed=False, connected=False)
+        except BenchError as error:  # no answer in time: say so rather than guess
+            log.warning("the bench's state is unknown: %s", error)
+            event = BenchStateChanged(self.clock(), job_id, "", homed=False, connected=False)
+        else:
+            words = alarm_words(alarm.code) if alarm is not None else ""
+            event = BenchStateChanged(self.clock(), job_id, words, homed=homed)
+        self.bus.publish(event, views_only=True)
+        return event
 
     def shutdown(self, timeout: float = 10.0) -> None:
         """Finish the running job, drop the queued ones, stop the thread."""
@@ -351,6 +379,7 @@ class Worker:
             if retracted and final in (JobState.COMPLETED, JobState.CANCELLED):
                 final, message = self._park(job, final, message)
             self._estopped.clear()
+            self.publish_bench_state(job.id)
             self._publish_state(job, final, message, continuable=continuable)
 
     def _keyframe(self) -> Any:
@@ -413,6 +442,7 @@ class Worker:
             except Exception as error:
                 log.warning("could not retract after job %d: %s", job.id, error)
             self._estopped.clear()
+            self.publish_bench_state(job.id)
             self._publish_state(job, final, message)
 
     def _calibrate(self, job: Job) -> str:

@@ -29,6 +29,7 @@ from analysis.maps import (
 )
 from analysis.planning import Plan
 from app.recording.bus import (
+    BenchStateChanged,
     Event,
     ForceSamples,
     JobStateChanged,
@@ -119,6 +120,8 @@ class ScanState:
     live_force: tuple[tuple[int, int], np.ndarray, np.ndarray] | None = None
     """The descent in progress (or the last one): (job, index), time (s) from its
     first sample and force (N), for the live force plot."""
+    bench: BenchStateChanged | None = None
+    """What the bench latched, as last seen (``None``: nothing seen yet)."""
     _lock: threading.RLock = field(default_factory=threading.RLock, repr=False)
     _listeners: list[Listener] = field(default_factory=list, repr=False)
     _maps: dict[tuple[int, str, int], ProbabilityMap | None] = field(
@@ -180,6 +183,9 @@ class ScanState:
                 view.state, view.message = event.state, event.message
                 if event.state not in ACTIVE_STATES:
                     view.probing = None
+                what = "jobs"
+            elif isinstance(event, BenchStateChanged):
+                self.bench = event
                 what = "jobs"
             elif isinstance(event, Progress):
                 view = self.jobs.setdefault(event.job_id, JobView(event.job_id, "scan"))

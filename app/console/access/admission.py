@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import logging
 import math
-import secrets
 import threading
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -23,9 +22,10 @@ from typing import Any
 
 import viser
 
+from app.console.access.browser_storage import ask_local_storage
 from app.console.access.guard import ConsoleGuard
 from app.console.access.keys import Keys
-from app.console.access.roles import MAX_ATTEMPTS, LoginLimiter
+from app.console.access.roles import MAX_ATTEMPTS, LoginLimiter, masked_input_html
 
 log = logging.getLogger(__name__)
 
@@ -125,6 +125,7 @@ class AccessGate:
                 "given (or the operator token). This browser remembers the key."
             )
             field = client.gui.add_text("Key", initial_value="")
+            client.gui.add_html(masked_input_html(field))
             button = client.gui.add_button("Enter")
         with self._lock:
             self._panels[client.client_id] = folder
@@ -141,29 +142,14 @@ class AccessGate:
         """Ask ``client``'s browser for the key it remembered, without waiting: its
         answer is checked on the askers' pool when it comes. A socket that never answers
         (a script) holds no thread; the door closes it at its deadline."""
-        from viser import _messages
 
-        request_uuid = secrets.token_hex(16)
-        connection = client._websock_connection
-        message_type = _messages.LocalStorageGetItemResponseMessage
+        def answered(value: str) -> None:
+            try:
+                self._askers.submit(self._remembered, client, value)
+            except RuntimeError:  # the console is stopping
+                pass
 
-        def answered(_client_id: int, message: Any) -> None:
-            if message.request_uuid != request_uuid:
-                return
-            connection.unregister_handler(message_type, answered)
-            if message.error is None and message.value:
-                try:
-                    self._askers.submit(self._remembered, client, str(message.value))
-                except RuntimeError:  # the console is stopping
-                    pass
-
-        connection.register_handler(message_type, answered)
-        connection.queue_message(
-            _messages.LocalStorageGetItemRequestMessage(
-                key=REMEMBERED_KEY, request_uuid=request_uuid
-            )
-        )
-        client.flush()
+        ask_local_storage(client, REMEMBERED_KEY, answered)
 
     def _remembered(self, client: viser.ClientHandle, remembered: str) -> None:
         if self.guard.is_admitted(client.client_id):

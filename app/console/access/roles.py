@@ -18,9 +18,12 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import viser
+
+from app.console.access.browser_storage import ask_local_storage
 
 log = logging.getLogger(__name__)
 
@@ -42,6 +45,14 @@ FORGET_AFTER_S = 24 * 3600.0
 """An address's wrong tokens are forgotten after this long without another, s."""
 MAX_ADDRESSES = 10_000
 """Addresses the limiter remembers at most (the stalest are forgotten first)."""
+PASS_KEY = "delineate-operator-pass"
+"""The operator's browser's local-storage entry that keeps it the operator over a reload
+or a lost link (``Roles.issue_pass``)."""
+PASS_GRACE_S = 600.0
+"""How long after the operator's browser left its pass still makes it the operator, s."""
+PASS_PENDING_S = 15.0
+"""How long a pass waits for the browser it replaces to be seen leaving, s (a reload's
+new socket may arrive before the old one's close is handled)."""
 
 
 def limit_key(address: str) -> str:
@@ -144,6 +155,10 @@ class Roles:
         self._lock = threading.Lock()
         self.operator: int | None = None
         self.limiter = LoginLimiter(clock)
+        self._clock = clock
+        self._pass: bytes | None = None
+        self._pass_holder: int | None = None
+        self._pass_left_s: float | None = None
 
     def login(self, client_id: int, attempt: str, address: str = "unknown") -> str:
         """Try ``attempt`` for ``client_id`` from the IP ``address``: returns
@@ -187,11 +202,43 @@ class Roles:
             return "operator"
 
     def set_token(self, token: str) -> None:
-        """Take ``token`` from now on; the operator (if any) stays until it leaves."""
+        """Take ``token`` from now on; the operator (if any) stays until it leaves, and
+        its pass is void (a reload needs the new token)."""
         if len(token) < 12:
             raise ValueError("the operator token must be at least 12 characters")
         with self._lock:
             self._token = token.encode()
+            self._pass = None
+
+    def issue_pass(self, client_id: int) -> str:
+        """A new pass for the operator ``client_id`` (256 random bits; any earlier one
+        is void): its browser keeps it, and shows it on its next connection within
+        ``PASS_GRACE_S`` of leaving to be the operator again without the token."""
+        value = secrets.token_urlsafe(32)
+        with self._lock:
+            if self.operator != client_id:
+                raise ValueError(f"client {client_id} is not the operator")
+            self._pass, self._pass_holder, self._pass_left_s = value.encode(), client_id, None
+        return value
+
+    def resume(self, client_id: int, value: str) -> str:
+        """Make ``client_id`` the operator with the pass ``value`` its browser kept:
+        returns ``"operator"`` (the pass is used up: issue a new one), ``"busy"`` (the
+        pass is good but its browser has not been seen leaving) or why not."""
+        with self._lock:
+            if self._pass is None or not hmac.compare_digest(value.encode(), self._pass):
+                return "this browser's operator pass is no longer valid: enter the token"
+            left = self._pass_left_s
+            if left is not None and self._clock() - left > PASS_GRACE_S:
+                self._pass = None
+                return (
+                    f"the operator left more than {PASS_GRACE_S / 60:.0f} min ago: enter the token"
+                )
+            if self.operator is not None and self.operator != client_id:
+                return "busy"
+            self.operator, self._pass = client_id, None
+            self._pass_holder, self._pass_left_s = client_id, None
+            return "operator"
 
     def is_operator(self, client_id: int) -> bool:
         with self._lock:
@@ -201,6 +248,8 @@ class Roles:
         """Forget ``client_id``; returns whether it was the operator. (Its address's
         wrong tokens are kept: a reload does not clear them.)"""
         with self._lock:
+            if self._pass_holder == client_id:
+                self._pass_left_s = self._clock()
             if self.operator == client_id:
                 self.operator = None
                 return True
@@ -232,6 +281,10 @@ class OperatorGate:
         self._panels: dict[int, list[Any]] = {}
         self._logins: dict[int, tuple[Any, Any, Any]] = {}
         self._refusals: dict[int, list[Any]] = {}
+        self._pending: dict[int, tuple[viser.ClientHandle, str, float]] = {}
+        """Browsers with a good pass whose predecessor has not been seen leaving."""
+        self._lock = threading.Lock()
+        self._resumers = ThreadPoolExecutor(max_workers=2, thread_name_prefix="operator-pass")
         (on_connect or server.on_client_connect)(self._connected)
         (on_disconnect or server.on_client_disconnect)(self._disconnected)
 
@@ -239,11 +292,16 @@ class OperatorGate:
         """Take ``token`` as the operator token from now on (after a rotation)."""
         self.roles.set_token(token)
 
+    def close(self) -> None:
+        """Stop taking passes."""
+        self._resumers.shutdown(wait=False, cancel_futures=True)
+
     def _connected(self, client: viser.ClientHandle) -> None:
         folder = client.gui.add_folder("Role", order=-100)  # the login comes first
         with folder:
             status = client.gui.add_markdown("**observer**: you can watch; nothing here moves")
             field = client.gui.add_text("Operator token", initial_value="")
+            client.gui.add_html(masked_input_html(field))
             button = client.gui.add_button("Become operator")
         self._logins[client.client_id] = (status, field, button)
 
@@ -252,6 +310,31 @@ class OperatorGate:
             attempt = str(field.value)
             field.value = ""
             self.login(client, attempt)
+
+        def answered(value: str) -> None:
+            try:
+                self._resumers.submit(self._resume, client, value)
+            except RuntimeError:  # the console is stopping
+                pass
+
+        ask_local_storage(client, PASS_KEY, answered)
+
+    def _resume(self, client: viser.ClientHandle, value: str) -> None:
+        """``client``'s browser showed the pass it kept: make it the operator again."""
+        if client.client_id not in self._logins:
+            return  # the operator already, or gone
+        outcome = self.roles.resume(client.client_id, value)
+        if outcome == "busy":
+            with self._lock:
+                self._pending[client.client_id] = (client, value, time.monotonic())
+            return
+        if outcome != "operator":
+            log.info("client %d's operator pass refused: %s", client.client_id, outcome)
+            client.local_storage.remove_item(PASS_KEY)
+            client.add_notification("Observer", outcome, color="yellow", auto_close_seconds=10.0)
+            return
+        log.info("client %d is the operator again (its pass)", client.client_id)
+        self._become_operator(client)
 
     def login(self, client: viser.ClientHandle, attempt: str) -> bool:
         """Try ``attempt`` as ``client``'s operator token (its login panel's button, or
@@ -264,6 +347,12 @@ class OperatorGate:
             )
             self._refusals.setdefault(client.client_id, []).append(refusal)
             return False
+        log.info("client %d is the operator", client.client_id)
+        self._become_operator(client)
+        return True
+
+    def _become_operator(self, client: viser.ClientHandle) -> None:
+        """``client`` is the operator now: its controls, and a pass for its next visit."""
         for refusal in self._refusals.pop(client.client_id, []):
             try:  # an earlier wrong token's message would contradict the login
                 refusal.remove()
@@ -272,27 +361,52 @@ class OperatorGate:
         login = self._logins.pop(client.client_id, None)
         if login is not None:  # (None: it was the operator already)
             status, field, button = login
-            log.info("client %d is the operator", client.client_id)
-            status.content = "**operator**: the bench is yours"
+            status.content = "**operator**: the bench is yours (a reload keeps it)"
             field.remove()
             button.remove()
             self._panels[client.client_id] = self._build_operator(client)
+            try:
+                client.local_storage.set_item(PASS_KEY, self.roles.issue_pass(client.client_id))
+            except ValueError:  # it left, and another became the operator meanwhile
+                pass
         if client.client_id not in self.server.get_clients():
             # viser runs this and the disconnect callback on its thread pool: if the
             # browser left meanwhile, its disconnect may have been handled already
             self._disconnected(client)
-        return True
 
     def _disconnected(self, client: viser.ClientHandle) -> None:
         self._logins.pop(client.client_id, None)
         self._refusals.pop(client.client_id, None)
+        with self._lock:
+            self._pending.pop(client.client_id, None)
         if self.roles.leave(client.client_id):
             log.info("the operator (client %d) left", client.client_id)
+            self._take_pending()
         for handle in self._panels.pop(client.client_id, []):
             try:
                 handle.remove()
             except Exception:  # the client is gone; its handles may be too
                 pass
+
+    def _take_pending(self) -> None:
+        """The operator left: a browser that showed a good pass meanwhile takes over."""
+        now = time.monotonic()
+        with self._lock:
+            waiting = [w for w in self._pending.values() if now - w[2] <= PASS_PENDING_S]
+            self._pending.clear()
+        for client, value, _ in waiting:
+            try:
+                self._resumers.submit(self._resume, client, value)
+            except RuntimeError:
+                return
+
+
+def masked_input_html(field: Any) -> str:
+    """A style sheet that shows the text ``field``'s characters as dots (viser's text
+    input has no password type; Chromium and Safari honour this property)."""
+    uuid = field._impl.uuid  # pyright: ignore[reportPrivateUsage]
+    row = f'div:has(> div > p > label[for="{uuid}"])'  # viser's row: label, then input
+    return f"<style>{row} > div:last-child input {{ -webkit-text-security: disc; }}</style>"
 
 
 def estop_panel(estop: Callable[[], None]) -> Callable[[viser.ClientHandle], list[Any]]:
