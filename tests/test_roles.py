@@ -30,6 +30,68 @@ def test_one_operator_at_a_time_and_wrong_tokens_lock_a_browser():
         Roles("short")
 
 
+def test_a_pass_makes_the_reloaded_browser_the_operator_once_and_not_for_ever():
+    from app.console.access import roles as r
+
+    now = [0.0]
+    token = new_token()
+    roles = Roles(token, clock=lambda: now[0])
+    with pytest.raises(ValueError, match="not the operator"):
+        roles.issue_pass(1)
+    assert roles.login(1, token) == "operator"
+    first = roles.issue_pass(1)
+    assert len(first) >= 43  # 256 random bits
+    # a reload: the new socket may come before the old one is seen leaving
+    assert roles.resume(2, first) == "busy"
+    assert roles.leave(1)
+    assert roles.resume(2, "x" + first[1:]).startswith("this browser's operator pass")
+    assert roles.resume(2, first) == "operator" and roles.is_operator(2)
+    assert roles.resume(3, first).startswith("this browser's operator pass")  # used up
+    second = roles.issue_pass(2)
+    # a long absence ends it; the token still works
+    roles.leave(2)
+    now[0] += r.PASS_GRACE_S + 1.0
+    assert "more than 10 min ago" in roles.resume(3, second)
+    assert roles.resume(3, second).startswith("this browser's operator pass")
+    assert roles.login(3, token) == "operator"
+    # a new token voids the pass of the operator in office
+    third = roles.issue_pass(3)
+    roles.leave(3)
+    roles.set_token(new_token())
+    assert roles.resume(4, third).startswith("this browser's operator pass")
+
+
+def test_stop_notifications_expire_are_capped_and_close_on_recovery():
+    from app.console.page.toasts import ALARM_TOAST_S, MAX_PER_BROWSER, AlarmToasts
+
+    class Note:
+        def __init__(self, log: list) -> None:
+            self.log = log
+
+        def remove(self) -> None:
+            self.log.append(self)
+
+    class Client:
+        def __init__(self, client_id: int) -> None:
+            self.client_id, self.removed, self.shown = client_id, [], []
+
+        def add_notification(self, title, body, *, color, auto_close_seconds):
+            assert color == "red" and auto_close_seconds == ALARM_TOAST_S
+            note = Note(self.removed)
+            self.shown.append(note)
+            return note
+
+    toasts = AlarmToasts()
+    a, b = Client(1), Client(2)
+    for _ in range(MAX_PER_BROWSER + 2):
+        toasts.show(a, "E-stop", "stopped")
+    toasts.show(b, "Job 3 stopped", "E-stop")
+    assert a.removed == a.shown[:2] and toasts.count(1) == MAX_PER_BROWSER
+    toasts.clear()
+    assert a.removed == a.shown and b.removed == b.shown
+    assert toasts.count(1) == toasts.count(2) == 0
+
+
 def test_the_login_limiter_keys_backs_off_trusts_and_forgets():
     from app.console.access import roles as r
 
