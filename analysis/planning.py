@@ -384,6 +384,23 @@ class MotionModel:
             return 0.0
         return self._timeline(points, moves_s)[0]
 
+    def probe_end_times_s(self, targets: npt.ArrayLike) -> npt.NDArray[np.float64]:
+        """(N,) wall seconds from a job's start (homing included) at which each of its
+        probes at ``targets`` ((N, 2) mm, in order) ends; the lift and the park after the
+        last one are not included (``plan_duration_s`` includes them)."""
+        points = _as_points("motion model", "targets", targets, allow_empty=True)
+        n = points.shape[0]
+        if n == 0:
+            return np.zeros(0)
+        times = _axis_times_s(np.diff(points, axis=0), self.xy_rate_mm_s, self.xy_accel_mm_s2)
+        xy = times.max(axis=1) if times.size else np.zeros(0)
+        if self.cycle is None:
+            bench = np.cumsum(np.concatenate([[0.0], xy]) + self.probe_s)
+            return bench / self.speed + self.host_s * np.arange(1, n + 1)
+        ends: list[float] = []
+        self._cycle_duration_s(points, xy, ends=ends)
+        return np.asarray(ends, dtype=np.float64)
+
     def _timeline(self, points: np.ndarray, moves_s: npt.ArrayLike | None) -> tuple[float, float]:
         """(the bench's time s, the recorded descents' time s) of a job at ``points``."""
         n = points.shape[0]
@@ -401,7 +418,10 @@ class MotionModel:
             return float(xy.sum()) + self.probe_s * n, 0.0
         return self._cycle_duration_s(points, xy)
 
-    def _cycle_duration_s(self, points: np.ndarray, xy_s: np.ndarray) -> tuple[float, float]:
+    def _cycle_duration_s(
+        self, points: np.ndarray, xy_s: np.ndarray, *, ends: list[float] | None = None
+    ) -> tuple[float, float]:
+        """(bench s, recorded s) of the job; ``ends`` gets each probe's end in wall s."""
         cycle = self.cycle
         assert cycle is not None
         surface = _site_values(cycle.surface_z_mm, points, "surface_z_mm")
@@ -427,6 +447,9 @@ class MotionModel:
             )
             total += seconds + cycle.z_move_s(travel - stop)
             recorded += trace_s
+            if ends is not None:
+                host = self.host_s * (i + 1) + self.host_s_per_recorded_s * recorded
+                ends.append(total / self.speed + host)
             z = travel
             if contact is not None:
                 highest = contact if highest is None else max(highest, contact)

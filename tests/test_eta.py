@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 import threading
+import time
 from dataclasses import replace
 
 import numpy as np
@@ -13,7 +14,7 @@ import pytest
 from analysis.planning import MotionModel, PlanError, ProbeCycle, raster, spokes
 from app.bench.build import Bench, build_bench
 from app.bench.config import SimBenchConfig
-from app.recording.bus import EventBus, JobStateChanged
+from app.recording.bus import EventBus, JobStateChanged, Progress
 from app.recording.jobs import Job, JobSpec, JobState, SessionWriter, Worker
 from app.recording.scan import motion_model_of
 from app.recording.session import Session
@@ -33,6 +34,29 @@ def test_one_probe_cycle_is_seek_backoff_recorded_descent_dwell():
     backoff = (1.0 + overshoot) / 10.0 + 10.0 / 200.0
     descent = (1.0 + 0.1) / 1.0 + 0.5 / 200.0 + 1.0 / 200.0 + 0.2
     assert cycle.probe_s(15.0, 10.0, 10.0) == pytest.approx(seek + backoff + descent)
+
+
+def test_each_probes_end_adds_up_to_the_job_and_the_time_left_follows_the_probes():
+    from app.recording.jobs import TimeLeft
+
+    targets = raster((50.0, 50.0), 3, 3, 2.0).targets
+    for cycle in (None, ProbeCycle(surface_z_mm=10.0)):
+        model = MotionModel(cycle=cycle, setup_s=20.0, park_xy_mm=(0.0, 0.0), host_s=0.1)
+        ends = model.probe_end_times_s(targets)
+        setup = 20.0 if cycle is not None else 0.0  # (the constant model has no homing)
+        assert ends.shape == (9,) and np.all(np.diff(ends) > 0) and ends[0] > setup
+        park = replace(model, park_xy_mm=None)
+        lift = park.plan_duration_s(targets) - ends[-1]  # the last lift to the safe height
+        assert 0.0 <= lift < 6.0
+        # before any probe the time left is the preview's; probes twice as slow as the
+        # model double what is left once they outweigh the model's own figure
+        left = TimeLeft(model, targets)
+        assert left.left_s(9) == pytest.approx(model.plan_duration_s(targets))
+        steps = np.diff(np.concatenate([[setup], ends]))
+        for k in range(6):
+            left.probe_done(2.0 * steps[k])
+        expected_left = model.plan_duration_s(targets) - ends[5]
+        assert 1.5 * expected_left < left.left_s(3) < 2.0 * expected_left
 
 
 def test_feed_depth_limit_and_dwell_change_the_cycle():
@@ -210,15 +234,33 @@ def test_the_consoles_estimate_at_speed_10_matches_a_real_time_scan(tmp_path):
 
         ended = threading.Event()
 
+        running_at: list[float] = []
+
         def on_state(event: JobStateChanged) -> None:
+            if event.state == "running":
+                running_at.append(time.monotonic())
             if event.state in ("completed", "failed", "cancelled"):
                 ended.set()
 
+        progress: list[tuple[float, int, float | None]] = []
+        app.bus.subscribe(
+            lambda e: progress.append((time.monotonic(), e.done, e.eta_s)), kinds=(Progress,)
+        )
         app.bus.subscribe(on_state, kinds=(JobStateChanged,))
         started = sim.clock.advanced_s
         job_id = app.controller.run_scan(plan, probe)
         assert ended.wait(120), "the scan did not end"
+        wall_started = running_at[0]
+        wall = time.monotonic() - wall_started
         actual = sim.clock.advanced_s - started
+        # the job's time left is the preview's to begin with, and after the first 10 % of
+        # the probes within 20 % of the time the job took
+        assert progress[0][1] == 0 and progress[0][2] == pytest.approx(predicted_wall, rel=0.02)
+        judged = [(t, done, eta) for t, done, eta in progress if done >= 0.1 * plan.probe_count]
+        assert judged and all(eta is not None for _, _, eta in judged)
+        for t, done, eta in judged:
+            whole = t - wall_started + (eta or 0.0)
+            assert abs(whole - wall) / wall <= 0.2, (done, whole, wall, progress)
         assert app.state.jobs[job_id].state == "completed", app.state.jobs[job_id]
         assert abs(actual - predicted) / actual < 0.15, (predicted, actual)
         park = device.park_position()

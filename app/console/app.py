@@ -162,6 +162,8 @@ def open_console(
         camera_to_stage=bench.stage_from_camera if calibrated else None,
         park_xy_mm=bench.park_position(),
         tool_volume=bench.tool_volume(),
+        motion_model_for=lambda probe: motion_model_of(bench, probe),
+        warm_up=True,
     )
     motion = bench.motion
     force_limit = float(

@@ -15,8 +15,11 @@ import logging
 import queue
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any
+
+import numpy as np
 
 from analysis.features import audio_window, probe_features
 from analysis.planning import MotionModel, Plan
@@ -153,6 +156,51 @@ class Job:
         return self.state
 
 
+PRIOR_PROBES = 3.0
+"""How many measured probes the time model's own per-probe figure weighs as, against the
+probe times measured in the job (a job's first probes say little; ten say a lot)."""
+
+
+class TimeLeft:
+    """A scan job's time left, wall s: the time model's estimate for the targets left
+    (the one the console's preview shows), scaled by how long the job's probes took
+    against what the model expected of those same probes (the first one comes down from
+    the safe height, the later ones from just above the last contact)."""
+
+    def __init__(self, model: MotionModel, targets: Any) -> None:
+        """``targets``: (N, 2) mm, the job's targets still to probe, in order."""
+        points = np.asarray(targets, dtype=np.float64).reshape(-1, 2)
+        self.total_s = model.plan_duration_s(points) if len(points) else 0.0
+        self._setup_s = model.setup_s / model.speed if model.cycle is not None else 0.0
+        self._ends = model.probe_end_times_s(points) - self._setup_s
+        """When the model expects each probe to end, wall s after the homing."""
+        self._each_s = float(self._ends[-1]) / len(points) if len(points) else 0.0
+        self._measured_s = 0.0
+        self._count = 0
+
+    def probe_done(self, seconds: float) -> None:
+        """One probe took ``seconds`` (wall; from the end of the one before, or from
+        the end of the homing for the first)."""
+        self._measured_s += max(0.0, float(seconds))
+        self._count += 1
+
+    def left_s(self, probes_left: int) -> float:
+        """The time to probe ``probes_left`` more targets (and park), s."""
+        k = self._count
+        if k == 0:
+            return self.total_s
+        prior = PRIOR_PROBES * self._each_s
+        if k <= len(self._ends):
+            expected = float(self._ends[k - 1])
+            ratio = (self._measured_s + prior) / (expected + prior)
+            modelled_left = self.total_s - self._setup_s - expected
+            if k + probes_left == len(self._ends):
+                return max(0.0, modelled_left) * ratio
+        # an adaptive plan left its planned targets: per probe, as measured
+        per_probe = (self._measured_s + prior) / (k + PRIOR_PROBES)
+        return max(0, probes_left) * per_probe
+
+
 class Worker:
     """The single thread that commands the bench. Submit jobs; control them by id."""
 
@@ -164,6 +212,8 @@ class Worker:
         *,
         clock=time.monotonic,
         motion_model: MotionModel | None = None,
+        motion_model_for: Callable[[ProbeSettings], MotionModel] | None = None,
+        warm_up: bool = False,
         model: Any = None,
         camera: Any = None,
         camera_to_stage: Any = None,
@@ -189,6 +239,9 @@ class Worker:
         self.bus = bus
         self.clock = clock
         self.motion_model = motion_model or MotionModel()
+        self.motion_model_for = motion_model_for
+        """The bench's time model for a job's probe settings, as it is when the job starts
+        (the console's preview uses the same); without it, ``motion_model``."""
         self._queue: queue.Queue[Job | None] = queue.Queue()
         self._jobs: dict[int, Job] = {}
         self._current: Job | None = None
@@ -196,6 +249,10 @@ class Worker:
         self._force = _ForceForwarder(bus, clock)
         if isinstance(motion, LiveForce):
             motion.set_force_listener(self._force)
+        self._warm_up = warm_up
+        """Load the features' compiled kernels before the first job (the console's worker:
+        else its first probe waits for them, 1-2 s from numba's cache, 20 s cold, and its
+        time left is wrong until the next probes)."""
         self._thread = threading.Thread(target=self._run, name="bench-worker", daemon=True)
         self._thread.start()
 
@@ -277,6 +334,15 @@ class Worker:
             self.bus.publish(event, views_only=True)
 
     def _run(self) -> None:
+        if self._warm_up:
+            from app.bench.kernels import compile_kernels
+
+            started = time.monotonic()
+            try:
+                compile_kernels()
+            except Exception:  # the first probe compiles them instead
+                log.exception("could not load the features' kernels ahead of the first probe")
+            log.info("the features' kernels are ready (%.1f s)", time.monotonic() - started)
         while True:
             job = self._queue.get()
             if job is None:
@@ -312,7 +378,15 @@ class Worker:
         self._publish_state(job, JobState.RUNNING, f"from target {job.start_index}")
         final, message = JobState.COMPLETED, ""
         continuable = False
-        started = time.monotonic()
+        model = (
+            self.motion_model_for(job.spec.probe)
+            if self.motion_model_for is not None
+            else self.motion_model
+        )
+        time_left = TimeLeft(model, plan.targets[job.start_index :])
+        left = plan.targets[job.start_index :]
+        whole_s = model.plan_duration_s(left) if len(left) else 0.0
+        self.bus.publish(Progress(self.clock(), job.id, job.start_index, total, whole_s))
         try:
             if not self.motion.homed:
                 self.motion.home()
@@ -334,6 +408,7 @@ class Worker:
                 target = _advance(steps, replay[index] if replay else None)
                 index += 1
             highest_contact: float | None = None
+            last_end = time.monotonic()  # after homing and the keyframe: probes only
             while target is not None:
                 if job._cancel.is_set():
                     raise JobCancelled()
@@ -346,9 +421,10 @@ class Worker:
                     highest_contact = max(highest_contact or contact, contact)
                 job.probes_done += 1
                 done = index + 1
-                elapsed = time.monotonic() - started
-                probed_now = done - job.start_index
-                eta = elapsed / probed_now * (total - done) if probed_now else None
+                now = time.monotonic()
+                time_left.probe_done(now - last_end)
+                last_end = now
+                eta = time_left.left_s(total - done)
                 self.bus.publish(Progress(self.clock(), job.id, done, total, eta))
                 target = _advance(steps, result)
                 index += 1
