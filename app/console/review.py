@@ -369,6 +369,7 @@ class ReviewPanel:
             _apply_predictions(moment.state, self.reclassified)
         self.moment = moment
         self.view.set_state(moment.state, load_clip=timeline.clip, load_trace=timeline.trace)
+        self.view.set_reviewing(True)
         self._syncing = True
         try:
             self.probe_slider.value = moment.probes
@@ -459,6 +460,7 @@ class ReviewPanel:
         # probe's id up in the wrong session (another probe's sound, or none).
         load_clip, load_trace = self._live_loaders
         self.view.set_state(self.live_state, load_clip=load_clip, load_trace=load_trace)
+        self.view.set_reviewing(False)
         self.probe_slider.disabled = self.time_slider.disabled = self.play.disabled = True
         self.info.content = "showing the live scan"
 

@@ -117,6 +117,7 @@ def open_review(
 
     def connected(client: Any) -> None:
         view = ClientView(client, ScanState(), live_force=False)
+        view.set_reviewing(True)
         views.add(client.client_id, view)
         panel = ReviewPanel(client, view, timelines, sessions=offered, models=listing)
         app.panels[client.client_id] = panel

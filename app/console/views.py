@@ -64,6 +64,11 @@ OPERATOR_LOST_HELP = (
     "The bench does not answer. Use the **hardware E-stop** on the bench if anything "
     "moves; check its USB cable and power, then press **Home**."
 )
+REVIEW_HELP = (
+    "You are reviewing a recorded session as it was at the moment the sliders under "
+    "**Sessions** pick; nothing here moves the bench. Click a probe for its force curve "
+    "and sound."
+)
 OBSERVER_ALARM_HELP = (
     "The bench is in alarm; it moves again once the operator presses Home. Probes are "
     "coloured by the classifier's probability (bar under **Scan**)."
@@ -223,6 +228,10 @@ class ClientView:
         boundary class, else its first)."""
         self.client = client
         self.state = state
+        self._bench_state = state
+        """Where the bench's latched state is read: the live scan's, also in review."""
+        self._picked = False
+        """The viewer chose the class to colour by (kept over a change of scan)."""
         self.load_clip = load_clip
         self.load_trace = load_trace
         self._lock = threading.Lock()
@@ -244,6 +253,7 @@ class ClientView:
         self.pinned = self.pinned_panel.add_tab("Bench status", viser.Icon.ACTIVITY)
         self._help = OBSERVER_HELP
         self._operator = False
+        self._reviewing = False
         self._stale_at = -1.0
         with self.pinned:
             self._style = gui.add_html(pinned_style_html(), order=-1)
@@ -332,6 +342,11 @@ class ClientView:
         self.set_help(OPERATOR_HELP)
         self._mark_dirty("jobs")
 
+    def set_reviewing(self, reviewing: bool) -> None:
+        """This browser shows a recorded session (``True``) or the live scan."""
+        self._reviewing = reviewing
+        self._mark_dirty("jobs")
+
     def keep_alive(self, now_s: float) -> None:
         """Renew the lost-link banner's time (wall clock, s), at most every
         ``STALE_REFRESH_S``: if the link drops, the banner the browser shows says since
@@ -348,6 +363,8 @@ class ClientView:
         if value not in self.state.classes:  # a forged value: ignore it, show the truth
             return
         with self._lock:
+            if value != self._class:
+                self._picked = True
             self._class = value
         self._colour_bar.content = colour_bar_html(value)
         self._mark_dirty("probes")
@@ -362,6 +379,8 @@ class ClientView:
         """Show another scan state (a replayed moment, or back to the live one)."""
         with self._lock:
             self.state = state
+            if not (self._picked and self._class in state.classes):
+                self._class = _default_class(state, None)
             self.load_clip, self.load_trace = load_clip, load_trace
             self._selected = None
             self._shown_map = None
@@ -403,16 +422,18 @@ class ClientView:
         if not dirty:
             return
         classes = tuple(self.state.classes)
-        if classes != tuple(self._class_dropdown.options) and (classes or class_name):
-            if classes:
-                self._class_dropdown.options = classes
-            if class_name not in classes:
-                class_name = _default_class(self.state, None)
-                with self._lock:
-                    self._class = class_name
-            if class_name is not None:
+        if classes and classes != tuple(self._class_dropdown.options):
+            self._class_dropdown.options = classes
+        if classes and class_name not in classes:
+            class_name = _default_class(self.state, None)
+            with self._lock:
+                self._class = class_name
+        if class_name is not None and class_name in classes:
+            if self._class_dropdown.value != class_name:
                 self._class_dropdown.value = class_name
-                self._colour_bar.content = colour_bar_html(class_name)
+            bar = colour_bar_html(class_name)
+            if self._colour_bar.content != bar:
+                self._colour_bar.content = bar
         self._class_dropdown.visible = bool(classes)
         self._colour_bar.visible = bool(classes)
         self._unclassified.visible = not classes
@@ -430,7 +451,7 @@ class ClientView:
             self._draw_live_force()
 
     def _draw_status(self, jobs: dict[int, JobView]) -> None:
-        bench = self.state.bench
+        bench = self._bench_state.bench
         line = bench_words(bench)
         self._bench.content = line
         self._bench.visible = bool(line)
@@ -439,13 +460,16 @@ class ClientView:
             help_text = OPERATOR_ALARM_HELP if bench.connected else OPERATOR_LOST_HELP
         elif latched:
             help_text = OBSERVER_ALARM_HELP
+        elif self._reviewing:
+            help_text = REVIEW_HELP
         else:
             help_text = self._help
         if self._about.content != help_text:
             self._about.content = help_text
         current = self.state.current_job()
         waiting = [v for v in jobs.values() if v.state == "queued" and v is not current]
-        self._status.content = status_words(current)
+        moment = "At this moment of the recording: " if self._reviewing else ""
+        self._status.content = moment + status_words(current)
         total = current.total if current is not None else None
         running = current is not None and current.state in ("running", "paused")
         self._progress.visible = bool(total) and running

@@ -12,7 +12,7 @@ from __future__ import annotations
 import bisect
 import logging
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -21,7 +21,7 @@ import numpy as np
 
 from analysis.planning import Plan, PlanError
 from app.recording.bus import JobStateChanged, ProbeClassified, Progress
-from app.recording.scan_state import ProbeMark, ScanState
+from app.recording.scan_state import ACTIVE_STATES, ProbeMark, ScanState
 from app.recording.session import SessionError, SessionReader
 from hardware.interfaces import AudioClip, ProbeTrace, RgbdFrame
 
@@ -56,11 +56,13 @@ class ScanReplay:
         jobs: dict[int, dict[str, Any]],
         plans: dict[int, Plan | None],
         z_of: Callable[[dict[str, Any]], float],
+        focus_class: str = "",
     ) -> None:
+        """``focus_class``: the class the review colours by at first (``focus_class_of``)."""
         self.jobs = jobs
         self.plans = plans
         self.z_of = z_of
-        self.state = ScanState()
+        self.state = ScanState(focus_class=focus_class)
         self.keyframe_id: int | None = None
         self.tool_xy_mm: tuple[float, float] | None = None
         """Where the newest probe was (stage frame, mm)."""
@@ -110,6 +112,35 @@ class ScanReplay:
             self.keyframe_id = int(payload["keyframe_id"])
             self.keyframe_tool_mm = _point_mm(payload.get("tool_mm"))
 
+    def settle(self) -> None:
+        """After the last event: a job the events leave active takes its row's final
+        state (a console stopped mid-job records it there, not as an event)."""
+        _, views = self.state.snapshot()
+        for view in views.values():
+            row = self.jobs.get(view.id)
+            if view.state in ACTIVE_STATES and row is not None:
+                final = str(row.get("state", ""))
+                if final and final not in ACTIVE_STATES:
+                    self.state.apply(
+                        JobStateChanged(0.0, view.id, final, str(row.get("message") or ""))
+                    )
+
+
+def focus_class_of(meta: dict[str, Any], plans: Iterable[Plan | None]) -> str:
+    """The class a recorded session is about: an active search's class, else the
+    simulated scene's boundary material ("" when neither is known)."""
+    for plan in plans:
+        if plan is not None and plan.kind == "active" and plan.params.get("class_name"):
+            return str(plan.params["class_name"])
+    if meta.get("bench") in ("sim", "twin") and meta.get("scene"):
+        try:
+            from hardware.sim.scene import load_scene
+
+            return str(load_scene(str(meta["scene"])).boundary_of or "")
+        except Exception:  # a scene no longer bundled
+            return ""
+    return ""
+
 
 class SessionTimeline:
     """The events of one session directory, ready to be scrubbed."""
@@ -137,6 +168,8 @@ class SessionTimeline:
         self._probe_positions: list[int] = []
         """Event position just after each probe event."""
         self._predictions = 0
+        self.focus_class = ""
+        """The class the session is about (``focus_class_of``)."""
         self.travel_mm = session_travel_mm(self.meta)
         """The stage's X, Y, Z travel (mm) as the session recorded it; ``None`` for an
         axis it does not say."""
@@ -158,6 +191,8 @@ class SessionTimeline:
                 if job_id not in self._plans:
                     self._plans[job_id] = plan_of_job(job)
             self._jobs = jobs
+            if not self.focus_class:
+                self.focus_class = focus_class_of(self.meta, self._plans.values())
             for event in new:
                 self._events.append(event)
                 if event["kind"] == "probe":
@@ -207,9 +242,11 @@ class SessionTimeline:
     def moment(self, position: int) -> Moment:
         """The scan after the first ``position`` events."""
         position = max(0, min(int(position), len(self._events)))
-        replay = ScanReplay(self._jobs, self._plans, self._z)
+        replay = ScanReplay(self._jobs, self._plans, self._z, self.focus_class)
         for event in self._events[:position]:
             replay.feed(event)
+        if position == len(self._events):
+            replay.settle()
         time_s = float(self._events[position - 1]["time_s"]) - self.start_s if position else 0.0
         probes = bisect.bisect_right(self._probe_positions, position)
         return Moment(

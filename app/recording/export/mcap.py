@@ -46,7 +46,7 @@ import numpy as np
 import numpy.typing as npt
 
 from app.recording.export.files import keyframe_points_mm
-from app.recording.replay import ScanReplay, plan_of_job
+from app.recording.replay import ScanReplay, focus_class_of, plan_of_job
 from app.recording.session import SessionError, SessionReader, session_in_use
 from hardware.interfaces import AudioClip, ProbeTrace
 
@@ -718,15 +718,9 @@ def _class_of_interest(meta: dict[str, Any], events: list[dict[str, Any]]) -> st
             break
     if not classes:
         return ""
-    if meta.get("bench") in ("sim", "twin") and meta.get("scene"):
-        try:
-            from hardware.sim.scene import load_scene
-
-            wanted = load_scene(str(meta["scene"])).boundary_of
-        except Exception:  # a scene no longer bundled: the default below
-            wanted = None
-        if wanted in classes:
-            return str(wanted)
+    wanted = focus_class_of(meta, ())
+    if wanted in classes:
+        return wanted
     return classes[0]
 
 
