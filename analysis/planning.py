@@ -271,6 +271,32 @@ class ProbeCycle:
         recorded = to_stop + decel + self.dwell_s
         return seek + backoff + recorded + wait, contact, stop_z, recorded
 
+    def overshoot_mm(self, feed_mm_s: float) -> float:
+        """How far the tool goes past a force threshold at ``feed_mm_s`` before it stops:
+        ``stop_lag_s`` of travel, then the deceleration, mm."""
+        v = min(feed_mm_s, self.z_rate_mm_s)
+        return v * self.stop_lag_s + v * v / (2.0 * self.z_accel_mm_s2)
+
+    def peak_force_n(self, stiffness_n_per_mm: float) -> float:
+        """The highest force of a probe into ``stiffness_n_per_mm``: the threshold it
+        stops at plus the overshoot's share (the seek's, stopping at the contact
+        threshold, or the descent's), N."""
+        seek = self.contact_threshold_n + stiffness_n_per_mm * self.overshoot_mm(
+            self.seek_feed_mm_s
+        )
+        press = self.force_threshold_n + stiffness_n_per_mm * self.overshoot_mm(self.feed_mm_s)
+        return max(seek, press)
+
+    def safe_feed_mm_s(self, stiffness_n_per_mm: float, limit_n: float) -> float:
+        """The fastest descent feed whose peak force into ``stiffness_n_per_mm`` stays
+        under ``limit_n``, mm/s (0: the threshold alone reaches it)."""
+        room_mm = (limit_n - self.force_threshold_n) / stiffness_n_per_mm
+        if room_mm <= 0:
+            return 0.0
+        a, lag = self.z_accel_mm_s2, self.stop_lag_s
+        # v lag + v^2 / (2 a) = room
+        return float(a * (-lag + math.sqrt(lag * lag + 2.0 * room_mm / a)))
+
     def steady_s(self) -> float:
         """One cycle from the travel height back to it, without the X/Y move, over the
         expected surface and stiffness (``NOMINAL_SURFACE_Z_MM`` and

@@ -502,3 +502,52 @@ def test_run_twice_queues_one_job_and_run_in_alarm_says_press_home(tmp_path):
         assert len(worker.jobs) == 2 and len(_session_jobs(session)) == 2
     finally:
         session.close()
+
+
+def test_settings_that_would_trip_the_force_limit_on_the_stiffest_sample_are_warned_of(tmp_path):
+    """The issue's 4.4 N at 10 mm/s on PLA 15 %: the warning says the peak, the limit and
+    a feed that would not trip it; the simulated bench's probes agree: the warned
+    settings trip it, the suggested feed does not."""
+    from app.bench.build import build_bench
+    from app.bench.config import SimBenchConfig
+    from app.console.control import Controller
+    from app.recording.scan import motion_model_of, stiffest_sample
+    from app.recording.session import Session
+
+    bench = build_bench(SimBenchConfig(scene="materials"))
+    name, k = stiffest_sample(bench)
+    assert name == "pla15" and 20.0 < k < 30.39  # PLA 15 % in series with the frame
+    session = Session.create(tmp_path / "session", {"bench": "sim"})
+    controller = Controller(
+        _RecordingWorker(),  # type: ignore[arg-type]
+        session,
+        ScanState(),
+        workspace=Workspace(),
+        force_limit_n=4.5,
+        motion_model_for=lambda probe, _z: motion_model_of(bench, probe),
+        stiffest=(name, k),
+    )
+    try:
+        assert controller.force_warning(ProbeSettings()) == ""
+        fast = ProbeSettings(feed_mm_s=10.0, force_threshold_n=2.0)
+        warning = controller.force_warning(fast)
+        assert "on pla15" in warning and "over the force limit of 4.5 N" in warning
+        safe = float(warning.split("use a feed under ")[1].split(" mm/s")[0])
+        assert 0.5 < safe < 10.0
+        sim = bench.motion
+        sim.home()
+        x, y = sim.scene.sample("pla15").center_xy_mm
+        peaks = {}
+        for feed in (10.0, safe):
+            sim.move_to(x, y, sim.safe_z_mm)
+            trace = sim.probe(ProbeSettings(feed_mm_s=feed, force_threshold_n=2.0))
+            peaks[feed] = (trace.stop_reason.value, float(np.max(trace.force_n)))
+            if sim.alarm() is not None:
+                sim.relieve()
+                sim.unlock()
+                sim.home()
+        assert peaks[10.0][0] == "force_limit", peaks
+        assert peaks[safe][0] == "threshold" and peaks[safe][1] < 4.5, peaks
+    finally:
+        session.close()
+        bench.close()

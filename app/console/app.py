@@ -31,7 +31,7 @@ from app.console.views import ClientView, ViewRefresher
 from app.recording.bus import BenchStateChanged, CloudFrame, EventBus, JobStateChanged
 from app.recording.jobs import CalibrationFinished, SessionWriter, Worker
 from app.recording.live import LiveFeed
-from app.recording.scan import motion_model_of, workspace_of
+from app.recording.scan import motion_model_of, stiffest_sample, workspace_of
 from app.recording.scan_state import ProbeMark, ScanState
 from app.recording.session import Session, SessionReader
 from hardware.interfaces import AudioClip
@@ -182,6 +182,7 @@ def open_console(
         force_limit_n=force_limit,
         model_path=model_path,
         has_camera=bench.camera is not None,
+        stiffest=stiffest_sample(bench),
         max_probes=limits.max_probes,
         max_duration_s=limits.max_job_hours * 3600.0,
     )

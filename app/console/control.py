@@ -29,6 +29,11 @@ DEFAULT_MAX_PROBES = 5000
 DEFAULT_MAX_DURATION_S = 12 * 3600.0
 """Longest estimated duration of one job, s (``[console] max_job_hours``)."""
 
+FORCE_MARGIN = 0.9
+"""Settings whose expected peak force passes this share of the force limit are warned
+about: the simulated bench peaked up to 0.25 N (6 %) above the model's figure at 2-3
+mm/s on PLA 15 %."""
+
 MotionModelSource = Callable[[ProbeSettings | None, float | None], MotionModel]
 """(probe settings or ``None`` for the defaults, surface height mm or ``None``) -> the
 bench's time model now (``app.recording.scan.motion_model_of``)."""
@@ -192,6 +197,7 @@ class Controller:
         motion_model_for: MotionModelSource | None = None,
         model_path: str | None = None,
         has_camera: bool = False,
+        stiffest: tuple[str, float] | None = None,
         max_probes: int = DEFAULT_MAX_PROBES,
         max_duration_s: float = DEFAULT_MAX_DURATION_S,
     ) -> None:
@@ -208,6 +214,9 @@ class Controller:
         now (``app.recording.scan.motion_model_of``); without it, ``motion_model`` always."""
         self.model_path = model_path
         self.has_camera = has_camera
+        self.stiffest = stiffest
+        """(name, N/mm) of the stiffest sample the tool may meet (``stiffest_sample``);
+        ``None``: settings are not checked against it."""
 
     def _submit(
         self,
@@ -305,6 +314,33 @@ class Controller:
                 f"take at most {self.max_duration_s / 3600:g} h (max_job_hours in the bench "
                 "file's [console])"
             )
+
+    def force_warning(self, probe: ProbeSettings) -> str:
+        """What the operator should know before probing with ``probe``: empty, or a
+        sentence saying that the stiffest sample would trip the force limit (the peak is
+        the threshold plus the overshoot of the stop at that feed) and what would not."""
+        if self.stiffest is None:
+            return ""
+        cycle = self.model_for(probe).cycle
+        if cycle is None:
+            return ""
+        name, k = self.stiffest
+        peak = cycle.peak_force_n(k)
+        bound = FORCE_MARGIN * self.force_limit_n
+        if peak <= bound:
+            return ""
+        safe = cycle.safe_feed_mm_s(k, bound)
+        fix = (
+            f"use a feed under {math.floor(safe * 20) / 20:g} mm/s"
+            if safe >= 0.05
+            else "lower the force threshold"
+        )
+        return (
+            f"At {probe.feed_mm_s:g} mm/s and {probe.force_threshold_n:g} N, a probe on "
+            f"{name} ({k:.1f} N/mm) would peak near {peak:.1f} N, "
+            f"{'over' if peak > self.force_limit_n else 'within 10 % of'} the force limit "
+            f"of {self.force_limit_n:g} N, and may trip it: {fix}."
+        )
 
     def home(self) -> int:
         """Queue a home job (it clears a latched alarm first)."""

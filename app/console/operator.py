@@ -224,6 +224,7 @@ class OperatorPanel:
                 hint=f"below the bench's force limit of {controller.force_limit_n:g} N",
             )
             self.feed = limit("Feed", "mm/s", self.base_probe.feed_mm_s, 0.05, 10.0, step=0.05)
+            self.force_note = gui.add_markdown("", visible=False)
 
         job = gui.add_folder("Job", order=-6)
         self.folders.append(job)
@@ -236,6 +237,8 @@ class OperatorPanel:
 
         self._planned = False
         """The preview holds a plan that passed every check (Run waits only on the bench)."""
+        self.force_warning = ""
+        """Why the probe settings would trip the force limit (empty: they would not)."""
         self._run_lock = threading.Lock()
         self._wire()
         self._unsubscribe = controller.state.subscribe(self._state_changed)
@@ -545,6 +548,7 @@ class OperatorPanel:
         self.preview = None
         self._planned = False
         self._show_run()  # first: Run is never enabled beside a refusal
+        self._show_force_warning()
         scene = self.client.scene
         if not ready:
             self.preview_text.content = _what_to_draw(kind)
@@ -581,9 +585,23 @@ class OperatorPanel:
             point_shape="circle",
             precision="float32",
         )
-        self.preview_text.content = self.controller.describe(plan, settings, surface_z_mm=surface)
+        described = self.controller.describe(plan, settings, surface_z_mm=surface)
+        if self.force_warning:
+            described += f"\n\n**Warning**: {self.force_warning}"
+        self.preview_text.content = described
         self._planned = True
         self._show_run()
+
+    def _show_force_warning(self) -> None:
+        """Warn, beside the settings and the preview, of settings that would trip the
+        force limit on the stiffest sample."""
+        try:
+            warning = self.controller.force_warning(self._probe_settings())
+        except ControlError:
+            warning = ""  # the preview says what is wrong with the settings
+        self.force_warning = warning
+        self.force_note.content = f"**Warning**: {warning}" if warning else ""
+        self.force_note.visible = bool(warning)
 
     def _probe_settings(self) -> ProbeSettings:
         """The probe settings in force (the bench file's, with the panel's values)."""

@@ -177,6 +177,29 @@ def _sim_min_z_mm() -> float:
     return Z_MIN_MM
 
 
+PAPER_STIFFEST = ("PLA 15 % (the paper's stiffest sample)", 30.39)
+"""What a bench that cannot look its samples up expects the stiffest to be: the paper's
+PLA 15 % infill, 30.39 N/mm, the stiffest of its four materials."""
+
+
+def stiffest_sample(bench: Bench) -> tuple[str, float]:
+    """The stiffest sample the tool may meet on ``bench``: (its name, N/mm, the bench's
+    own compliance in series where the simulator knows it); a bench that cannot look it
+    up expects ``PAPER_STIFFEST``."""
+    truth = getattr(bench.motion, "truth", None)
+    scene = getattr(truth, "scene", None) or getattr(bench.motion, "scene", None)
+    if truth is None or scene is None or not getattr(scene, "samples", ()):
+        return PAPER_STIFFEST
+    from hardware.sim.contact import BENCH_STIFFNESS_N_PER_MM
+
+    _, stiffness = _scene_lookups(truth)
+    centres = np.array([s.center_xy_mm for s in scene.samples], dtype=np.float64)
+    material = np.asarray(stiffness(centres), dtype=np.float64)
+    k = int(np.argmax(material))
+    series = 1.0 / (1.0 / material[k] + 1.0 / BENCH_STIFFNESS_N_PER_MM)
+    return scene.samples[k].name, float(series)
+
+
 def _scene_lookups(truth: Any) -> tuple[Any, Any]:
     """The simulated scene's surface height (mm) and stiffness (N/mm) under the tip at
     targets (N, 2) mm: the highest point under the tip's face, and the material there
