@@ -42,9 +42,20 @@ def console_app(tmp_path, concentric_model):
         yield app
 
 
+PINNED = (
+    "(el) => el.closest('[data-floating-window]')?.querySelector('[data-delineate-pinned]') != null"
+)
+FOCUS_LABEL_FIELD = """() => {
+    const label = [...document.querySelectorAll('label')]
+        .find(l => l.textContent.includes('Label (for training)'));
+    label.parentElement.parentElement.parentElement.querySelector('input').focus();
+}"""
+
+
 def _estop_usable(page) -> bool:
+    """One E-STOP, in view, uncovered, in the status panel that cannot be folded."""
     estop = page.get_by_role("button", name="E-STOP")
-    return estop.count() == 1 and bool(estop.evaluate(UNCOVERED))
+    return estop.count() == 1 and bool(estop.evaluate(UNCOVERED)) and estop.evaluate(PINNED)
 
 
 def test_the_e_stop_is_never_covered_and_the_bench_state_is_always_shown(console_app):
@@ -97,10 +108,15 @@ def test_the_e_stop_is_never_covered_and_the_bench_state_is_always_shown(console
         assert page.locator("text=then press Home").count() >= 1
         assert _estop_usable(page)
         home()
-        assert page.evaluate(STOP_TOASTS) == 0, "Home left a stop's notification open"
+        _wait(lambda: page.evaluate(STOP_TOASTS) == 0, 10, "Home to close the stop notices")
         say("E-STOP, Home")
 
-        # Esc is the E-STOP's key.
+        # Esc is the E-STOP's key (when no field has the cursor: a field keeps its keys).
+        page.evaluate(FOCUS_LABEL_FIELD)
+        page.keyboard.press("Escape")
+        time.sleep(1.0)  # what a key press would have done by now
+        assert not alarmed(), "Esc in a text field E-stopped the bench"
+        page.evaluate("() => document.activeElement && document.activeElement.blur()")
         page.keyboard.press("Escape")
         _wait(alarmed, 20, "the Esc key's E-stop")
         page.wait_for_selector("text=Alarm latched: E-stop")

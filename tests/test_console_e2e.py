@@ -271,4 +271,35 @@ def test_operator_draws_runs_spokes_e_stops_sees_colours_observer_watches(consol
         assert observer.locator("text=Close polygon").count() == 0
         assert observer.locator(f"text=job {scan + 1}").count() >= 1  # the shared status
         assert observer.locator("text=latest probe").count() >= 1
+
+        # Clicks on the probes draw a new ROI through them (not a probe's selection),
+        # and the new plan shows above the earlier probes and map.
+        operator.get_by_role("button", name="Clear").click()
+        _wait(lambda: not panel.drawing.vertices, 10, "the drawing cleared")
+        box = operator.locator("canvas").first.bounding_box()
+        inner = [m for m in finished if math.dist((m.x_mm, m.y_mm), ROI_CENTRE_MM) < 8.0]
+        on = [inner[k * len(inner) // 4] for k in range(4)]
+        for k, mark in enumerate(on):
+            x, y = _screen_of(op_client, (mark.x_mm, mark.y_mm, mark.z_mm + 2.5), box)
+            operator.mouse.click(x, y)
+            _wait(lambda k=k: len(panel.drawing.vertices) > k, 10, f"vertex {k + 1} on a probe")
+        picked = np.array(panel.drawing.vertices)[:, :2]
+        wanted = np.array([(m.x_mm, m.y_mm) for m in on])
+        assert np.hypot(*(picked - wanted).T).max() < 2.0, (
+            panel.drawing.vertices,
+            [(m.x_mm, m.y_mm, m.z_mm) for m in on],
+        )
+        assert app.views.view(op_client.client_id)._selected is None  # no probe selected
+        operator.get_by_role("button", name="Close polygon").click()
+        _wait(lambda: panel.preview is not None, 10, "the new plan's preview")
+        from app.console.operator import PROBE_TOP_MM
+
+        near = [
+            h
+            for (tx, ty), h in zip(panel.preview.targets, panel.preview_heights, strict=True)
+            if any(math.dist((tx, ty), (m.x_mm, m.y_mm)) < 1.0 for m in finished)
+        ]
+        tops = max(m.z_mm for m in finished) + PROBE_TOP_MM
+        assert near and min(near) >= tops - 1.0, (min(near), tops)
+        say("a new ROI drawn through the probes")
         browser.close()

@@ -548,6 +548,13 @@ def test_settings_that_would_trip_the_force_limit_on_the_stiffest_sample_are_war
                 sim.home()
         assert peaks[10.0][0] == "force_limit", peaks
         assert peaks[safe][0] == "threshold" and peaks[safe][1] < 4.5, peaks
+        # stacked samples share a centre: each one's own material counts (the base)
+        stacked = build_bench(SimBenchConfig(scene="concentric"))
+        try:
+            assert stiffest_sample(stacked)[0] == "base"
+            assert stiffest_sample(stacked)[1] == pytest.approx(k, rel=0.05)
+        finally:
+            stacked.close()
     finally:
         session.close()
         bench.close()

@@ -44,7 +44,8 @@ def test_a_pass_makes_the_reloaded_browser_the_operator_once_and_not_for_ever():
     # a reload: the new socket may come before the old one is seen leaving
     assert roles.resume(2, first) == "busy"
     assert roles.leave(1)
-    assert roles.resume(2, "x" + first[1:]).startswith("this browser's operator pass")
+    forged = ("A" if first[0] != "A" else "B") + first[1:]
+    assert roles.resume(2, forged).startswith("this browser's operator pass")
     assert roles.resume(2, first) == "operator" and roles.is_operator(2)
     assert roles.resume(3, first).startswith("this browser's operator pass")  # used up
     second = roles.issue_pass(2)

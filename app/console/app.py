@@ -204,26 +204,20 @@ def open_console(
         )
         if view is not None:
             view.set_operator()
+            view.click_through = panel.click_through
         app_panels[client.client_id] = panel
 
         class _Remove:
             def remove(self) -> None:
                 app_panels.pop(client.client_id, None)
+                if view is not None:
+                    view.click_through = None
                 panel.remove()
 
         return [_Remove()]
 
     server = console.server
     doors = AccessGate(server, console.guard, keys)
-    gate = OperatorGate(
-        server,
-        keys.operator_token,
-        build_operator,
-        address_of=console.guard.address_of,
-        on_connect=doors.on_admitted,
-        on_disconnect=doors.on_left,
-    )
-    doors.operator_login = gate.login
 
     timelines = Timelines()
     model_dirs = [session_dir.parent] + ([Path(model_path).parent] if model_path else [])
@@ -278,6 +272,18 @@ def open_console(
         if review is not None:
             review.close()
 
+    # After the views: a browser's view exists before its operator controls are built in
+    # it (a remembered pass makes it the operator as soon as it is admitted).
+    gate = OperatorGate(
+        server,
+        keys.operator_token,
+        build_operator,
+        address_of=console.guard.address_of,
+        on_connect=doors.on_admitted,
+        on_disconnect=doors.on_left,
+    )
+    doors.operator_login = gate.login
+
     def on_cloud(event: Any) -> None:
         cloud.update(event.points_mm)
 
@@ -288,8 +294,11 @@ def open_console(
         for client in doors.clients().values():
             toasts.show(client, f"Job {event.job_id} stopped", f"{event.message}. {advice}")
 
+    latched = {"now": False}
+
     def on_bench(event: Any) -> None:
-        if event.connected and not event.alarm:
+        was, latched["now"] = latched["now"], bool(event.alarm) or not event.connected
+        if was and not latched["now"]:
             toasts.clear()  # recovered: the stops' notifications would only mislead
 
     app = ConsoleApp(

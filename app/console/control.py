@@ -329,17 +329,23 @@ class Controller:
         bound = FORCE_MARGIN * self.force_limit_n
         if peak <= bound:
             return ""
+        seek_peak = cycle.contact_threshold_n + k * cycle.overshoot_mm(cycle.seek_feed_mm_s)
         safe = cycle.safe_feed_mm_s(k, bound)
-        fix = (
-            f"use a feed under {math.floor(safe * 20) / 20:g} mm/s"
-            if safe >= 0.05
-            else "lower the force threshold"
-        )
+        if seek_peak > bound:
+            fix = "lower the seek feed (the bench file's probe settings)"
+        elif safe >= 0.05:
+            fix = f"use a feed under {math.floor(safe * 20) / 20:g} mm/s"
+        else:
+            fix = "lower the force threshold"
         return (
             f"At {probe.feed_mm_s:g} mm/s and {probe.force_threshold_n:g} N, a probe on "
             f"{name} ({k:.1f} N/mm) would peak near {peak:.1f} N, "
-            f"{'over' if peak > self.force_limit_n else 'within 10 % of'} the force limit "
-            f"of {self.force_limit_n:g} N, and may trip it: {fix}."
+            + (
+                f"over the force limit of {self.force_limit_n:g} N, and will trip it"
+                if peak > self.force_limit_n
+                else f"within 10 % of the force limit of {self.force_limit_n:g} N, and may trip it"
+            )
+            + f": {fix}."
         )
 
     def home(self) -> int:

@@ -34,6 +34,7 @@ from app.console.control import (
 from app.console.drawing import MODES, Drawing, DrawingError
 from app.console.page.toasts import AlarmToasts
 from app.console.picking import Pick, PickError, pick, screen_ray, surface_heights
+from app.console.views import LIFT_MM, MARKER_RADIUS_MM
 from app.recording.jobs import failure_message
 from app.recording.scan_state import ACTIVE_STATES
 from hardware.interfaces import ProbeSettings
@@ -50,6 +51,11 @@ OVERLAY_LIFT_MM = 2.5
 never hides them: the top is taken from one frame, and a later frame can sit 2 mm higher
 (the D400's disparity steps, ± 1 mm at 340 mm, SIMULATION.md) with 0.5 mm of noise on
 that."""
+PROBE_TOP_MM = LIFT_MM + 2 * MARKER_RADIUS_MM
+"""The top of a probe's marker above its contact, mm (the map lies under it)."""
+LAYER_RADIUS_MM = 10.0
+"""How far around an overlay's point the probes and map of earlier scans are looked
+for, mm (a spokes map spans the gaps between its probes, up to a few mm)."""
 OUTLINE_STEP_MM = 1.0
 """The outline follows the surface in steps this long, mm."""
 
@@ -402,13 +408,16 @@ class OperatorPanel:
         an alarm latched, a bench that does not answer."""
         bench = self.controller.state.bench
         if bench is not None and not bench.connected:
-            return "the bench does not answer: check its USB cable and power, then press Home"
+            return (
+                "the bench does not answer: check its USB cable and power, then restart the console"
+            )
         if bench is not None and bench.alarm:
             return f"the bench is in alarm ({bench.alarm}): press Home to clear it"
         _, jobs = self.controller.state.snapshot()
-        active = sorted(job.id for job in jobs.values() if job.state in ACTIVE_STATES)
+        active = sorted((job.id, job.state) for job in jobs.values() if job.state in ACTIVE_STATES)
         if active:
-            return f"job {active[-1]} is running: wait for it to end, or press Cancel"
+            job_id, job_state = active[-1]
+            return f"job {job_id} is {job_state}: wait for it to end, or press Cancel"
         return ""
 
     def _show_run(self) -> None:
@@ -447,6 +456,24 @@ class OperatorPanel:
             return
         self._guarded(lambda: self._add_vertex(event.ray_origin, event.ray_direction))
 
+    def click_through(self, screen_xy: tuple[float, float]) -> bool:
+        """A click on a probe of an earlier scan at ``screen_xy`` (0..1 from the top
+        left): while drawing, a vertex where the ray through it meets the surface under
+        the probe (returns ``True``). The ray is made from the browser's camera, as for
+        a box's corners."""
+        if not self.draw_active.value:
+            return False
+
+        def add() -> None:
+            camera = self.client.camera
+            origin, d = screen_ray(
+                camera.position, camera.wxyz, camera.fov, camera.aspect, screen_xy
+            )
+            self._add_vertex(tuple(origin), tuple(d))
+
+        self._guarded(add)
+        return True
+
     def _add_vertex(self, origin: Any, direction: Any) -> Pick:
         hit = pick(origin, direction, self.cloud.points(), plane_z_mm=self.plane_z_mm)
         self.drawing.add(hit.xyz_mm)
@@ -478,7 +505,7 @@ class OperatorPanel:
         with self.client.atomic():
             if d.vertices:
                 vertices = np.asarray(d.vertices, dtype=np.float64)
-                top = surface_heights(cloud, vertices[:, :2], default_mm=0.0)
+                top = self._tops(cloud, vertices[:, :2], default_mm=0.0)
                 lifted = vertices.copy()
                 lifted[:, 2] = np.maximum(vertices[:, 2], top) + OVERLAY_LIFT_MM
                 scene.add_point_cloud(
@@ -497,7 +524,7 @@ class OperatorPanel:
                 )
             if len(outline) >= 2:
                 path = _densified(outline, OUTLINE_STEP_MM)
-                top = surface_heights(cloud, path[:, :2], default_mm=0.0)
+                top = self._tops(cloud, path[:, :2], default_mm=0.0)
                 path[:, 2] = np.maximum(path[:, 2], top) + OVERLAY_LIFT_MM
                 path *= MM
                 segments = np.stack([path[:-1], path[1:]], axis=1).astype(np.float32)
@@ -616,7 +643,20 @@ class OperatorPanel:
     def _target_heights(self, plan: Plan) -> np.ndarray:
         """(N,) the cloud's top around each of ``plan``'s targets, mm (the drawing's
         height where the cloud has none)."""
-        return surface_heights(self.cloud.points(), plan.targets, default_mm=self._drawing_height())
+        return self._tops(self.cloud.points(), plan.targets, default_mm=self._drawing_height())
+
+    def _tops(self, cloud: np.ndarray | None, xy: np.ndarray, *, default_mm: float) -> np.ndarray:
+        """(N,) the top of what is drawn around each of ``xy`` (N, 2) mm: the cloud's
+        surface, or the probes and the map over it where a scan was (so a new drawing
+        and plan show above an earlier map, not under it), mm."""
+        top = surface_heights(cloud, xy, default_mm=default_mm)
+        probes, _ = self.controller.state.snapshot()
+        if probes:
+            marks = np.array([(m.x_mm, m.y_mm, m.z_mm) for m in probes], dtype=np.float64)
+            marks[:, 2] += PROBE_TOP_MM
+            over = surface_heights(marks, xy, radius_mm=LAYER_RADIUS_MM, default_mm=-np.inf)
+            top = np.maximum(top, over)
+        return top
 
     def _drawing_height(self) -> float:
         if not self.drawing.vertices:

@@ -54,15 +54,16 @@ OBSERVER_HELP = (
 )
 OPERATOR_HELP = (
     "Draw an ROI on the sample (**Draw**), check the plan's magenta targets, then "
-    "**Run**. **E-STOP** (or the Esc key) stops the bench at once."
+    "**Run**. **E-STOP** (or Esc, when no field has the cursor) stops the bench at once."
 )
 OPERATOR_ALARM_HELP = (
     "The bench is in alarm and will not move. Check the sample and the tool, then press "
-    "**Home** to clear the alarm and re-home. **E-STOP** (or Esc) stops it at once."
+    "**Home** to clear the alarm and re-home. **E-STOP** stops it at once."
 )
 OPERATOR_LOST_HELP = (
     "The bench does not answer. Use the **hardware E-stop** on the bench if anything "
-    "moves; check its USB cable and power, then press **Home**."
+    "moves; check its USB cable and power, then restart the console (what was recorded "
+    "is kept, and **Resume** continues the scan)."
 )
 REVIEW_HELP = (
     "You are reviewing a recorded session as it was at the moment the sliders under "
@@ -230,6 +231,11 @@ class ClientView:
         self.state = state
         self._bench_state = state
         """Where the bench's latched state is read: the live scan's, also in review."""
+        self.click_through: Callable[[tuple[float, float]], bool] | None = None
+        """The operator's drawing: given a click's screen position (0..1 from the top
+        left) on a probe, adds a vertex where it meets the surface and returns ``True``
+        (the probe is not selected), or returns ``False`` when the operator is not
+        drawing."""
         self._picked = False
         """The viewer chose the class to colour by (kept over a change of scan)."""
         self.load_clip = load_clip
@@ -543,6 +549,9 @@ class ClientView:
 
                 @handle.on_click
                 def _(event: Any) -> None:
+                    through = self.click_through
+                    if through is not None and through(tuple(event.screen_pos)):
+                        return  # a vertex of the operator's drawing, through the probe
                     index = event.instance_index
                     if index is not None and 0 <= index < len(self._probe_keys):
                         self.select(self._probe_keys[index])
@@ -690,7 +699,7 @@ def bench_words(bench: BenchStateChanged | None) -> str:
     if not bench.connected:
         return (
             "**Bench not answering**: nothing it does is shown. Use its hardware E-stop if "
-            "it moves; check the USB cable and power, then press **Home**."
+            "it moves; check the USB cable and power, then restart the console."
         )
     if bench.alarm:
         return f"**Alarm latched: {html.escape(bench.alarm)}**. Press **Home** to clear it."

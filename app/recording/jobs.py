@@ -246,6 +246,8 @@ class Worker:
         self._jobs: dict[int, Job] = {}
         self._current: Job | None = None
         self._estopped = threading.Event()
+        self._bench_lock = threading.Lock()
+        """Orders the bench-state readings and the E-stop's own report."""
         self._force = _ForceForwarder(bus, clock)
         if isinstance(motion, LiveForce):
             motion.set_force_listener(self._force)
@@ -280,38 +282,47 @@ class Worker:
         job._pause.clear()
 
     def estop(self) -> None:
-        """Stop the bench at once (not through the queue); the running job fails."""
+        """Stop the bench at once (not through the queue); the running job fails. A
+        bench that cannot be reached raises its ``BenchError`` (and is reported as not
+        answering)."""
         self._estopped.set()
+        reached = False
         try:
             self.motion.estop()
+            reached = True
         finally:
             job = self._current
             if job is not None:
                 job._cancel.set()
                 job._pause.clear()
-        current = self._current
-        self.bus.publish(
-            BenchStateChanged(
-                self.clock(), current.id if current else 0, alarm_words("estop"), homed=False
-            ),
-            views_only=True,
-        )
+            with self._bench_lock:  # after any reading the worker took before it
+                self.bus.publish(
+                    BenchStateChanged(
+                        self.clock(),
+                        job.id if job is not None else 0,
+                        alarm_words("estop") if reached else "",
+                        homed=False,
+                        connected=reached,
+                    ),
+                    views_only=True,
+                )
 
     def publish_bench_state(self, job_id: int = 0) -> BenchStateChanged:
         """Ask the bench what it has latched and tell the listeners (on the worker's
         thread, or before it runs a job)."""
-        try:
-            alarm = self.motion.alarm()
-            homed = self.motion.homed
-        except DeviceDisconnectedError:
-            event = BenchStateChanged(self.clock(), job_id, "", homed=False, connected=False)
-        except BenchError as error:  # no answer in time: say so rather than guess
-            log.warning("the bench's state is unknown: %s", error)
-            event = BenchStateChanged(self.clock(), job_id, "", homed=False, connected=False)
-        else:
-            words = alarm_words(alarm.code) if alarm is not None else ""
-            event = BenchStateChanged(self.clock(), job_id, words, homed=homed)
-        self.bus.publish(event, views_only=True)
+        with self._bench_lock:  # an E-stop meanwhile publishes after this reading
+            try:
+                alarm = self.motion.alarm()
+                homed = self.motion.homed
+            except DeviceDisconnectedError:
+                event = BenchStateChanged(self.clock(), job_id, "", homed=False, connected=False)
+            except Exception as error:  # no answer in time, or worse: say so, never guess
+                log.warning("the bench's state is unknown: %s", error)
+                event = BenchStateChanged(self.clock(), job_id, "", homed=False, connected=False)
+            else:
+                words = alarm_words(alarm.code) if alarm is not None else ""
+                event = BenchStateChanged(self.clock(), job_id, words, homed=homed)
+            self.bus.publish(event, views_only=True)
         return event
 
     def shutdown(self, timeout: float = 10.0) -> None:
@@ -378,16 +389,8 @@ class Worker:
         self._publish_state(job, JobState.RUNNING, f"from target {job.start_index}")
         final, message = JobState.COMPLETED, ""
         continuable = False
-        model = (
-            self.motion_model_for(job.spec.probe)
-            if self.motion_model_for is not None
-            else self.motion_model
-        )
-        time_left = TimeLeft(model, plan.targets[job.start_index :])
-        left = plan.targets[job.start_index :]
-        whole_s = model.plan_duration_s(left) if len(left) else 0.0
-        self.bus.publish(Progress(self.clock(), job.id, job.start_index, total, whole_s))
         try:
+            time_left = self._time_left(job, plan)
             if not self.motion.homed:
                 self.motion.home()
             if self.camera is not None:
@@ -408,22 +411,20 @@ class Worker:
                 target = _advance(steps, replay[index] if replay else None)
                 index += 1
             highest_contact: float | None = None
-            last_end = time.monotonic()  # after homing and the keyframe: probes only
             while target is not None:
                 if job._cancel.is_set():
                     raise JobCancelled()
                 self._wait_if_paused(job)
                 if job._cancel.is_set():
                     raise JobCancelled()
+                probe_started = time.monotonic()  # after homing, the keyframe, a pause
                 result = self._probe_target(job, index, target, highest_contact)
                 contact = result.get("contact_z_mm")
                 if contact is not None:
                     highest_contact = max(highest_contact or contact, contact)
                 job.probes_done += 1
                 done = index + 1
-                now = time.monotonic()
-                time_left.probe_done(now - last_end)
-                last_end = now
+                time_left.probe_done(time.monotonic() - probe_started)
                 eta = time_left.left_s(total - done)
                 self.bus.publish(Progress(self.clock(), job.id, done, total, eta))
                 target = _advance(steps, result)
@@ -457,6 +458,19 @@ class Worker:
             self._estopped.clear()
             self.publish_bench_state(job.id)
             self._publish_state(job, final, message, continuable=continuable)
+
+    def _time_left(self, job: Job, plan: Plan) -> TimeLeft:
+        """The job's clock, with its first estimate published (the preview's)."""
+        model = (
+            self.motion_model_for(job.spec.probe)
+            if self.motion_model_for is not None
+            else self.motion_model
+        )
+        left = plan.targets[job.start_index :]
+        time_left = TimeLeft(model, left)
+        total = plan.probe_count
+        self.bus.publish(Progress(self.clock(), job.id, job.start_index, total, time_left.total_s))
+        return time_left
 
     def _keyframe(self) -> Any:
         """The camera's latest frame, without the tool's depth where its pose is known."""

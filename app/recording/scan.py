@@ -192,11 +192,11 @@ def stiffest_sample(bench: Bench) -> tuple[str, float]:
         return PAPER_STIFFEST
     from hardware.sim.contact import BENCH_STIFFNESS_N_PER_MM
 
-    _, stiffness = _scene_lookups(truth)
-    centres = np.array([s.center_xy_mm for s in scene.samples], dtype=np.float64)
-    material = np.asarray(stiffness(centres), dtype=np.float64)
-    k = int(np.argmax(material))
-    series = 1.0 / (1.0 / material[k] + 1.0 / BENCH_STIFFNESS_N_PER_MM)
+    # each sample's own material, not what lies under its centre: stacked samples (the
+    # concentric scene's) share one centre, where only the top one is met
+    materials = [float(truth.materials[i].stiffness_n_per_mm) for i in range(len(scene.samples))]
+    k = int(np.argmax(materials))
+    series = 1.0 / (1.0 / materials[k] + 1.0 / BENCH_STIFFNESS_N_PER_MM)
     return scene.samples[k].name, float(series)
 
 

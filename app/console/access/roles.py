@@ -50,9 +50,11 @@ PASS_KEY = "delineate-operator-pass"
 or a lost link (``Roles.issue_pass``)."""
 PASS_GRACE_S = 600.0
 """How long after the operator's browser left its pass still makes it the operator, s."""
-PASS_PENDING_S = 15.0
-"""How long a pass waits for the browser it replaces to be seen leaving, s (a reload's
-new socket may arrive before the old one's close is handled)."""
+PASS_PENDING_S = 60.0
+"""How long a pass waits for the browser it replaces to be seen leaving, s: a reload's
+new socket may arrive before the old one's close is handled, and a link that dropped
+without a close is noticed only when its pings go unanswered (viser's socket: a ping
+every 20 s, 20 s to answer)."""
 
 
 def limit_key(address: str) -> str:
@@ -379,7 +381,8 @@ class OperatorGate:
         self._refusals.pop(client.client_id, None)
         with self._lock:
             self._pending.pop(client.client_id, None)
-        if self.roles.leave(client.client_id):
+            left = self.roles.leave(client.client_id)
+        if left:
             log.info("the operator (client %d) left", client.client_id)
             self._take_pending()
         for handle in self._panels.pop(client.client_id, []):
