@@ -299,3 +299,69 @@ def test_a_slow_observer_receiving_its_first_whole_cloud_does_not_count_as_falli
         assert stats is not None
         assert stats.level == "full"
         assert sum(_tile_points(slow).values()) == 100 * 100
+
+
+def test_the_stream_and_its_status_hold_under_concurrent_frames_choices_and_joiners(
+    live_console, caplog
+):
+    """Frames published from two threads, detail choices and stats read from others,
+    browsers joining and leaving meanwhile: no thread raises and nothing is logged as an
+    error (a live-cloud status update once raised 'deque mutated during iteration'), and
+    the browsers that stay get the last frame."""
+    import logging
+    import random
+    import threading
+
+    console, bus = live_console
+    stream = console.cloud
+    port = console.server.get_port()
+    raised: list[BaseException] = []
+    previous_hook = threading.excepthook
+    threading.excepthook = lambda hook: raised.append(hook.exc_value)  # type: ignore[assignment]
+    stop = threading.Event()
+    numbers = iter(range(1, 10_000))
+    numbers_lock = threading.Lock()
+
+    def publish() -> None:
+        while not stop.is_set():
+            with numbers_lock:
+                number = next(numbers)
+            bus.publish(_frame(number, (20.0 + number % 150, 40.0), number))
+
+    def choose_and_read() -> None:
+        rng = random.Random(0)
+        while not stop.is_set():
+            for client_id in list(console.server.get_clients()):
+                stream.set_quality(client_id, rng.choice(("auto", "full", "light")))
+                stream.stats(client_id)
+
+    joined = [0]
+
+    def join_and_leave() -> None:
+        while not stop.is_set():
+            with ViserWireClient(port) as passer:
+                passer.wait_replay_done()
+            joined[0] += 1
+
+    caplog.set_level(logging.ERROR)
+    with ViserWireClient(port) as a, ViserWireClient(port) as b:
+        a.wait_replay_done()
+        b.wait_replay_done()
+        workers = [threading.Thread(target=t, daemon=True) for t in (publish, publish)]
+        workers += [threading.Thread(target=choose_and_read, daemon=True)]
+        workers += [threading.Thread(target=join_and_leave, daemon=True)]
+        try:
+            for worker in workers:
+                worker.start()
+            _wait(lambda: stream.frame_number >= 300 and joined[0] >= 5, 60.0)
+        finally:
+            stop.set()
+            for worker in workers:
+                worker.join(10)
+            threading.excepthook = previous_hook
+        last = stream.frame_number
+        bus.publish(_frame(last + 1, (50.0, 50.0), last + 1))
+        _wait(lambda: _cloud_frame(a) == last + 1 and _cloud_frame(b) == last + 1, 30.0)
+    assert raised == []
+    errors = [r for r in caplog.records if r.levelno >= logging.ERROR]
+    assert errors == [], [r.getMessage() for r in errors]

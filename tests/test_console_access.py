@@ -31,7 +31,7 @@ from app.console.access.keys import (
     read_keys,
     rotate_keys,
 )
-from app.console.access.roles import MAX_ATTEMPTS
+from app.console.access.roles import MAX_ATTEMPTS, PASS_KEY
 from app.console.app import ConsoleApp, open_console
 from hardware.interfaces import ProbeSettings
 from hardware.sim.scene import load_scene
@@ -150,10 +150,13 @@ def test_a_browser_without_the_key_gets_its_key_panel_and_nothing_of_the_scan(ri
             "GuiMarkdownMessage",
             "GuiTextMessage",
             "GuiButtonMessage",
+            "GuiHtmlMessage",
             "GuiUpdateMessage",
             "LocalStorageGetItemRequestMessage",
             "NotificationShowMessage",
         }
+        htmls = [m.data["props"]["content"] for m in stranger.messages_of("GuiHtmlMessage")]
+        assert htmls and all(h.startswith("<style>") and "text-security" in h for h in htmls)
         _wait(lambda: len(_notifications(stranger)) == 2, "the two refusals")
         assert all(n.startswith("Not admitted: wrong key") for n in _notifications(stranger))
         assert stranger.bytes_received < 4096
@@ -183,9 +186,13 @@ def test_the_operator_token_at_the_door_admits_and_makes_the_operator(rig: Rig) 
         client.wait_replay_done(WAIT_S)
         _wait(lambda: "E-STOP" in _labels(client), "the operator's E-STOP")
         assert rig.app.gate.roles.operator is not None
-        # the token is not what the browser remembers: the observer key is
-        _wait(lambda: REMEMBERED_KEY in client.local_storage, "the browser to remember")
-        assert client.local_storage == {REMEMBERED_KEY: rig.app.doors.keys.observer_key}
+        # the token is not what the browser remembers: the observer key is, and the
+        # operator's pass (random, not the token) so that a reload keeps the operator
+        _wait(lambda: PASS_KEY in client.local_storage, "the browser to keep the pass")
+        kept = dict(client.local_storage)
+        assert kept.pop(REMEMBERED_KEY) == rig.app.doors.keys.observer_key
+        assert set(kept) == {PASS_KEY} and rig.app.token not in kept[PASS_KEY]
+        assert len(kept[PASS_KEY]) >= 43
 
 
 @pytest.mark.parametrize(

@@ -40,7 +40,8 @@ def test_a_job_runs_to_completion_and_everything_is_stored(tmp_path):
     worker.shutdown()
     states = [e.state for e in events if isinstance(e, JobStateChanged)]
     assert states == ["queued", "running", "completed"]
-    assert [e.done for e in events if isinstance(e, Progress)] == list(range(1, 10))
+    # the first says what the whole job should take (the preview's estimate)
+    assert [e.done for e in events if isinstance(e, Progress)] == list(range(0, 10))
     reader = SessionReader(session.directory)
     probes = reader.probes(job_id)
     assert [p["index"] for p in probes] == list(range(9))
