@@ -45,6 +45,10 @@ PINNED_LEFT_PX = 352
 """The status panel's gap from the canvas's left edge, px: right of the column viser's
 notifications stack in (1 em from the left, 20 em wide at 16 px), so no number of them
 covers E-STOP or Home."""
+PINNED_TOP_PX = 56
+"""The status panel's gap from the canvas's top, px: anchored at its top, it grows
+downwards as its lines come and go, so E-STOP and Home (its first rows) never move; the
+gap keeps them clear of the lost-link banner."""
 STALE_REFRESH_S = 1.0
 """How often the lost-link banner's "stale since" time is renewed, s."""
 OBSERVER_HELP = (
@@ -253,8 +257,8 @@ class ClientView:
         self._handles: list[Any] = []
         gui = client.gui
         # Safety and state never scroll away: a small panel of its own, floating over
-        # the bottom left of the 3D view, clear of the notifications at the top (the
-        # operator's E-STOP joins it; see OperatorPanel).
+        # the top left of the 3D view, right of the notifications (the operator's E-STOP
+        # joins it; see OperatorPanel).
         self.pinned_panel = gui.add_panel(order=-100)
         self.pinned = self.pinned_panel.add_tab("Bench status", viser.Icon.ACTIVITY)
         self._help = OBSERVER_HELP
@@ -269,7 +273,7 @@ class ClientView:
             self._progress = gui.add_progress_bar(0.0, animated=False, order=11, visible=False)
             self._queue = gui.add_markdown("", order=12)
             self._about = gui.add_markdown(OBSERVER_HELP, order=20)
-        self.pinned_panel.float(x=PINNED_LEFT_PX, y=-12, width=PINNED_WIDTH_PX)
+        self.pinned_panel.float(x=PINNED_LEFT_PX, y=PINNED_TOP_PX, width=PINNED_WIDTH_PX)
         self.pinned_panel.expand()
         self._status_folder = gui.add_folder("Scan", order=order)
         with self._status_folder:

@@ -6,7 +6,9 @@ The console on the real-time simulated concentric bench (its live cloud at
 PC without a GPU driver). Each trial: the page stamps the E-STOP's ``pointerdown`` with
 the wall clock (``performance.timeOrigin + performance.now()``), Playwright clicks it,
 and the bench's ``estop`` is stamped with the same clock when the alarm has latched; the
-latency is the difference. Home clears the alarm between trials. Phases:
+latency is the difference (``*_ms``); ``*_input_ms`` is from the click's input to the
+browser instead (a page busy rendering delivers the event late). Home clears the alarm
+between trials. Phases:
 
 * ``idle``: nothing else runs (the anchor);
 * ``loaded``: ``--neighbours`` processes spin on the CPU beside the console (a
@@ -57,22 +59,30 @@ def _percentile(values: list[float], q: float) -> float:
     return float(np.percentile(np.asarray(values), q)) if values else float("nan")
 
 
-def _phase(page: Any, app: Any, latched: dict[str, Any], trials: int) -> list[float]:
-    """``trials`` E-STOP clicks, Home between them; the latencies, ms."""
+def _phase(
+    page: Any, app: Any, latched: dict[str, Any], trials: int
+) -> tuple[list[float], list[float]]:
+    """``trials`` E-STOP clicks, Home between them: the latencies from the page's
+    ``pointerdown`` and from the click's input to the browser (a page busy rendering
+    delivers it late), ms."""
     from tests.test_console_e2e import FINAL, _wait
 
-    latencies: list[float] = []
+    from_event: list[float] = []
+    from_input: list[float] = []
     for _ in range(trials):
         if app.worker.motion.alarm() is not None:
             job = app.controller.home()
             _wait(lambda job=job: app.state.jobs[job].state in FINAL, 120, "homing")
         page.evaluate(STAMP)
+        box = page.get_by_role("button", name="E-STOP").bounding_box()
         latched["at"] = None
-        page.get_by_role("button", name="E-STOP").click()
+        sent = time.time()
+        page.mouse.click(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
         _wait(lambda: latched["at"] is not None, 30, "the alarm")
         clicked = page.evaluate("() => window.__estop_at")
-        latencies.append(latched["at"] * 1e3 - float(clicked))
-    return latencies
+        from_event.append(latched["at"] * 1e3 - float(clicked))
+        from_input.append((latched["at"] - sent) * 1e3)
+    return from_event, from_input
 
 
 def main() -> None:
@@ -126,7 +136,7 @@ def measure(trials: int, neighbours: int, live_fps: float) -> dict[str, Any]:
             page, _client, _panel = log_in_as_operator(browser, app, {"width": 1366, "height": 768})
             for close in page.locator(".mantine-Notification-closeButton").all():
                 close.click()
-            idle = _phase(page, app, latched, trials)
+            idle, idle_input = _phase(page, app, latched, trials)
             stop = multiprocessing.Event()
             spinners = [
                 multiprocessing.Process(target=_spin, args=(stop,), daemon=True)
@@ -135,19 +145,26 @@ def measure(trials: int, neighbours: int, live_fps: float) -> dict[str, Any]:
             for spinner in spinners:
                 spinner.start()
             try:
-                loaded = _phase(page, app, latched, trials)
+                loaded, loaded_input = _phase(page, app, latched, trials)
             finally:
                 stop.set()
                 for spinner in spinners:
                     spinner.join(5)
             browser.close()
-    for name, values in (("idle", idle), ("loaded", loaded)):
+    for name, values in (
+        ("idle", idle),
+        ("loaded", loaded),
+        ("idle_input", idle_input),
+        ("loaded_input", loaded_input),
+    ):
         figures[f"{name}_p50_ms"] = round(_percentile(values, 50), 1)
         figures[f"{name}_p95_ms"] = round(_percentile(values, 95), 1)
         figures[f"{name}_max_ms"] = round(max(values), 1)
     figures["loaded_over_idle_p95"] = round(figures["loaded_p95_ms"] / figures["idle_p95_ms"], 2)
     figures["goal_p95_ms"] = GOAL_P95_MS
-    figures["meets_goal"] = figures["loaded_p95_ms"] <= GOAL_P95_MS
+    figures["meets_goal"] = max(figures["loaded_p95_ms"], figures["loaded_input_p95_ms"]) <= (
+        GOAL_P95_MS
+    )
     return figures
 
 
