@@ -10,6 +10,7 @@ Screenshots are kept in ``test-artifacts/console/``.
 
 from __future__ import annotations
 
+import math
 import time
 
 import pytest
@@ -95,7 +96,18 @@ def test_the_e_stop_is_never_covered_and_the_bench_state_is_always_shown(console
         _screenshot(page, "day-notifications")
         say("ten notifications, fold tried")
 
+        # A spokes plan (the longest panel) previews with Run in view at 1366x625.
+        for k in range(6):
+            angle = k * math.pi / 3
+            panel.drawing.add((100 + 8 * math.cos(angle), 100 + 8 * math.sin(angle), 17.0))
+        panel.drawing.close()
+        panel._drawing_changed()
+        _wait(lambda: not panel.run_button.disabled, 20, "Run on for the spokes plan")
+        page.wait_for_selector("text=spokes:")
+        assert page.get_by_role("button", name="Run").evaluate(UNCOVERED), "Run out of view"
+
         # E-STOP with no job: the status says the alarm and what to do; Run is off.
+        panel.drawing.clear()
         panel.kind.value = "single"
         panel.drawing.add((100.0, 100.0, 17.0))
         panel._drawing_changed()

@@ -161,7 +161,7 @@ class OperatorPanel:
         )
         self.pinned_controls: list[Any] = [self.estop_button, self.home_button, self.estop_key]
 
-        bench = gui.add_folder("Bench", order=-10)
+        bench = gui.add_folder("Bench", order=-10, expand_by_default=False)
         self.folders.append(bench)
         with bench:
             self.calibrate_button = gui.add_button(
@@ -208,10 +208,13 @@ class OperatorPanel:
             self.tolerance = limit(
                 "Tolerance", "mm", 0.0, 0.0, 20.0, step=0.1, hint="0: use the whole budget"
             )
-            self.label = gui.add_text("Label (for training)", initial_value="")
             self.preview_text = gui.add_markdown("draw an ROI to see the plan")
             self.run_button = gui.add_button("Run", color="green", disabled=True)
             self.run_note = gui.add_markdown("", visible=False)
+            # after Run: optional, and Run stays in view on a laptop's 1366x625
+            self.label = gui.add_text(
+                "Label (for training)", initial_value="", hint="optional: the samples' class"
+            )
 
         probe = gui.add_folder("Probe settings", order=-7, expand_by_default=False)
         self.folders.append(probe)
