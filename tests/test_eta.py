@@ -258,9 +258,15 @@ def test_the_consoles_estimate_at_speed_10_matches_a_real_time_scan(tmp_path):
         assert progress[0][1] == 0 and progress[0][2] == pytest.approx(predicted_wall, rel=0.02)
         judged = [(t, done, eta) for t, done, eta in progress if done >= 0.1 * plan.probe_count]
         assert judged and all(eta is not None for _, _, eta in judged)
+        errors = []
         for t, done, eta in judged:
             whole = t - wall_started + (eta or 0.0)
-            assert abs(whole - wall) / wall <= 0.2, (done, whole, wall, progress)
+            errors.append(abs(whole - wall) / wall)
+            assert errors[-1] <= 0.2, (done, whole, wall, progress)
+        print(
+            f"job {wall:.2f} s, preview {predicted_wall:.2f} s; worst time-left error "
+            f"after 10 % of the probes {max(errors):.1%}"
+        )
         assert app.state.jobs[job_id].state == "completed", app.state.jobs[job_id]
         assert abs(actual - predicted) / actual < 0.15, (predicted, actual)
         park = device.park_position()
