@@ -163,7 +163,6 @@ def open_console(
         park_xy_mm=bench.park_position(),
         tool_volume=bench.tool_volume(),
         motion_model_for=lambda probe: motion_model_of(bench, probe),
-        warm_up=True,
     )
     motion = bench.motion
     force_limit = float(
@@ -381,6 +380,7 @@ def open_console(
             )
 
     app._closers.append(bus.subscribe(on_calibrated, kinds=(CalibrationFinished,)))
+    worker.warm_up()  # after the page is served: its URL does not wait for this
     return app
 
 

@@ -161,6 +161,22 @@ PRIOR_PROBES = 3.0
 probe times measured in the job (a job's first probes say little; ten say a lot)."""
 
 
+KERNELS_WAIT_S = 60.0
+"""The longest a job waits for the features' kernels to load (``Worker.warm_up``), s."""
+
+
+def _load_kernels() -> None:
+    from app.bench.kernels import compile_kernels
+
+    started = time.monotonic()
+    try:
+        compile_kernels()
+    except Exception:  # the first probe compiles them instead
+        log.exception("could not load the features' kernels ahead of the first probe")
+        return
+    log.info("the features' kernels are ready (%.1f s)", time.monotonic() - started)
+
+
 class TimeLeft:
     """A scan job's time left, wall s: the time model's estimate for the targets left
     (the one the console's preview shows), scaled by how long the job's probes took
@@ -213,7 +229,6 @@ class Worker:
         clock=time.monotonic,
         motion_model: MotionModel | None = None,
         motion_model_for: Callable[[ProbeSettings], MotionModel] | None = None,
-        warm_up: bool = False,
         model: Any = None,
         camera: Any = None,
         camera_to_stage: Any = None,
@@ -251,10 +266,7 @@ class Worker:
         self._force = _ForceForwarder(bus, clock)
         if isinstance(motion, LiveForce):
             motion.set_force_listener(self._force)
-        self._warm_up = warm_up
-        """Load the features' compiled kernels before the first job (the console's worker:
-        else its first probe waits for them, 1-2 s from numba's cache, 20 s cold, and its
-        time left is wrong until the next probes)."""
+        self._warming: threading.Thread | None = None
         self._thread = threading.Thread(target=self._run, name="bench-worker", daemon=True)
         self._thread.start()
 
@@ -344,16 +356,15 @@ class Worker:
             log.error("job %d's state %s could not be recorded: %s", job.id, state.value, error)
             self.bus.publish(event, views_only=True)
 
-    def _run(self) -> None:
-        if self._warm_up:
-            from app.bench.kernels import compile_kernels
+    def warm_up(self) -> None:
+        """Load the features' compiled kernels now, on a thread of their own; the first
+        job waits for them (else its first probe does: 1-2 s from numba's cache, 20 s
+        cold, and the job's time left is wrong until the next probes). The console calls
+        this once its page is served."""
+        self._warming = threading.Thread(target=_load_kernels, name="kernels", daemon=True)
+        self._warming.start()
 
-            started = time.monotonic()
-            try:
-                compile_kernels()
-            except Exception:  # the first probe compiles them instead
-                log.exception("could not load the features' kernels ahead of the first probe")
-            log.info("the features' kernels are ready (%.1f s)", time.monotonic() - started)
+    def _run(self) -> None:
         while True:
             job = self._queue.get()
             if job is None:
@@ -363,6 +374,8 @@ class Worker:
                 job.done.set()
                 continue
             self._current = job
+            if self._warming is not None:
+                self._warming.join(KERNELS_WAIT_S)
             try:
                 self._execute(job)
             except Exception:  # a bug: the worker lives on for the next job
