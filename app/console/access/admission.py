@@ -142,14 +142,7 @@ class AccessGate:
         """Ask ``client``'s browser for the key it remembered, without waiting: its
         answer is checked on the askers' pool when it comes. A socket that never answers
         (a script) holds no thread; the door closes it at its deadline."""
-
-        def answered(value: str) -> None:
-            try:
-                self._askers.submit(self._remembered, client, value)
-            except RuntimeError:  # the console is stopping
-                pass
-
-        ask_local_storage(client, REMEMBERED_KEY, answered)
+        ask_local_storage(client, REMEMBERED_KEY, self._askers, self._remembered)
 
     def _remembered(self, client: viser.ClientHandle, remembered: str) -> None:
         if self.guard.is_admitted(client.client_id):

@@ -6,17 +6,21 @@ from __future__ import annotations
 
 import secrets
 from collections.abc import Callable
+from concurrent.futures import Executor
 from typing import Any
 
 import viser
 
 
 def ask_local_storage(
-    client: viser.ClientHandle, key: str, answered: Callable[[str], None]
+    client: viser.ClientHandle,
+    key: str,
+    pool: Executor,
+    answered: Callable[[viser.ClientHandle, str], object],
 ) -> None:
-    """Ask ``client``'s browser for its local-storage ``key``; ``answered(value)`` runs
-    on viser's event loop when a non-empty value comes back (so it must only hand the
-    value on). Nothing runs if the browser has none, or never answers."""
+    """Ask ``client``'s browser for its local-storage ``key``; ``answered(client,
+    value)`` runs on ``pool`` when a non-empty value comes back. Nothing runs if the
+    browser has none, never answers, or the pool is shut down (the console stops)."""
     from viser import _messages
 
     request_uuid = secrets.token_hex(16)
@@ -28,7 +32,10 @@ def ask_local_storage(
             return
         connection.unregister_handler(message_type, on_message)
         if message.error is None and message.value:
-            answered(str(message.value))
+            try:
+                pool.submit(answered, client, str(message.value))
+            except RuntimeError:  # the pool is shut down: the console is stopping
+                pass
 
     connection.register_handler(message_type, on_message)
     connection.queue_message(

@@ -313,13 +313,7 @@ class OperatorGate:
             field.value = ""
             self.login(client, attempt)
 
-        def answered(value: str) -> None:
-            try:
-                self._resumers.submit(self._resume, client, value)
-            except RuntimeError:  # the console is stopping
-                pass
-
-        ask_local_storage(client, PASS_KEY, answered)
+        ask_local_storage(client, PASS_KEY, self._resumers, self._resume)
 
     def _resume(self, client: viser.ClientHandle, value: str) -> None:
         """``client``'s browser showed the pass it kept: make it the operator again."""
