@@ -464,7 +464,8 @@ def test_an_active_scan_runs_through_the_worker_into_a_session_and_resumes(
     assert [p["index"] for p in probes] == list(range(10))
     assert all(p["prediction"] is not None for p in probes)
     assert len([e for e in events if isinstance(e, ProbeClassified)]) == 10
-    assert [e.total for e in events if isinstance(e, Progress)] == [10] * 10
+    # one at the start (the estimate of the whole), then one per probe
+    assert [e.total for e in events if isinstance(e, Progress)] == [10] * 11
     where = np.array([(p["x_mm"], p["y_mm"]) for p in probes])
     assert all(Polygon(roi).buffer(1e-6).covers(Point(x, y)) for x, y in where)
     assert np.unique(np.round(where * 320), axis=0).shape[0] == 10

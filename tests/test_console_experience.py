@@ -12,15 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from app.console.page.status import duration_words, status_words
 from app.console.picking import surface_heights
-from app.console.views import (
-    BOUNDARY_RGB,
-    PLANNED_RGB,
-    _mfcc_markdown,
-    duration_words,
-    listening_gain_db,
-    status_words,
-)
+from app.console.views import BOUNDARY_RGB, PLANNED_RGB, _mfcc_markdown, listening_gain_db
 from app.recording.probability_colours import probability_rgb
 from app.recording.scan_state import JobView, ProbeMark
 from hardware.interfaces import AudioClip

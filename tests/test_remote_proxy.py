@@ -253,10 +253,14 @@ def test_chromium_over_https_enters_as_operator_and_sees_the_live_cloud_over_wss
         page.wait_for_selector("text=/frame \\d+: [\\d,]+ points/")  # the live cloud's status
         assert sockets and all(url.startswith("wss://localhost:") for url in sockets)
         assert remote.app.gate.roles.operator is not None
-        # a reload: the browser remembers the observer key (not the token)
+        # a reload: the browser remembers the observer key and the operator's pass (never
+        # the token), and is the operator again
         page.reload(timeout=LOAD_TIMEOUT_MS)
-        page.wait_for_selector("text=Become operator", timeout=LOAD_TIMEOUT_MS)
+        page.wait_for_selector("text=a reload keeps it", timeout=LOAD_TIMEOUT_MS)
         page.wait_for_selector("text=/frame \\d+: [\\d,]+ points/")
+        assert page.get_by_role("button", name="E-STOP").count() == 1
+        kept = page.evaluate("() => Object.values(localStorage)")
+        assert kept and not any(remote.app.token in value for value in kept)
         assert "key" not in page.url.lower()
         browser.close()
     _no_secrets_anywhere(remote)

@@ -26,8 +26,18 @@ import trimesh.visual
 import viser
 import viser.uplot as uplot
 
+from app.console.page.status import (
+    NOUNS,
+    OBSERVER_ALARM_HELP,
+    OBSERVER_HELP,
+    OPERATOR_ALARM_HELP,
+    OPERATOR_HELP,
+    OPERATOR_LOST_HELP,
+    REVIEW_HELP,
+    bench_words,
+    status_words,
+)
 from app.console.page.style import pinned_style_html, stale_banner_html
-from app.recording.bus import BenchStateChanged
 from app.recording.probability_colours import LUT, probability_rgb
 from app.recording.scan_state import JobView, ProbabilityMap, ProbeMark, ScanState
 from hardware.interfaces import AudioClip, ProbeTrace
@@ -51,33 +61,6 @@ downwards as its lines come and go, so E-STOP and Home (its first rows) never mo
 gap keeps them clear of the lost-link banner."""
 STALE_REFRESH_S = 1.0
 """How often the lost-link banner's "stale since" time is renewed, s."""
-OBSERVER_HELP = (
-    "You are watching the bench live. Probes are coloured by the classifier's "
-    "probability (bar under **Scan**); click one for its force curve and sound. "
-    "**Sessions** replays past scans."
-)
-OPERATOR_HELP = (
-    "Draw an ROI on the sample (**Draw**), check the plan's magenta targets, then "
-    "**Run**. **E-STOP** (or Esc, when no field has the cursor) stops the bench at once."
-)
-OPERATOR_ALARM_HELP = (
-    "The bench is in alarm and will not move. Check the sample and the tool, then press "
-    "**Home** to clear the alarm and re-home. **E-STOP** stops it at once."
-)
-OPERATOR_LOST_HELP = (
-    "The bench does not answer. Use the **hardware E-stop** on the bench if anything "
-    "moves; check its USB cable and power, then restart the console (what was recorded "
-    "is kept, and **Resume** continues the scan)."
-)
-REVIEW_HELP = (
-    "You are reviewing a recorded session as it was at the moment the sliders under "
-    "**Sessions** pick; nothing here moves the bench. Click a probe for its force curve "
-    "and sound."
-)
-OBSERVER_ALARM_HELP = (
-    "The bench is in alarm; it moves again once the operator presses Home. Probes are "
-    "coloured by the classifier's probability (bar under **Scan**)."
-)
 LIFT_MM = 1.5
 """Probes, map and boundary are drawn this far above the probed surface, so the live
 cloud's depth noise (about 1 mm at the camera's distance) does not hide them."""
@@ -487,7 +470,7 @@ class ClientView:
             self._progress.value = 100.0 * current.done / total
             self._progress.animated = current.state == "running"
         self._queue.content = (
-            "next: " + ", ".join(f"job {v.id} ({_NOUNS.get(v.kind, v.kind)})" for v in waiting)
+            "next: " + ", ".join(f"job {v.id} ({NOUNS.get(v.kind, v.kind)})" for v in waiting)
             if waiting
             else ""
         )
@@ -670,68 +653,6 @@ class ClientView:
                 handle.remove()
             except Exception:
                 pass
-
-
-_NOUNS = {"scan": "scan", "home": "homing", "calibrate": "calibration"}
-_STATE_WORDS = {
-    "queued": "waiting to start",
-    "running": "running",
-    "paused": "paused",
-    "completed": "finished",
-    "cancelled": "cancelled",
-    "failed": "stopped",
-    "interrupted": "interrupted (the console stopped)",
-}
-
-
-def duration_words(seconds: float) -> str:
-    """``seconds`` as a person says it: "40 s", "3 min 20 s", "1 h 5 min"."""
-    seconds = max(0.0, float(seconds))
-    if seconds < 60:
-        return f"{seconds:.0f} s"
-    minutes, secs = divmod(int(round(seconds)), 60)
-    if minutes < 60:
-        return f"{minutes} min {secs:02d} s" if minutes < 10 else f"{minutes} min"
-    hours, minutes = divmod(minutes, 60)
-    return f"{hours} h {minutes} min"
-
-
-def bench_words(bench: BenchStateChanged | None) -> str:
-    """What the bench has latched, in one Markdown line (empty: nothing to say)."""
-    if bench is None:
-        return ""
-    if not bench.connected:
-        return (
-            "**Bench not answering**: nothing it does is shown. Use its hardware E-stop if "
-            "it moves; check the USB cable and power, then restart the console."
-        )
-    if bench.alarm:
-        return f"**Alarm latched: {html.escape(bench.alarm)}**. Press **Home** to clear it."
-    return ""
-
-
-def status_words(current: JobView | None) -> str:
-    """The one-line status (Markdown) of the current job in plain words: what, its
-    state, probes done of the total and the time left; a stopped job's reason."""
-    if current is None:
-        return "**Idle**: no job yet"
-    noun = _NOUNS.get(current.kind, current.kind)
-    state = _STATE_WORDS.get(current.state, current.state)
-    if current.state == "failed":
-        head = f"**Alarm**: job {current.id} ({noun}) stopped"
-    else:
-        head = f"**{noun.capitalize()}** (job {current.id}): {state}"
-    parts = [head]
-    total = current.total or 0
-    if current.kind == "scan" and total:
-        parts.append(f"{current.done} of {total} probes done")
-        if current.state == "running" and current.eta_s:
-            parts.append(f"about {duration_words(current.eta_s)} left")
-    line = " · ".join(parts)
-    message = current.message
-    if message and not message.startswith(("from target", "resume from")):
-        line += f"\n\n{html.escape(message)}"
-    return line
 
 
 def _default_class(state: ScanState, wanted: str | None) -> str | None:
