@@ -404,26 +404,3 @@ def masked_input_html(field: Any) -> str:
     uuid = field._impl.uuid  # pyright: ignore[reportPrivateUsage]
     row = f'div:has(> div > p > label[for="{uuid}"])'  # viser's row: label, then input
     return f"<style>{row} > div:last-child input {{ -webkit-text-security: disc; }}</style>"
-
-
-def estop_panel(estop: Callable[[], None]) -> Callable[[viser.ClientHandle], list[Any]]:
-    """The operator's bench controls (this version: the E-stop), built in their own GUI."""
-
-    def build(client: viser.ClientHandle) -> list[Any]:
-        folder = client.gui.add_folder("Bench", order=-10)
-        with folder:
-            button = client.gui.add_button("E-STOP", color="red", hint="stops the bench at once")
-
-        @button.on_click
-        def _(_event: viser.GuiEvent) -> None:
-            estop()
-            client.add_notification(
-                "E-stop",
-                "The bench stopped and latched an alarm. Check the sample and the tool, "
-                "then unlock and home before going on.",
-                color="red",
-            )
-
-        return [folder]  # removing the folder removes what is in it
-
-    return build
