@@ -277,15 +277,18 @@ class ProbeCycle:
         v = min(feed_mm_s, self.z_rate_mm_s)
         return v * self.stop_lag_s + v * v / (2.0 * self.z_accel_mm_s2)
 
+    def seek_peak_force_n(self, stiffness_n_per_mm: float) -> float:
+        """The force at the end of the seek into ``stiffness_n_per_mm``: the contact
+        threshold plus the overshoot at the seek feed, N."""
+        overshoot = self.overshoot_mm(self.seek_feed_mm_s)
+        return self.contact_threshold_n + stiffness_n_per_mm * overshoot
+
     def peak_force_n(self, stiffness_n_per_mm: float) -> float:
         """The highest force of a probe into ``stiffness_n_per_mm``: the threshold it
         stops at plus the overshoot's share (the seek's, stopping at the contact
         threshold, or the descent's), N."""
-        seek = self.contact_threshold_n + stiffness_n_per_mm * self.overshoot_mm(
-            self.seek_feed_mm_s
-        )
         press = self.force_threshold_n + stiffness_n_per_mm * self.overshoot_mm(self.feed_mm_s)
-        return max(seek, press)
+        return max(self.seek_peak_force_n(stiffness_n_per_mm), press)
 
     def safe_feed_mm_s(self, stiffness_n_per_mm: float, limit_n: float) -> float:
         """The fastest descent feed whose peak force into ``stiffness_n_per_mm`` stays

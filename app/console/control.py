@@ -329,9 +329,8 @@ class Controller:
         bound = FORCE_MARGIN * self.force_limit_n
         if peak <= bound:
             return ""
-        seek_peak = cycle.contact_threshold_n + k * cycle.overshoot_mm(cycle.seek_feed_mm_s)
         safe = cycle.safe_feed_mm_s(k, bound)
-        if seek_peak > bound:
+        if cycle.seek_peak_force_n(k) > bound:
             fix = "lower the seek feed (the bench file's probe settings)"
         elif safe >= 0.05:
             fix = f"use a feed under {math.floor(safe * 20) / 20:g} mm/s"
